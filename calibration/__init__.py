@@ -1,0 +1,1 @@
+"""Vehicle profiles (YAML with units and sources) and the tools that fit them from measurements."""

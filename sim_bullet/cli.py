@@ -1,0 +1,131 @@
+"""`sim-bullet`: fly, bench and render from the command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flightstack.config import ConfigError
+
+from .scenario import load_scenario, shipped_scenarios
+
+
+def _overrides(pairs: list[str]) -> dict:
+    """--set key=value pairs; values are parsed as YAML (numbers, lists, booleans)."""
+    import yaml
+
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"--set expects key=value, got {pair!r}")
+        out[key] = yaml.safe_load(value)
+    return out
+
+
+def _cmd_fly(args: argparse.Namespace) -> int:
+    from .fly import fly
+
+    scenario = load_scenario(args.scenario, **_overrides(args.set))
+    out = Path(args.out) if args.out else Path("runs") / f"fly-{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    summary = fly(scenario, out, seed=args.seed, duration_s=args.duration, gif=not args.no_gif)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        m = summary["metrics"]
+        print(f"{scenario.name}: {'success' if summary['success'] else 'FAILED'}; "
+              f"lost {m['drones_lost']}/{m['drones']}, collisions {m['collisions']}, "
+              f"alley passage {m.get('alley_passage_fraction', 'n/a')}, written to {out}")  # fmt: skip
+    return 0 if summary["success"] else 1
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import run_bench
+
+    result = run_bench(quick=args.quick)
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=2))
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        for row in result["configs"]:
+            print(f"{row['drones_per_area']:>3} x {row['areas']:<3} {row['agent_steps_per_s']:>10,.0f} agent steps/s  "
+                  f"peak RSS {row['peak_rss_mb']:.0f} MB")  # fmt: skip
+    return 0
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from .geometry import FlightRecord
+    from .render import render_gif, render_trajectories_png
+    from .sim import SwarmSim
+
+    run = Path(args.run)
+    data = np.load(run / "flight.npz")
+    scenario = load_scenario(run / "scenario.yaml")
+    with SwarmSim(scenario) as sim:  # rebuilds the layouts from the recorded scenario and its seed
+        layouts = sim.layouts
+        zones = scenario.swarm.zones.as_dict()
+        radius = sim.profile.airframe.collision_radius_m
+    record = FlightRecord(data["t_s"], data["pos_m"], data["vel_m_s"], data["alive"], data["area_of_drone"],
+                          layouts, zones)  # fmt: skip
+    render_trajectories_png(record, run / "trajectories.png", area=args.area)
+    render_gif(record, run / "flight.gif", area=args.area, drone_radius_m=radius)
+    print(f"wrote {run / 'trajectories.png'} and {run / 'flight.gif'}")
+    return 0
+
+
+def _cmd_scenarios(args: argparse.Namespace) -> int:
+    for name in shipped_scenarios():
+        scenario = load_scenario(name)
+        print(f"{name:<16} {scenario.swarm.drones} drones, {scenario.areas} area(s), "
+              f"{scenario.arena.size_m[0]:g} x {scenario.arena.size_m[1]:g} m: {scenario.description.strip()}")  # fmt: skip
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sim-bullet", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    fly = sub.add_parser("fly", help="fly a scenario with scripted guidance; writes GIF, PNG and JSON")
+    fly.add_argument("--scenario", default="narrow_alley", help="shipped scenario name or YAML path")
+    fly.add_argument("--out", help="run directory (default runs/fly-<scenario>-<time>)")
+    fly.add_argument("--seed", type=int, help="override the scenario's seed")
+    fly.add_argument("--duration", type=float, help="seconds to fly (default: the scenario's episode_s)")
+    fly.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a scenario key, e.g. --set swarm.drones=8")  # fmt: skip
+    fly.add_argument("--no-gif", action="store_true", help="skip the animation")
+    fly.add_argument("--json", action="store_true", help="print the summary as JSON")
+    fly.set_defaults(func=_cmd_fly)
+
+    bench = sub.add_parser("bench", help="simulator throughput (agent steps/s, peak RSS) for 8, 64 and 256 drones")
+    bench.add_argument("--quick", action="store_true", help="4 s per configuration instead of 20 s")
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument("--out", help="also write the JSON to this file")
+    bench.set_defaults(func=_cmd_bench)
+
+    render = sub.add_parser("render", help="re-render the GIF and PNG of a run directory written by fly")
+    render.add_argument("run", help="run directory holding flight.npz and scenario.yaml")
+    render.add_argument("--area", type=int, default=0)
+    render.set_defaults(func=_cmd_render)
+
+    scenarios = sub.add_parser("scenarios", help="list the shipped scenarios")
+    scenarios.set_defaults(func=_cmd_scenarios)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"sim-bullet: configuration error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

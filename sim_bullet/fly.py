@@ -1,0 +1,140 @@
+"""`sim-bullet fly`: fly a scenario with scripted waypoint guidance and the built-in low-level controller.
+
+The guidance sees what a drone would: its noisy pose fix, its range rays and the other drones' pose fixes
+(as the peer link will deliver them). Writes, into the run directory: the resolved scenario, the
+recorded flight (`flight.npz`), `summary.json`, `trajectories.png` and `flight.gif`.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from flightstack.guidance import GuidanceConfig, WaypointGuidance
+
+from .geometry import FlightRecord
+from .render import render_gif, render_trajectories_png
+from .scenario import Scenario
+from .sim import FlightRecorder, SwarmSim, rotation_matrices
+from .world import KIND_NAMES
+
+
+def flight_metrics(record: FlightRecord, scenario: Scenario, finished: np.ndarray) -> dict:
+    """Collisions by type, alley passage, waypoints completed and inter-drone spacing."""
+    n = scenario.swarm.drones
+    counts = {kind: 0 for kind in KIND_NAMES[1:]}
+    for _, _, kind in record.collisions:
+        counts[kind] += 1
+    pos = record.pos_m
+    alive = record.alive
+    grouped = pos.reshape(len(pos), -1, n, 3)
+    gaps = np.linalg.norm(grouped[:, :, :, None] - grouped[:, :, None, :], axis=-1)
+    both = alive.reshape(len(pos), -1, n)
+    both = both[:, :, :, None] & both[:, :, None, :]
+    eye = np.eye(n, dtype=bool)
+    valid = both & ~eye
+    spacing = gaps[valid]
+    metrics = {
+        "drones": int(pos.shape[1]),
+        "duration_s": float(record.t_s[-1]),
+        "drones_lost": int((~alive[-1]).sum()),
+        "collisions": counts,
+        "waypoints_finished_fraction": float(finished.mean()),
+        "min_inter_drone_m": float(spacing.min()) if spacing.size else None,
+        "mean_inter_drone_m": float(spacing.mean()) if spacing.size else None,
+    }
+    if scenario.arena.alleys:
+        origins = np.array([layout.origin_m for layout in record.areas])[record.area_of_drone]
+        exit_x = origins[:, 0] + max(a.center_m[0] + a.length_m / 2 for a in scenario.arena.alleys)
+        through = np.any((pos[:, :, 0] > exit_x) & alive, axis=0)
+        metrics["alley_passage_fraction"] = float(through.mean())
+    return metrics
+
+
+def goal_slots(count: int, spacing_m: float) -> np.ndarray:
+    """(count, 2) offsets on concentric rings, neighbours `spacing_m` apart, so arrivals do not pile up."""
+    slots = [np.zeros(2)]
+    ring = 1
+    while len(slots) < count:
+        radius = ring * spacing_m
+        around = max(1, int(2 * np.pi * radius / spacing_m))
+        angles = np.linspace(0.0, 2 * np.pi, around, endpoint=False) + ring * 0.5
+        slots += [radius * np.array([np.cos(a), np.sin(a)]) for a in angles]
+        ring += 1
+    return np.array(slots[:count])
+
+
+def fly(scenario: Scenario, out_dir: Path, *, seed: int | None = None, duration_s: float | None = None,
+        gif: bool = True, progress=sys.stderr) -> dict:  # fmt: skip
+    """Fly one episode; returns the summary that is also written to summary.json."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if not scenario.mission.waypoints_m:
+        raise ValueError(f"{scenario.source}: mission.waypoints_m: scripted guidance needs waypoints")
+    started = time.perf_counter()
+    with SwarmSim(scenario, seed=seed) as sim:
+        n = sim.drones_per_area
+        origins = np.repeat(sim.world.origins, n, axis=0)
+        local = np.array(scenario.mission.waypoints_m)
+        waypoints = local[None, :, :] + np.concatenate([origins, np.zeros((sim.count, 1))], axis=1)[:, None, :]
+        slots = goal_slots(n, spacing_m=1.5 * scenario.swarm.zones.good_inner_m)
+        waypoints[:, -1, :2] += slots[np.arange(sim.count) % n]
+        guidance = WaypointGuidance(waypoints, GuidanceConfig(speed_m_s=scenario.mission.speed_m_s))
+        recorder = FlightRecorder(sim)
+        recorder.sample()
+        frame = sim.sense()
+        steps = round((duration_s or scenario.episode_s) / sim.tick_s)
+        report_every = max(1, steps // 10)
+        for step in range(steps):
+            pose = frame.pose.pos_m
+            known = np.where(sim.active[:, None], pose, np.nan).reshape(-1, n, 3)
+            neighbours = np.repeat(known, n, axis=0).reshape(sim.count, n, 3)
+            neighbours[np.arange(sim.count), np.arange(sim.count) % n] = np.nan
+            ray_dirs = np.einsum("dij,rj->dri", rotation_matrices(sim.state.quat), sim.sensors.ray_directions_body)
+            velocity, altitude = guidance.command(pose, neighbours, frame.rays_m, ray_dirs)
+            result = sim.step(velocity, altitude_sp=altitude)
+            frame = result.sensors
+            recorder.sample(result)
+            if (step + 1) % report_every == 0 or step + 1 == steps:
+                elapsed = time.perf_counter() - started
+                rate = (step + 1) / elapsed
+                print(f"[fly {scenario.name}] {step + 1}/{steps} ticks, {rate:.0f} ticks/s, "
+                      f"ETA {(steps - step - 1) / rate:.1f} s, alive {int(sim.active.sum())}/{sim.count}",
+                      file=progress, flush=True)  # fmt: skip
+            if not sim.active.any() or (guidance.finished | ~sim.active).all():
+                break
+        record = recorder.record()
+        finished = guidance.finished & sim.active
+    wall = time.perf_counter() - started
+    metrics = flight_metrics(record, scenario, finished)
+    summary = {
+        "scenario": scenario.name,
+        "seed": scenario.seed if seed is None else seed,
+        "wall_s": round(wall, 2),
+        "real_time_factor": round(float(record.t_s[-1]) / wall, 1),
+        "metrics": metrics,
+        "success": bool(metrics["drones_lost"] == 0 and metrics["waypoints_finished_fraction"] == 1.0),
+        "files": {"record": "flight.npz", "trajectories": "trajectories.png", "animation": "flight.gif" if gif else None},
+    }
+    np.savez_compressed(out_dir / "flight.npz", t_s=record.t_s, pos_m=record.pos_m, vel_m_s=record.vel_m_s,
+                        alive=record.alive, area_of_drone=record.area_of_drone)  # fmt: skip
+    (out_dir / "scenario.yaml").write_text(yaml.safe_dump(_plain(asdict(scenario)), sort_keys=False))
+    render_trajectories_png(record, out_dir / "trajectories.png")
+    if gif:
+        render_gif(record, out_dir / "flight.gif", drone_radius_m=sim.profile.airframe.collision_radius_m)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _plain(value):
+    """Dataclass dicts hold tuples; YAML wants lists."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value

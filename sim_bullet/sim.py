@@ -1,0 +1,238 @@
+"""The swarm simulator: K training areas of N drones, stepped at the policy rate.
+
+`SwarmSim.step` takes one velocity setpoint per drone (what MAVSDK offboard would send), runs the physics
+substeps with the low-level controller in the loop, checks collisions in PyBullet, and returns what the
+drones sense. Drone d of area k is index k * N + d in every array. An area can be reset on its own; a crash
+or a reset in one area never changes another area's trajectories or random numbers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightstack.profile import VehicleProfile, load_profile
+
+from .dynamics import AeroSwitches, DynamicsModel
+from .geometry import AreaLayout, FlightRecord
+from .scenario import Scenario, load_scenario
+from .sensors import PoseFix, SensorSuite
+from .world import DRONE, GROUND, KIND_NAMES, NONE, World, ray_sphere_distances
+
+_KIND_OF_NAME = {name: code for code, name in enumerate(KIND_NAMES)}
+
+
+@dataclass
+class SensorFrame:
+    gyro_rad_s: np.ndarray  # (D, 3) body
+    accel_m_s2: np.ndarray  # (D, 3) body, specific force
+    pose: PoseFix
+    range_down_m: np.ndarray  # (D,)
+    rays_m: np.ndarray  # (D, R) horizontal rays in the body frame, counter-clockwise from forward
+    ray_hit: np.ndarray  # (D, R) world.NONE / OBSTACLE / BOUNDARY / DRONE
+    uwb_m: np.ndarray | None  # (D, N) ranges to the drones of the same area, NaN where none
+
+
+@dataclass
+class StepResult:
+    collision: np.ndarray  # (D,) world.NONE / GROUND / OBSTACLE / BOUNDARY / DRONE, this step
+    collision_other: np.ndarray  # (D,) other drone index (DRONE) or shape index in the area, else -1
+    crashed: np.ndarray  # (D,) bool, drones taken out by this step's collision
+    active: np.ndarray  # (D,) bool, after this step
+    sensors: SensorFrame
+
+
+def yaw_of(quat: np.ndarray) -> np.ndarray:
+    x, y, z, w = quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3]
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def rotation_matrices(quat: np.ndarray) -> np.ndarray:
+    x, y, z, w = quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3]
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=1)  # fmt: skip
+
+
+class SwarmSim:
+    def __init__(self, scenario: Scenario | str, profile: VehicleProfile | None = None, seed: int | None = None,
+                 **overrides) -> None:  # fmt: skip
+        self.scenario = load_scenario(scenario, **overrides) if isinstance(scenario, str) else scenario
+        self.profile = profile or load_profile(self.scenario.profile)
+        sc = self.scenario
+        self.areas = sc.areas
+        self.drones_per_area = sc.swarm.drones
+        self.count = self.areas * self.drones_per_area
+        self.substeps = sc.physics.substeps
+        self.tick_s = 1.0 / sc.physics.policy_rate_hz
+        switches = AeroSwitches(sc.physics.ground_effect, sc.physics.drag, sc.physics.downwash)
+        self.dynamics = DynamicsModel(self.profile, self.count, self.drones_per_area, sc.physics.rate_hz, switches)
+        self.world = World(sc, self.profile)
+        self.crash_codes = np.array([_KIND_OF_NAME[k] for k in sc.physics.crash_on], dtype=np.int8)
+        self.area_of_drone = np.arange(self.count) // self.drones_per_area
+        self.motors_on = np.ones(self.count, dtype=bool)
+        self._seed = sc.seed if seed is None else seed
+        self.reset(self._seed)
+
+    # -- episode control -------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> SensorFrame:
+        """Rebuild every area from `seed` (the scenario's seed by default)."""
+        self._seed = self._seed if seed is None else seed
+        root = np.random.SeedSequence(self._seed)
+        sensor_seq, *area_seqs = root.spawn(1 + self.areas)
+        self.sensor_rng = np.random.default_rng(sensor_seq)
+        self.area_rngs = [np.random.default_rng(s) for s in area_seqs]
+        self.state, self.control = self.dynamics.hover_state(np.zeros((self.count, 3)))
+        self.active = np.ones(self.count, dtype=bool)
+        self.area_time_s = np.zeros(self.areas)
+        self.step_count = 0
+        self.sensors = SensorSuite(self.profile, self.scenario.sensors, self.count, self.tick_s, self.sensor_rng)
+        self.reset_areas(np.arange(self.areas))
+        return self.sense()
+
+    def reset_areas(self, areas) -> None:
+        """New layout, spawn and sensor biases for these areas only, from each area's own random stream."""
+        areas = np.atleast_1d(np.asarray(areas, dtype=int))
+        n = self.drones_per_area
+        for area in areas.tolist():
+            layout = self.world.build_area(area, self.area_rngs[area])
+            drones = np.arange(area * n, (area + 1) * n)
+            yaw = self.area_rngs[area].uniform(-np.pi, np.pi, n)
+            state, control = self.dynamics.hover_state(layout.spawn_m, yaw, drones)
+            for name in ("pos", "vel", "quat", "omega", "rpm"):
+                getattr(self.state, name)[drones] = getattr(state, name)
+            for name in ("vel_integral", "rate_integral", "prev_vel", "prev_omega", "yaw_setpoint"):
+                getattr(self.control, name)[drones] = getattr(control, name)
+            self.active[drones] = True
+            self.motors_on[drones] = True
+            self.area_time_s[area] = 0.0
+            self.sensors.reset(drones, self.state.pos, yaw_of(self.state.quat))
+
+    @property
+    def layouts(self) -> list[AreaLayout]:
+        return [layout for layout in self.world.layouts if layout is not None]
+
+    # -- stepping --------------------------------------------------------------------------------
+    def step(self, velocity_sp: np.ndarray, yaw_rate_sp: np.ndarray | None = None,
+             altitude_sp: np.ndarray | None = None) -> StepResult:  # fmt: skip
+        """One policy tick. velocity_sp (D, 3) m/s world ENU; altitude_sp (D,) m holds altitude (NaN: use vz)."""
+        velocity_sp = np.asarray(velocity_sp, dtype=np.float64)
+        if velocity_sp.shape != (self.count, 3):
+            raise ValueError(f"velocity_sp must have shape ({self.count}, 3), got {velocity_sp.shape}")
+        yaw_rate = np.zeros(self.count) if yaw_rate_sp is None else np.asarray(yaw_rate_sp, dtype=np.float64)
+        altitude = np.full(self.count, np.nan) if altitude_sp is None else np.asarray(altitude_sp, dtype=np.float64)
+        if not (np.all(np.isfinite(velocity_sp)) and np.all(np.isfinite(yaw_rate))):
+            raise ValueError("setpoints must be finite")
+        self.dynamics.step(self.state, self.control, self.substeps, velocity_sp, yaw_rate, altitude,
+                           self.motors_on, self.active)  # fmt: skip
+        collision, other = self.world.contacts(self.state.pos, self.active)
+        ground = self.dynamics.ground_hit & self.active & (collision == NONE)
+        collision[ground] = GROUND
+        collision[~self.active] = NONE
+        crashed = np.isin(collision, self.crash_codes) & self.active
+        self.active &= ~crashed
+        self.area_time_s += self.tick_s
+        self.step_count += 1
+        return StepResult(collision, other, crashed, self.active.copy(), self.sense())
+
+    def sense(self) -> SensorFrame:
+        sw = self.scenario.sensors
+        state = self.state
+        gyro, accel = self.sensors.imu(state.omega, self.dynamics.specific_force)
+        pose = self.sensors.pose(state.pos, yaw_of(state.quat))
+        ray_count = self.sensors.ray_count
+        rays = np.full((self.count, ray_count), self.sensors.ray_max_range_m)
+        ray_hit = np.zeros((self.count, ray_count), dtype=np.int8)
+        down_max = self.profile.sensors.range_down.max_range_m
+        down = np.full(self.count, down_max)
+        live = np.flatnonzero(self.active)
+        if live.size and (sw.rays or sw.range_down):
+            rot = rotation_matrices(state.quat[live])
+            origins, directions, ranges = [], [], []
+            if sw.rays:
+                dirs = np.einsum("dij,rj->dri", rot, self.sensors.ray_directions_body)
+                origins.append(np.repeat(state.pos[live], ray_count, axis=0))
+                directions.append(dirs.reshape(-1, 3))
+                ranges.append(np.full(live.size * ray_count, self.sensors.ray_max_range_m))
+            if sw.range_down:
+                origins.append(state.pos[live])
+                directions.append(-rot[:, :, 2])
+                ranges.append(np.full(live.size, down_max))
+            dist, kind = self.world.cast_rays(np.concatenate(origins), np.concatenate(directions),
+                                              np.concatenate(ranges))  # fmt: skip
+            split = live.size * ray_count if sw.rays else 0
+            if sw.rays:
+                rays[live] = dist[:split].reshape(live.size, ray_count)
+                ray_hit[live] = kind[:split].reshape(live.size, ray_count)
+                self._add_drone_hits(live, dirs, rays, ray_hit)
+            if sw.range_down:
+                down[live] = dist[split:]
+        noisy_rays = self.sensors.rays(rays)
+        noisy_down = self.sensors.range_down(down)
+        uwb = self.sensors.uwb(state.pos, self.drones_per_area) if sw.uwb else None
+        return SensorFrame(gyro, accel, pose, noisy_down, noisy_rays, ray_hit, uwb)
+
+    def _add_drone_hits(self, live: np.ndarray, live_dirs: np.ndarray, rays: np.ndarray, ray_hit: np.ndarray) -> None:
+        """Rays that meet another drone of the same area before any static geometry see that drone."""
+        n = self.drones_per_area
+        dirs = np.zeros((self.count, self.sensors.ray_count, 3))
+        dirs[live] = live_dirs
+        centres = np.where(self.active[:, None], self.state.pos, 1e6).reshape(-1, n, 3)
+        to_drone = ray_sphere_distances(self.state.pos.reshape(-1, n, 3), dirs.reshape(-1, n, *dirs.shape[1:]),
+                                        centres, self.world.radius_m).reshape(rays.shape)  # fmt: skip
+        closer = (to_drone < rays) & self.active[:, None]
+        rays[closer] = to_drone[closer]
+        ray_hit[closer] = DRONE
+
+    def close(self) -> None:
+        self.world.close()
+
+    def __enter__(self) -> SwarmSim:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class FlightRecorder:
+    """Samples a simulator every tick into a FlightRecord for plots, GIFs and metrics."""
+
+    def __init__(self, sim: SwarmSim, leader: np.ndarray | None = None) -> None:
+        self.sim = sim
+        self.leader = leader
+        self._t: list[float] = []
+        self._pos: list[np.ndarray] = []
+        self._vel: list[np.ndarray] = []
+        self._alive: list[np.ndarray] = []
+        self.collisions: list[tuple[float, int, str]] = []
+
+    def sample(self, result: StepResult | None = None) -> None:
+        t = self.sim.step_count * self.sim.tick_s
+        self._t.append(t)
+        self._pos.append(self.sim.state.pos.copy())
+        self._vel.append(self.sim.state.vel.copy())
+        self._alive.append(self.sim.active.copy())
+        if result is not None:
+            for d in np.flatnonzero(result.collision != NONE).tolist():
+                kind = KIND_NAMES[result.collision[d]]
+                if kind != "ground" or result.crashed[d]:
+                    self.collisions.append((t, d, kind))
+
+    def record(self) -> FlightRecord:
+        return FlightRecord(
+            t_s=np.array(self._t),
+            pos_m=np.array(self._pos),
+            vel_m_s=np.array(self._vel),
+            alive=np.array(self._alive),
+            area_of_drone=self.sim.area_of_drone.copy(),
+            areas=self.sim.layouts,
+            zones_m=self.sim.scenario.swarm.zones.as_dict(),
+            collisions=list(self.collisions),
+            leader=self.leader,
+        )
+
+
+__all__ = ["DRONE", "FlightRecorder", "SensorFrame", "StepResult", "SwarmSim", "rotation_matrices", "yaw_of"]

@@ -1,0 +1,69 @@
+"""Shared fixtures: the shipped profile and small scenario files built for one exact test situation."""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from flightstack.profile import VehicleProfile, load_profile
+
+# One drone spawned exactly at the centre of a 3 x 2 m walled arena (spawn region of size zero), flying on
+# after any contact, sensors noise-free. Tests change what they need with dotted keys.
+BASE_SCENARIO: dict[str, Any] = {
+    "name": "test_one_drone",
+    "description": "written by a test",
+    "seed": 0,
+    "profile": "cf21",
+    "areas": 1,
+    "episode_s": 10.0,
+    "physics": {
+        "rate_hz": 240,
+        "policy_rate_hz": 48,
+        "ground_effect": True,
+        "drag": True,
+        "downwash": True,
+        "crash_on": [],
+    },
+    "sensors": {"noise": False, "rays": True, "range_down": True, "uwb": False},
+    "arena": {"size_m": [3.0, 2.0], "height_m": 2.5, "boundary": True, "wall_thickness_m": 0.05},
+    "swarm": {
+        "drones": 1,
+        "spawn": {"center_m": [0.0, 0.0], "size_m": [0.0, 0.0], "altitude_m": 1.0, "min_separation_m": 0.3},
+    },
+}
+
+
+def scenario_data(base: dict[str, Any] | None = None, **dotted: Any) -> dict[str, Any]:
+    """A copy of `base` (BASE_SCENARIO by default) with dotted-key changes, e.g. **{"swarm.drones": 2}."""
+    data = copy.deepcopy(BASE_SCENARIO if base is None else base)
+    for key, value in dotted.items():
+        node = data
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return data
+
+
+@pytest.fixture(scope="session")
+def profile() -> VehicleProfile:
+    return load_profile()
+
+
+@pytest.fixture
+def write_scenario(tmp_path: Path) -> Callable[..., str]:
+    """Write a scenario file into tmp_path and return its path as a string (what SwarmSim accepts).
+
+    `data` is a whole scenario mapping (default BASE_SCENARIO); dotted keyword arguments change it."""
+
+    def write(data: dict[str, Any] | None = None, file_name: str = "scenario.yaml", **dotted: Any) -> str:
+        path = tmp_path / file_name
+        path.write_text(yaml.safe_dump(scenario_data(data, **dotted), sort_keys=False))
+        return str(path)
+
+    return write
