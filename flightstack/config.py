@@ -168,6 +168,4 @@ def check_vector(
 ) -> tuple[float, ...]:
     if not isinstance(value, list | tuple) or len(value) != length:
         raise ConfigError(source, key, f"must be a list of {length} numbers, got {value!r}")
-    return tuple(
-        check_number(v, source, f"{key}[{i}]", lo=lo, hi=hi, lo_open=lo_open) for i, v in enumerate(value)
-    )
+    return tuple(check_number(v, source, f"{key}[{i}]", lo=lo, hi=hi, lo_open=lo_open) for i, v in enumerate(value))

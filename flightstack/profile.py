@@ -126,6 +126,7 @@ class Aerodynamics:
     downwash_c1_n: float = _nonnegative("downwash_c1", "N", 1e5)
     downwash_c2: float = _nonnegative("downwash_c2", "1", 10.0)
     downwash_c3_m: float = _param("downwash_c3", "m", -1.0, 1.0)
+    downwash_max_force_n: float = _positive("downwash_max_force", "N", 100.0)
     downwash_min_dz_m: float = _positive("downwash_min_dz", "m", 5.0)
 
 
@@ -262,9 +263,7 @@ class VehicleProfile:
     def motor_positions_m(self) -> np.ndarray:
         """Rotor hubs in body FLU, shape (4, 3), in Bitcraze motor order; a fresh array per call."""
         angles = np.asarray(self.motors.angles_rad)
-        return self.airframe.arm_length_m * np.stack(
-            [np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1
-        )
+        return self.airframe.arm_length_m * np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1)
 
     def as_dict(self) -> dict[str, Any]:
         """Nested plain dict (lists, no tuples) of the SI values, for a run directory's resolved config."""
@@ -281,9 +280,7 @@ def load_profile(name_or_path: str | Path = DEFAULT_PROFILE) -> VehicleProfile:
         profiles = resources.files("calibration") / "profiles"
         resource = profiles / f"{name_or_path}.yaml"
         if not resource.is_file():
-            shipped = sorted(
-                p.name.removesuffix(".yaml") for p in profiles.iterdir() if p.name.endswith(".yaml")
-            )
+            shipped = sorted(p.name.removesuffix(".yaml") for p in profiles.iterdir() if p.name.endswith(".yaml"))
             raise ConfigError(name_or_path, "", f"no shipped profile of that name (shipped: {shipped})")
         with resources.as_file(resource) as path:
             return _load(path)

@@ -1,11 +1,13 @@
 """`sim-bullet bench`: simulator throughput in drone decisions per second, one configuration per process.
 
 Configuration (issue 2): physics 240 Hz, policy 48 Hz, ground effect, drag and downwash on, every sensor
-on (12 horizontal rays, the down ray, IMU, pose, UWB), random obstacles, random velocity setpoints that
-change every second and pull gently towards the area centre so the drones stay among the obstacles.
-Crashed drones stop costing anything, so only decisions of live drones are counted, and an area is reset
-once half its drones crashed, as training does. Each configuration runs in its own process so that its
-peak RSS is its own.
+on (12 horizontal rays, the down ray, IMU, pose, UWB), random obstacles, random velocity setpoints
+(towards a random point of the area, redrawn every second). The setpoints steer away from what the rays
+see and from the other drones, as any policy would, so crashes are rare but real: a crashed drone stops
+costing anything, only live drones' decisions are counted, and an area is reset when half its drones
+crashed or every `EPISODE_S` seconds (staggered across areas), as training episodes end. Only the time
+inside the simulator (stepping and resets) is counted; producing setpoints is the policy's. Each
+configuration runs in its own process so that its peak RSS is its own.
 """
 
 from __future__ import annotations
@@ -19,7 +21,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from flightstack.guidance import GuidanceConfig, WaypointGuidance
+
 SIZES = ((8, 1), (8, 8), (8, 32))  # (drones per area, areas): 8, 64 and 256 drones
+EPISODE_S = 10.0
 
 
 @dataclass
@@ -31,7 +36,7 @@ class BenchResult:
     policy_rate_hz: float
     rays_per_drone: int
     policy_steps: int
-    wall_s: float
+    sim_s: float  # time spent inside the simulator (step and resets), the denominator of the rates
     agent_steps_per_s: float
     physics_drone_steps_per_s: float
     area_resets: int
@@ -53,24 +58,40 @@ def run_config(drones_per_area: int, areas: int, seconds: float, seed: int = 0) 
     sim = SwarmSim("obstacles", seed=seed, **overrides)
     rng = np.random.default_rng(seed)
     count = sim.count
-    centres = np.repeat(sim.world.origins, drones_per_area, axis=0)
+    half = np.array(sim.scenario.arena.size_m) / 2 - 0.5
+    origins = np.repeat(sim.world.origins, drones_per_area, axis=0)
+    altitude = np.full(count, sim.scenario.swarm.spawn.altitude_m)
     setpoint = np.zeros((count, 3))
-    sim.step(setpoint)  # compile and warm up outside the timed loop
+    cautious = GuidanceConfig(speed_m_s=0.5, wall_margin_m=0.45, wall_gain=1.5, separation_m=0.5)
+    guidance = WaypointGuidance(np.zeros((count, 1, 3)), cautious)
+    sim.step(setpoint, altitude_sp=altitude)  # compile and warm up outside the timed loop
+    episode_steps = round(EPISODE_S * sim.scenario.physics.policy_rate_hz)
+    reset_step = (np.arange(areas) * episode_steps) // areas  # staggered: one area ends at a time
     steps = live_decisions = resets = crashes = 0
-    start = time.perf_counter()
-    while time.perf_counter() - start < seconds:
+    in_sim = 0.0
+    started = time.perf_counter()
+    while time.perf_counter() - started < seconds:
+        # Random setpoints: towards a random point of the area redrawn every second, kept apart from the
+        # other drones and from what the rays see, as any sane policy is. Not timed: it is the policy.
         if steps % round(sim.scenario.physics.policy_rate_hz) == 0:
-            setpoint[:, :2] = rng.uniform(-1.0, 1.0, (count, 2))
-        pull = 0.3 * (centres - sim.state.pos[:, :2])
-        result = sim.step(np.concatenate([setpoint[:, :2] + pull, setpoint[:, 2:]], axis=1))
+            guidance.waypoints_m[:, 0, :2] = origins + rng.uniform(-half, half, (count, 2))
+            guidance.index[:] = 0
+        frame = sim.sensors_frame
+        setpoint, _ = guidance.command(
+            frame.pose.pos_m, sim.area_neighbours(frame.pose.pos_m), frame.rays_m, frame.ray_dirs_world
+        )
+        tick = time.perf_counter()
+        result = sim.step(setpoint, altitude_sp=altitude)
+        steps += 1
+        ending = np.flatnonzero(reset_step == steps % episode_steps)
+        down = np.bincount(sim.area_of_drone[~sim.active], minlength=areas) * 2 >= drones_per_area
+        ending = np.union1d(ending, np.flatnonzero(down))
+        if ending.size:
+            sim.reset_areas(ending)
+            resets += int(ending.size)
+        in_sim += time.perf_counter() - tick
         live_decisions += int(result.active.sum())
         crashes += int(result.crashed.sum())
-        steps += 1
-        down = np.bincount(sim.area_of_drone[~sim.active], minlength=areas) * 2 >= drones_per_area
-        if down.any():
-            sim.reset_areas(np.flatnonzero(down))
-            resets += int(down.sum())
-    wall = time.perf_counter() - start
     rays = sim.sensors.ray_count
     sim.close()
     return BenchResult(
@@ -81,9 +102,9 @@ def run_config(drones_per_area: int, areas: int, seconds: float, seed: int = 0) 
         policy_rate_hz=sim.scenario.physics.policy_rate_hz,
         rays_per_drone=rays,
         policy_steps=steps,
-        wall_s=round(wall, 3),
-        agent_steps_per_s=round(live_decisions / wall, 1),
-        physics_drone_steps_per_s=round(live_decisions * sim.substeps / wall, 1),
+        sim_s=round(in_sim, 3),
+        agent_steps_per_s=round(live_decisions / in_sim, 1),
+        physics_drone_steps_per_s=round(live_decisions * sim.substeps / in_sim, 1),
         area_resets=resets,
         crashes=crashes,
         peak_rss_mb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
@@ -99,15 +120,23 @@ def run_bench(quick: bool = False, sizes=SIZES, progress=sys.stderr) -> dict:
     ctx = mp.get_context("spawn")
     results = []
     for i, (n, k) in enumerate(sizes, 1):
-        print(f"[bench {i}/{len(sizes)}] {n} drones x {k} areas for {seconds:.0f} s ...", file=progress, flush=True)
+        print(
+            f"[bench {i}/{len(sizes)}] {n} drones x {k} areas for {seconds:.0f} s ...",
+            file=progress,
+            flush=True,
+        )
         queue = ctx.Queue()
         proc = ctx.Process(target=_worker, args=((n, k, seconds), queue))
         proc.start()
         row = queue.get(timeout=seconds + 300)
         proc.join()
         results.append(row)
-        print(f"[bench {i}/{len(sizes)}] {row['agent_steps_per_s']:,.0f} agent steps/s, "
-              f"peak RSS {row['peak_rss_mb']:.0f} MB", file=progress, flush=True)  # fmt: skip
+        print(
+            f"[bench {i}/{len(sizes)}] {row['agent_steps_per_s']:,.0f} agent steps/s, "
+            f"peak RSS {row['peak_rss_mb']:.0f} MB",
+            file=progress,
+            flush=True,
+        )
     per_drone_cost = [1.0 / r["agent_steps_per_s"] for r in results]
     return {
         "benchmark": "sim_bullet.step",

@@ -38,9 +38,11 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2))
     else:
         m = summary["metrics"]
-        print(f"{scenario.name}: {'success' if summary['success'] else 'FAILED'}; "
-              f"lost {m['drones_lost']}/{m['drones']}, collisions {m['collisions']}, "
-              f"alley passage {m.get('alley_passage_fraction', 'n/a')}, written to {out}")  # fmt: skip
+        print(
+            f"{scenario.name}: {'success' if summary['success'] else 'FAILED'}; "
+            f"lost {m['drones_lost']}/{m['drones']}, collisions {m['collisions']}, "
+            f"alley passage {m.get('alley_passage_fraction', 'n/a')}, written to {out}"
+        )
     return 0 if summary["success"] else 1
 
 
@@ -54,8 +56,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(json.dumps(result, indent=2))
     else:
         for row in result["configs"]:
-            print(f"{row['drones_per_area']:>3} x {row['areas']:<3} {row['agent_steps_per_s']:>10,.0f} agent steps/s  "
-                  f"peak RSS {row['peak_rss_mb']:.0f} MB")  # fmt: skip
+            print(
+                f"{row['drones_per_area']:>3} x {row['areas']:<3} {row['agent_steps_per_s']:>10,.0f} agent steps/s  "
+                f"peak RSS {row['peak_rss_mb']:.0f} MB"
+            )
     return 0
 
 
@@ -71,8 +75,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
         layouts = sim.layouts
         zones = scenario.swarm.zones.as_dict()
         radius = sim.profile.airframe.collision_radius_m
-    record = FlightRecord(data["t_s"], data["pos_m"], data["vel_m_s"], data["alive"], data["area_of_drone"],
-                          layouts, zones)  # fmt: skip
+    record = FlightRecord(
+        data["t_s"], data["pos_m"], data["vel_m_s"], data["alive"], data["area_of_drone"], layouts, zones
+    )
     render_trajectories_png(record, run / "trajectories.png", area=args.area)
     render_gif(record, run / "flight.gif", area=args.area, drone_radius_m=radius)
     print(f"wrote {run / 'trajectories.png'} and {run / 'flight.gif'}")
@@ -82,8 +87,10 @@ def _cmd_render(args: argparse.Namespace) -> int:
 def _cmd_scenarios(args: argparse.Namespace) -> int:
     for name in shipped_scenarios():
         scenario = load_scenario(name)
-        print(f"{name:<16} {scenario.swarm.drones} drones, {scenario.areas} area(s), "
-              f"{scenario.arena.size_m[0]:g} x {scenario.arena.size_m[1]:g} m: {scenario.description.strip()}")  # fmt: skip
+        print(
+            f"{name:<16} {scenario.swarm.drones} drones, {scenario.areas} area(s), "
+            f"{scenario.arena.size_m[0]:g} x {scenario.arena.size_m[1]:g} m: {scenario.description.strip()}"
+        )
     return 0
 
 
@@ -96,8 +103,13 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--out", help="run directory (default runs/fly-<scenario>-<time>)")
     fly.add_argument("--seed", type=int, help="override the scenario's seed")
     fly.add_argument("--duration", type=float, help="seconds to fly (default: the scenario's episode_s)")
-    fly.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                     help="override a scenario key, e.g. --set swarm.drones=8")  # fmt: skip
+    fly.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario key, e.g. --set swarm.drones=8",
+    )
     fly.add_argument("--no-gif", action="store_true", help="skip the animation")
     fly.add_argument("--json", action="store_true", help="print the summary as JSON")
     fly.set_defaults(func=_cmd_fly)

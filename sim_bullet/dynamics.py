@@ -15,7 +15,8 @@ profile's kF and kM are. The model (sources in the profile):
   continuous; h is clipped from below as gym-pybullet-drones does to bound the effect at touchdown;
 - body drag: -diag(c_xy, c_xy, c_z) * (sum of rotor speeds in rad/s) * body velocity;
 - downwash from a drone above (gym-pybullet-drones' empirical model), faded out linearly below a minimum
-  vertical separation where its 1/dz^2 term leaves the range it was fitted on;
+  vertical separation where its 1/dz^2 term leaves the range it was fitted on, and capped at the
+  profile's bound (the fit gives several times the drone's weight at 0.2 m);
 - rigid body: Newton-Euler, semi-implicit Euler for translation, exact exponential map for attitude;
 - ground: a unilateral floor at the profile's resting height with contact damping.
 Controller, run every physics step: velocity PID (plus altitude hold) -> acceleration -> thrust vector with
@@ -41,22 +42,24 @@ _FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 # Column indices of the per-drone parameter matrix (per drone, so that domain randomisation can vary them).
 PARAMETERS = (
     "mass", "ixx", "iyy", "izz", "kf", "km", "min_rpm", "max_rpm", "motor_tau", "gravity", "prop_radius",
-    "ge_coef", "ge_cut", "ge_clip", "drag_xy", "drag_z", "dw_c1", "dw_c2", "dw_c3", "dw_min_dz", "rest_z",
+    "ge_coef", "ge_cut", "ge_clip", "drag_xy", "drag_z", "dw_c1", "dw_c2", "dw_c3", "dw_min_dz", "dw_max", "rest_z",
     "vmax_xy", "vmax_z", "kp_z", "kp_vxy", "ki_vxy", "kd_vxy", "kp_vz", "ki_vz", "kd_vz", "vi_limit",
     "tilt_max", "thrust_min", "thrust_max", "kp_att_rp", "kp_att_yaw", "rate_max_rp", "rate_max_yaw",
     "kp_rate_rp", "ki_rate_rp", "kd_rate_rp", "kp_rate_yaw", "ki_rate_yaw", "rate_i_limit",
+    "motor_lag", "tan_tilt_max",  # derived for the physics rate by DynamicsModel, so the kernel skips exp/tan
 )  # fmt: skip
 (
     MASS, IXX, IYY, IZZ, KF, KM, MIN_RPM, MAX_RPM, MOTOR_TAU, GRAVITY, PROP_RADIUS,
-    GE_COEF, GE_CUT, GE_CLIP, DRAG_XY, DRAG_Z, DW_C1, DW_C2, DW_C3, DW_MIN_DZ, REST_Z,
+    GE_COEF, GE_CUT, GE_CLIP, DRAG_XY, DRAG_Z, DW_C1, DW_C2, DW_C3, DW_MIN_DZ, DW_MAX, REST_Z,
     VMAX_XY, VMAX_Z, KP_Z, KP_VXY, KI_VXY, KD_VXY, KP_VZ, KI_VZ, KD_VZ, VI_LIMIT,
     TILT_MAX, THRUST_MIN, THRUST_MAX, KP_ATT_RP, KP_ATT_YAW, RATE_MAX_RP, RATE_MAX_YAW,
     KP_RATE_RP, KI_RATE_RP, KD_RATE_RP, KP_RATE_YAW, KI_RATE_YAW, RATE_I_LIMIT,
+    MOTOR_LAG, TAN_TILT_MAX,
 ) = range(len(PARAMETERS))  # fmt: skip
 
 
-def parameter_row(profile: VehicleProfile) -> np.ndarray:
-    """The profile as one row of the kernel's parameter matrix."""
+def parameter_row(profile: VehicleProfile, rate_hz: float) -> np.ndarray:
+    """The profile as one row of the kernel's parameter matrix, for physics at `rate_hz`."""
     a, m, aero, c = profile.airframe, profile.motors, profile.aerodynamics, profile.controller
     r = a.propeller_radius_m
     # gym-pybullet-drones' clip height: bounds the ground-effect gain at touchdown.
@@ -67,7 +70,8 @@ def parameter_row(profile: VehicleProfile) -> np.ndarray:
         "motor_tau": m.time_constant_s, "gravity": profile.gravity_m_s2, "prop_radius": r,
         "ge_coef": aero.ground_effect_coefficient, "ge_cut": aero.ground_effect_cutoff_m, "ge_clip": ge_clip,
         "drag_xy": aero.drag_xy, "drag_z": aero.drag_z, "dw_c1": aero.downwash_c1_n, "dw_c2": aero.downwash_c2,
-        "dw_c3": aero.downwash_c3_m, "dw_min_dz": aero.downwash_min_dz_m, "rest_z": a.rest_height_m,
+        "dw_c3": aero.downwash_c3_m, "dw_min_dz": aero.downwash_min_dz_m, "dw_max": aero.downwash_max_force_n,
+        "rest_z": a.rest_height_m,
         "vmax_xy": c.max_velocity_xy_m_s, "vmax_z": c.max_velocity_z_m_s, "kp_z": c.position_p_z,
         "kp_vxy": c.velocity_p_xy, "ki_vxy": c.velocity_i_xy, "kd_vxy": c.velocity_d_xy,
         "kp_vz": c.velocity_p_z, "ki_vz": c.velocity_i_z, "kd_vz": c.velocity_d_z,
@@ -76,6 +80,8 @@ def parameter_row(profile: VehicleProfile) -> np.ndarray:
         "rate_max_rp": c.max_rate_rp_rad_s, "rate_max_yaw": c.max_rate_yaw_rad_s,
         "kp_rate_rp": c.rate_p_rp, "ki_rate_rp": c.rate_i_rp, "kd_rate_rp": c.rate_d_rp,
         "kp_rate_yaw": c.rate_p_yaw, "ki_rate_yaw": c.rate_i_yaw, "rate_i_limit": c.rate_i_limit_rad_s2,
+        # exact discretisation of the first-order motor lag over one physics step
+        "motor_lag": 1.0 - math.exp(-1.0 / (rate_hz * m.time_constant_s)), "tan_tilt_max": math.tan(c.max_tilt_rad),
     }  # fmt: skip
     return np.array([values[name] for name in PARAMETERS], dtype=np.float64)
 
@@ -132,13 +138,19 @@ class AeroSwitches:
 class DynamicsModel:
     """Steps all drones through one control period (several physics substeps) with the controller in the loop."""
 
-    def __init__(self, profile: VehicleProfile, count: int, group_size: int, rate_hz: float,
-                 switches: AeroSwitches = AeroSwitches()) -> None:  # fmt: skip
+    def __init__(
+        self,
+        profile: VehicleProfile,
+        count: int,
+        group_size: int,
+        rate_hz: float,
+        switches: AeroSwitches = AeroSwitches(),
+    ) -> None:
         if count % group_size:
             raise ValueError(f"{count} drones do not split into groups of {group_size}")
         self.profile = profile
         self.dt = 1.0 / rate_hz
-        self.params = np.tile(parameter_row(profile), (count, 1))
+        self.params = np.tile(parameter_row(profile, rate_hz), (count, 1))
         self.motor_pos = np.ascontiguousarray(profile.motor_positions_m, dtype=np.float64)
         self.spin = np.asarray(profile.motors.spin, dtype=np.float64)
         self.alloc_inv = allocation_inverse(profile)
@@ -150,8 +162,9 @@ class DynamicsModel:
         self.specific_force = np.zeros((count, 3))
         self.thrust_n = np.zeros(count)
 
-    def hover_state(self, positions: np.ndarray, yaw: np.ndarray | None = None,
-                    drones: np.ndarray | None = None) -> tuple[DroneState, ControllerState]:  # fmt: skip
+    def hover_state(
+        self, positions: np.ndarray, yaw: np.ndarray | None = None, drones: np.ndarray | None = None
+    ) -> tuple[DroneState, ControllerState]:
         """Drones `drones` (all by default) at rest in the air at `positions`, motors at hover speed."""
         count = len(positions)
         params = self.params if drones is None else self.params[drones]
@@ -190,7 +203,7 @@ class DynamicsModel:
         )  # fmt: skip
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FAST)
+@njit(cache=True, error_model="numpy", fastmath=_FAST, inline="always")
 def quat_to_matrix(q: np.ndarray, out: np.ndarray) -> None:
     x, y, z, w = q[0], q[1], q[2], q[3]
     out[0, 0] = 1 - 2 * (y * y + z * z)
@@ -204,14 +217,32 @@ def quat_to_matrix(q: np.ndarray, out: np.ndarray) -> None:
     out[2, 2] = 1 - 2 * (x * x + y * y)
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FAST)
+@njit(cache=True, error_model="numpy", fastmath=_FAST, inline="always")
 def _clamp(value: float, lo: float, hi: float) -> float:
     return lo if value < lo else hi if value > hi else value
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FAST)
-def _controller(i, p, dt, alloc_inv, R, pos, vel, omega, vel_int, rate_int, prev_vel, prev_omega,
-                yaw_sp, vel_sp, yaw_rate_sp, alt_sp, rpm_cmd, scratch):  # fmt: skip
+@njit(cache=True, error_model="numpy", fastmath=_FAST, inline="always")
+def _controller(
+    i,
+    p,
+    dt,
+    alloc_inv,
+    R,
+    pos,
+    vel,
+    omega,
+    vel_int,
+    rate_int,
+    prev_vel,
+    prev_omega,
+    yaw_sp,
+    vel_sp,
+    yaw_rate_sp,
+    alt_sp,
+    rpm_cmd,
+    scratch,
+):
     """PX4-style cascade for drone i; writes the commanded motor speeds into rpm_cmd (4,).
 
     scratch is a (4, 4) work array, so that the hot loop allocates nothing."""
@@ -243,7 +274,7 @@ def _controller(i, p, dt, alloc_inv, R, pos, vel, omega, vel_int, rate_int, prev
     fz = _clamp(fz_raw, t_min, t_max)
     fx, fy = mass * ax, mass * ay
     fh = math.sqrt(fx * fx + fy * fy)
-    fh_max = min(fz * math.tan(p[TILT_MAX]), math.sqrt(max(t_max * t_max - fz * fz, 0.0)))
+    fh_max = min(fz * p[TAN_TILT_MAX], math.sqrt(max(t_max * t_max - fz * fz, 0.0)))
     sat_xy = fh > fh_max
     if sat_xy:
         fx *= fh_max / fh
@@ -304,7 +335,7 @@ def _controller(i, p, dt, alloc_inv, R, pos, vel, omega, vel_int, rate_int, prev
     _mix(p, alloc_inv, collective, tau, rpm_cmd, scratch)
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FAST)
+@njit(cache=True, error_model="numpy", fastmath=_FAST, inline="always")
 def _mix(p, alloc_inv, collective, tau, rpm_cmd, scratch):
     """Saturation-aware mixer: roll/pitch kept over collective thrust, yaw reduced first."""
     f_min = p[KF] * p[MIN_RPM] * p[MIN_RPM]
@@ -335,10 +366,37 @@ def _mix(p, alloc_inv, collective, tau, rpm_cmd, scratch):
 
 
 @njit(cache=True, error_model="numpy", fastmath=_FAST)
-def _step_kernel(n_sub, dt, params, motor_pos, spin, alloc_inv, ground_effect, drag, downwash,
-                 pos, vel, quat, omega, rpm, vel_int, rate_int, prev_vel, prev_omega, yaw_sp,
-                 vel_sp, yaw_rate_sp, alt_sp, motors_on, active, group_start, group_end,
-                 ground_hit, spec_force, thrust_out):  # fmt: skip
+def _step_kernel(
+    n_sub,
+    dt,
+    params,
+    motor_pos,
+    spin,
+    alloc_inv,
+    ground_effect,
+    drag,
+    downwash,
+    pos,
+    vel,
+    quat,
+    omega,
+    rpm,
+    vel_int,
+    rate_int,
+    prev_vel,
+    prev_omega,
+    yaw_sp,
+    vel_sp,
+    yaw_rate_sp,
+    alt_sp,
+    motors_on,
+    active,
+    group_start,
+    group_end,
+    ground_hit,
+    spec_force,
+    thrust_out,
+):
     count = pos.shape[0]
     rot = np.empty((count, 3, 3))
     force = np.zeros((count, 3))
@@ -358,11 +416,29 @@ def _step_kernel(n_sub, dt, params, motor_pos, spin, alloc_inv, ground_effect, d
             p = params[i]
             R = rot[i]
             if motors_on[i]:
-                _controller(i, p, dt, alloc_inv, R, pos, vel, omega, vel_int, rate_int,
-                            prev_vel, prev_omega, yaw_sp, vel_sp, yaw_rate_sp, alt_sp, rpm_cmd, scratch)  # fmt: skip
+                _controller(
+                    i,
+                    p,
+                    dt,
+                    alloc_inv,
+                    R,
+                    pos,
+                    vel,
+                    omega,
+                    vel_int,
+                    rate_int,
+                    prev_vel,
+                    prev_omega,
+                    yaw_sp,
+                    vel_sp,
+                    yaw_rate_sp,
+                    alt_sp,
+                    rpm_cmd,
+                    scratch,
+                )
             else:
                 rpm_cmd[:] = 0.0
-            lag = 1.0 - math.exp(-dt / p[MOTOR_TAU])
+            lag = p[MOTOR_LAG]
             thrust = 0.0
             tx = ty = tz = 0.0
             rotor_speed_sum = 0.0
@@ -408,7 +484,7 @@ def _step_kernel(n_sub, dt, params, motor_pos, spin, alloc_inv, ground_effect, d
                     if dxy2 > 30.0 * width2:  # the wake's Gaussian is below 1e-6 of its peak here
                         continue
                     strength = p[DW_C1] * (p[PROP_RADIUS] / (4.0 * dz_eff)) ** 2 * min(1.0, dz / p[DW_MIN_DZ])
-                    fz -= strength * math.exp(-0.5 * dxy2 / width2)
+                    fz -= min(strength * math.exp(-0.5 * dxy2 / width2), p[DW_MAX])
             force[i, 0], force[i, 1], force[i, 2] = fx, fy, fz
             torque[i, 0], torque[i, 1], torque[i, 2] = tx, ty, tz
         # Integrate every drone.
@@ -446,7 +522,7 @@ def _step_kernel(n_sub, dt, params, motor_pos, spin, alloc_inv, ground_effect, d
             spec_force[i, 2] = R[0, 2] * sx + R[1, 2] * sy + R[2, 2] * sz
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FAST)
+@njit(cache=True, error_model="numpy", fastmath=_FAST, inline="always")
 def _integrate_attitude(q, w, dt):
     """q <- q * exp(w dt / 2), body rates, then renormalise."""
     rate = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])

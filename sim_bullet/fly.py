@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +19,8 @@ from flightstack.guidance import GuidanceConfig, WaypointGuidance
 
 from .geometry import FlightRecord
 from .render import render_gif, render_trajectories_png
-from .scenario import Scenario
-from .sim import FlightRecorder, SwarmSim, rotation_matrices
+from .scenario import Scenario, scenario_to_dict
+from .sim import FlightRecorder, SwarmSim
 from .world import KIND_NAMES
 
 
@@ -70,8 +69,15 @@ def goal_slots(count: int, spacing_m: float) -> np.ndarray:
     return np.array(slots[:count])
 
 
-def fly(scenario: Scenario, out_dir: Path, *, seed: int | None = None, duration_s: float | None = None,
-        gif: bool = True, progress=sys.stderr) -> dict:  # fmt: skip
+def fly(
+    scenario: Scenario,
+    out_dir: Path,
+    *,
+    seed: int | None = None,
+    duration_s: float | None = None,
+    gif: bool = True,
+    progress=sys.stderr,
+) -> dict:
     """Fly one episode; returns the summary that is also written to summary.json."""
     out_dir.mkdir(parents=True, exist_ok=True)
     if not scenario.mission.waypoints_m:
@@ -92,20 +98,20 @@ def fly(scenario: Scenario, out_dir: Path, *, seed: int | None = None, duration_
         report_every = max(1, steps // 10)
         for step in range(steps):
             pose = frame.pose.pos_m
-            known = np.where(sim.active[:, None], pose, np.nan).reshape(-1, n, 3)
-            neighbours = np.repeat(known, n, axis=0).reshape(sim.count, n, 3)
-            neighbours[np.arange(sim.count), np.arange(sim.count) % n] = np.nan
-            ray_dirs = np.einsum("dij,rj->dri", rotation_matrices(sim.state.quat), sim.sensors.ray_directions_body)
-            velocity, altitude = guidance.command(pose, neighbours, frame.rays_m, ray_dirs)
+            neighbours = sim.area_neighbours(pose)
+            velocity, altitude = guidance.command(pose, neighbours, frame.rays_m, frame.ray_dirs_world)
             result = sim.step(velocity, altitude_sp=altitude)
             frame = result.sensors
             recorder.sample(result)
             if (step + 1) % report_every == 0 or step + 1 == steps:
                 elapsed = time.perf_counter() - started
                 rate = (step + 1) / elapsed
-                print(f"[fly {scenario.name}] {step + 1}/{steps} ticks, {rate:.0f} ticks/s, "
-                      f"ETA {(steps - step - 1) / rate:.1f} s, alive {int(sim.active.sum())}/{sim.count}",
-                      file=progress, flush=True)  # fmt: skip
+                print(
+                    f"[fly {scenario.name}] {step + 1}/{steps} ticks, {rate:.0f} ticks/s, "
+                    f"ETA {(steps - step - 1) / rate:.1f} s, alive {int(sim.active.sum())}/{sim.count}",
+                    file=progress,
+                    flush=True,
+                )
             if not sim.active.any() or (guidance.finished | ~sim.active).all():
                 break
         record = recorder.record()
@@ -119,22 +125,25 @@ def fly(scenario: Scenario, out_dir: Path, *, seed: int | None = None, duration_
         "real_time_factor": round(float(record.t_s[-1]) / wall, 1),
         "metrics": metrics,
         "success": bool(metrics["drones_lost"] == 0 and metrics["waypoints_finished_fraction"] == 1.0),
-        "files": {"record": "flight.npz", "trajectories": "trajectories.png", "animation": "flight.gif" if gif else None},
+        "files": {
+            "record": "flight.npz",
+            "trajectories": "trajectories.png",
+            "animation": "flight.gif" if gif else None,
+        },
     }
-    np.savez_compressed(out_dir / "flight.npz", t_s=record.t_s, pos_m=record.pos_m, vel_m_s=record.vel_m_s,
-                        alive=record.alive, area_of_drone=record.area_of_drone)  # fmt: skip
-    (out_dir / "scenario.yaml").write_text(yaml.safe_dump(_plain(asdict(scenario)), sort_keys=False))
+    np.savez_compressed(
+        out_dir / "flight.npz",
+        t_s=record.t_s,
+        pos_m=record.pos_m,
+        vel_m_s=record.vel_m_s,
+        alive=record.alive,
+        area_of_drone=record.area_of_drone,
+    )
+    resolved = scenario_to_dict(scenario)
+    resolved["seed"] = summary["seed"]
+    (out_dir / "scenario.yaml").write_text(yaml.safe_dump(resolved, sort_keys=False))
     render_trajectories_png(record, out_dir / "trajectories.png")
     if gif:
         render_gif(record, out_dir / "flight.gif", drone_radius_m=sim.profile.airframe.collision_radius_m)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
-
-
-def _plain(value):
-    """Dataclass dicts hold tuples; YAML wants lists."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    return value

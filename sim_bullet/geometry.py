@@ -37,7 +37,7 @@ class Cylinder:
 Shape = Box | Cylinder
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class AreaLayout:
     """One training area: its footprint in the world and the shapes inside it (walls included)."""
 
@@ -47,6 +47,7 @@ class AreaLayout:
     height_m: float
     shapes: tuple[Shape, ...]
     spawn_m: np.ndarray  # (drones_per_area, 3) spawn positions, world frame
+    obstacle_prototypes: tuple[int, ...] = ()  # which pooled body each random obstacle is (world.py)
 
     @property
     def bounds_m(self) -> tuple[float, float, float, float]:

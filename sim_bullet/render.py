@@ -286,9 +286,7 @@ def _zone_rings(zones_m: dict[str, float]) -> list[tuple[float, RGB]]:
     return sorted(rings, key=lambda ring: -ring[0])
 
 
-def _draw_shapes(
-    draw: ImageDraw.ImageDraw, layout: AreaLayout, transform: PixelTransform, pal: _Palette
-) -> None:
+def _draw_shapes(draw: ImageDraw.ImageDraw, layout: AreaLayout, transform: PixelTransform, pal: _Palette) -> None:
     for role in ROLE_DRAW_ORDER:
         fill, edge = pal[ROLE_FILL_RGB[role]], pal[ROLE_EDGE_RGB[role]]
         for shape in layout.shapes:
@@ -381,9 +379,7 @@ def render_gif(
     font_px = _header_font_px(width_px)
     font = _font(font_px)
     grid_step = _grid_step_m(max(layout.size_m))
-    header_right = f"area {area}   grid {grid_step:g} m" + (
-        f"   {speedup:.1f}x speed" if speedup > 1.01 else ""
-    )
+    header_right = f"area {area}   grid {grid_step:g} m" + (f"   {speedup:.1f}x speed" if speedup > 1.01 else "")
 
     frames = []
     for frame_time, step in zip(frame_times, sample_of_frame, strict=True):
@@ -421,9 +417,7 @@ def render_gif(
             if leader[d]:
                 lr = dot_r + 3
                 draw.ellipse((cx - lr, cy - lr, cx + lr, cy + lr), outline=pal[LEADER_RING_RGB], width=2)
-            draw.ellipse(
-                (cx - dot_r, cy - dot_r, cx + dot_r, cy + dot_r), fill=pal[colour], outline=pal[edges[colour]]
-            )
+            draw.ellipse((cx - dot_r, cy - dot_r, cx + dot_r, cy + dot_r), fill=pal[colour], outline=pal[edges[colour]])
 
         age = frame_time - hit_t
         for k in np.flatnonzero((age >= 0) & (age < flash_s)):
@@ -434,9 +428,7 @@ def render_gif(
             draw.ellipse((cx - inner, cy - inner, cx + inner, cy + inner), outline=ink, width=2)
             for angle in np.arange(8) * np.pi / 4 + np.pi / 8:
                 ux, uy = math.cos(angle), math.sin(angle)
-                draw.line(
-                    (cx + inner * ux, cy + inner * uy, cx + outer * ux, cy + outer * uy), fill=ink, width=2
-                )
+                draw.line((cx + inner * ux, cy + inner * uy, cx + outer * ux, cy + outer * uy), fill=ink, width=2)
 
         header = Image.new("RGB", (transform.width_px, transform.header_px), BACKGROUND_RGB)
         header_draw = ImageDraw.Draw(header)
@@ -558,9 +550,7 @@ def render_trajectories_png(record: FlightRecord, path: str | Path, *, area: int
         for k in kinds_seen
     ]
     handles, _ = ax_map.get_legend_handles_labels()
-    ax_legend.legend(
-        handles=handles + marker_keys, loc="upper left", fontsize=8, frameon=False, borderaxespad=0
-    )
+    ax_legend.legend(handles=handles + marker_keys, loc="upper left", fontsize=8, frameon=False, borderaxespad=0)
 
     ax_map.set_xlim(ex0 - pad, ex1 + pad)
     ax_map.set_ylim(ey0 - pad, ey1 + pad)

@@ -8,6 +8,7 @@ relative to the area's centre; the world builder places the K areas side by side
 from __future__ import annotations
 
 import copy
+import dataclasses
 import importlib.resources
 from dataclasses import dataclass
 from pathlib import Path
@@ -153,6 +154,21 @@ def load_scenario(name_or_path: str | Path, **overrides: Any) -> Scenario:
     return parse_scenario(data, path)
 
 
+def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
+    """The resolved scenario as YAML-ready data that `parse_scenario` reads back to an equal Scenario."""
+
+    def plain(value: Any) -> Any:
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        if isinstance(value, list | tuple):
+            return [plain(v) for v in value]
+        return value
+
+    data = plain(dataclasses.asdict(scenario))
+    del data["source"]
+    return data
+
+
 def apply_overrides(data: dict[str, Any], overrides: dict[str, Any], source: str | Path) -> dict[str, Any]:
     data = copy.deepcopy(data)
     for dotted, value in overrides.items():
@@ -296,11 +312,15 @@ def _swarm(s: Section) -> Swarm:
         good_outer_m=zones_s.number("good_outer_m", 0.6, lo=0, lo_open=True),
         sense_m=zones_s.number("sense_m", 2.0, lo=0, lo_open=True),
     )
-    radii = [zones.too_close_m, zones.good_inner_m, zones.good_outer_m, zones.sense_m]
-    if radii != sorted(radii) or len(set(radii)) != 4:
-        raise zones_s.error(
-            "too_close_m", f"zone radii must grow strictly: too_close < good_inner < good_outer < sense, got {radii}"
-        )
+    names = ["too_close_m", "good_inner_m", "good_outer_m", "sense_m"]
+    radii = [getattr(zones, name) for name in names]
+    for inner, outer, name in zip(radii, radii[1:], names[1:], strict=False):
+        if outer <= inner:
+            raise zones_s.error(
+                name,
+                f"zone radii must grow strictly: too_close < good_inner < good_outer < sense, "
+                f"got {dict(zip(names, radii, strict=True))}",
+            )
     zones_s.finish()
     swarm = Swarm(drones=s.number("drones", lo=1, hi=256, integer=True), spawn=spawn, zones=zones)
     s.finish()
@@ -311,9 +331,7 @@ def _mission(s: Section) -> Mission:
     raw = s.raw("waypoints_m", [])
     if not isinstance(raw, list):
         raise s.error("waypoints_m", f"must be a list of [x, y, z], got {raw!r}")
-    waypoints = tuple(
-        check_vector(w, 3, s.source, f"{s.key('waypoints_m')}[{i}]") for i, w in enumerate(raw)
-    )
+    waypoints = tuple(check_vector(w, 3, s.source, f"{s.key('waypoints_m')}[{i}]") for i, w in enumerate(raw))
     mission = Mission(waypoints_m=waypoints, speed_m_s=s.number("speed_m_s", 0.5, lo=0, lo_open=True))
     s.finish()
     return mission

@@ -32,8 +32,14 @@ class PoseFix:
 
 
 class SensorSuite:
-    def __init__(self, profile: VehicleProfile, switches: SensorSwitches, count: int, tick_s: float,
-                 rng: np.random.Generator) -> None:  # fmt: skip
+    def __init__(
+        self,
+        profile: VehicleProfile,
+        switches: SensorSwitches,
+        count: int,
+        tick_s: float,
+        rng: np.random.Generator,
+    ) -> None:
         self.noise = profile.sensors
         self.switches = switches
         self.count = count
@@ -49,7 +55,11 @@ class SensorSuite:
         self.pose_sigma = scale * pose.sigma_position_m
         self.yaw_sigma = scale * pose.sigma_yaw_rad
         self.pose_dropout = scale * pose.dropout_probability
-        self.pose_latency_ticks = round(pose.latency_s / tick_s)
+        # Latency in ticks, split into whole ticks and a fraction: the fix interpolates the true pose between
+        # the two recorded ticks around "latency ago", so latencies shorter than a tick are honoured too.
+        self.pose_latency_s = pose.latency_s
+        self._latency_whole, self._latency_frac = divmod(pose.latency_s / tick_s, 1.0)
+        self._latency_whole = int(self._latency_whole)
         self.pose_every = max(1, round(1.0 / (pose.rate_hz * tick_s)))
         self.range_sigma = scale * self.noise.range_down.sigma_m
         self.ray_sigma = scale * self.noise.rays.sigma_m
@@ -60,16 +70,17 @@ class SensorSuite:
         self.ray_directions_body = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1)
         self.gyro_bias = np.zeros((count, 3))
         self.accel_bias = np.zeros((count, 3))
-        self._history_pos = np.zeros((self.pose_latency_ticks + 1, count, 3))
-        self._history_yaw = np.zeros((self.pose_latency_ticks + 1, count))
+        self._history_pos = np.zeros((self._latency_whole + 2, count, 3))
+        self._history_yaw = np.zeros((self._latency_whole + 2, count))
         self._tick = 0
         self.fix = PoseFix(np.zeros((count, 3)), np.zeros(count), np.zeros(count, bool), np.zeros(count))
 
-    def reset(self, drones: np.ndarray, pos: np.ndarray, yaw: np.ndarray) -> None:
-        """New episode for these drones: fresh biases, pose history filled with the spawn pose."""
+    def reset(self, drones: np.ndarray, pos: np.ndarray, yaw: np.ndarray, rng: np.random.Generator) -> None:
+        """New episode for these drones: fresh biases drawn from `rng` (their area's own stream, so that
+        the shared noise stream is not shifted), pose history filled with the spawn pose."""
         n = len(drones)
-        self.gyro_bias[drones] = self.rng.normal(0.0, 1.0, (n, 3)) * self.gyro_walk
-        self.accel_bias[drones] = self.rng.normal(0.0, 1.0, (n, 3)) * self.accel_walk
+        self.gyro_bias[drones] = rng.normal(0.0, 1.0, (n, 3)) * self.gyro_walk
+        self.accel_bias[drones] = rng.normal(0.0, 1.0, (n, 3)) * self.accel_walk
         self._history_pos[:, drones] = pos[drones]
         self._history_yaw[:, drones] = yaw[drones]
         self.fix.pos_m[drones] = pos[drones]
@@ -88,16 +99,21 @@ class SensorSuite:
         slot = self._tick % len(self._history_pos)
         self._history_pos[slot] = pos
         self._history_yaw[slot] = yaw
-        delayed = (self._tick - self.pose_latency_ticks) % len(self._history_pos)
+        newer = (self._tick - self._latency_whole) % len(self._history_pos)
+        older = (newer - 1) % len(self._history_pos)
+        f = self._latency_frac
+        delayed_pos = (1.0 - f) * self._history_pos[newer] + f * self._history_pos[older]
+        yaw_step = np.angle(np.exp(1j * (self._history_yaw[older] - self._history_yaw[newer])))
+        delayed_yaw = self._history_yaw[newer] + f * yaw_step
         noise_pos = self.rng.normal(0.0, 1.0, (self.count, 3)) * self.pose_sigma
         noise_yaw = self.rng.normal(0.0, 1.0, self.count) * self.yaw_sigma
         kept = self.rng.random(self.count) >= self.pose_dropout
         due = self._tick % self.pose_every == 0
         fresh = kept & due
-        self.fix.pos_m = np.where(fresh[:, None], self._history_pos[delayed] + noise_pos, self.fix.pos_m)
-        measured_yaw = np.angle(np.exp(1j * (self._history_yaw[delayed] + noise_yaw)))
+        self.fix.pos_m = np.where(fresh[:, None], delayed_pos + noise_pos, self.fix.pos_m)
+        measured_yaw = np.angle(np.exp(1j * (delayed_yaw + noise_yaw)))
         self.fix.yaw_rad = np.where(fresh, measured_yaw, self.fix.yaw_rad)
-        self.fix.age_s = np.where(fresh, self.pose_latency_ticks * self.tick_s, self.fix.age_s + self.tick_s)
+        self.fix.age_s = np.where(fresh, self.pose_latency_s, self.fix.age_s + self.tick_s)
         self.fix.fresh = fresh
         self._tick += 1
         return self.fix

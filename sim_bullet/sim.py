@@ -16,9 +16,10 @@ from flightstack.profile import VehicleProfile, load_profile
 
 from .dynamics import AeroSwitches, DynamicsModel
 from .geometry import AreaLayout, FlightRecord
+from .raycast import add_drone_hits, ray_batch
 from .scenario import Scenario, load_scenario
 from .sensors import PoseFix, SensorSuite
-from .world import DRONE, GROUND, KIND_NAMES, NONE, World, ray_sphere_distances
+from .world import DRONE, GROUND, KIND_NAMES, NONE, World
 
 _KIND_OF_NAME = {name: code for code, name in enumerate(KIND_NAMES)}
 
@@ -30,6 +31,7 @@ class SensorFrame:
     pose: PoseFix
     range_down_m: np.ndarray  # (D,)
     rays_m: np.ndarray  # (D, R) horizontal rays in the body frame, counter-clockwise from forward
+    ray_dirs_world: np.ndarray  # (D, R, 3) where those rays point, from the drone's attitude
     ray_hit: np.ndarray  # (D, R) world.NONE / OBSTACLE / BOUNDARY / DRONE
     uwb_m: np.ndarray | None  # (D, N) ranges to the drones of the same area, NaN where none
 
@@ -50,17 +52,25 @@ def yaw_of(quat: np.ndarray) -> np.ndarray:
 
 def rotation_matrices(quat: np.ndarray) -> np.ndarray:
     x, y, z, w = quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
-    ], axis=1)  # fmt: skip
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
+        ],
+        axis=1,
+    )
 
 
 class SwarmSim:
-    def __init__(self, scenario: Scenario | str, profile: VehicleProfile | None = None, seed: int | None = None,
-                 **overrides) -> None:  # fmt: skip
-        self.scenario = load_scenario(scenario, **overrides) if isinstance(scenario, str) else scenario
+    def __init__(
+        self,
+        scenario: Scenario | str,
+        profile: VehicleProfile | None = None,
+        seed: int | None = None,
+        **overrides,
+    ) -> None:
+        self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario, **overrides)
         self.profile = profile or load_profile(self.scenario.profile)
         sc = self.scenario
         self.areas = sc.areas
@@ -82,16 +92,18 @@ class SwarmSim:
         """Rebuild every area from `seed` (the scenario's seed by default)."""
         self._seed = self._seed if seed is None else seed
         root = np.random.SeedSequence(self._seed)
-        sensor_seq, *area_seqs = root.spawn(1 + self.areas)
+        sensor_seq, pool_seq, *area_seqs = root.spawn(2 + self.areas)
         self.sensor_rng = np.random.default_rng(sensor_seq)
         self.area_rngs = [np.random.default_rng(s) for s in area_seqs]
+        self.world.set_obstacle_pools([np.random.default_rng(s) for s in pool_seq.spawn(self.areas)])
         self.state, self.control = self.dynamics.hover_state(np.zeros((self.count, 3)))
         self.active = np.ones(self.count, dtype=bool)
         self.area_time_s = np.zeros(self.areas)
         self.step_count = 0
         self.sensors = SensorSuite(self.profile, self.scenario.sensors, self.count, self.tick_s, self.sensor_rng)
         self.reset_areas(np.arange(self.areas))
-        return self.sense()
+        self.sensors_frame = self.sense()
+        return self.sensors_frame
 
     def reset_areas(self, areas) -> None:
         """New layout, spawn and sensor biases for these areas only, from each area's own random stream."""
@@ -109,15 +121,19 @@ class SwarmSim:
             self.active[drones] = True
             self.motors_on[drones] = True
             self.area_time_s[area] = 0.0
-            self.sensors.reset(drones, self.state.pos, yaw_of(self.state.quat))
+            self.sensors.reset(drones, self.state.pos, yaw_of(self.state.quat), self.area_rngs[area])
 
     @property
     def layouts(self) -> list[AreaLayout]:
         return [layout for layout in self.world.layouts if layout is not None]
 
     # -- stepping --------------------------------------------------------------------------------
-    def step(self, velocity_sp: np.ndarray, yaw_rate_sp: np.ndarray | None = None,
-             altitude_sp: np.ndarray | None = None) -> StepResult:  # fmt: skip
+    def step(
+        self,
+        velocity_sp: np.ndarray,
+        yaw_rate_sp: np.ndarray | None = None,
+        altitude_sp: np.ndarray | None = None,
+    ) -> StepResult:
         """One policy tick. velocity_sp (D, 3) m/s world ENU; altitude_sp (D,) m holds altitude (NaN: use vz)."""
         velocity_sp = np.asarray(velocity_sp, dtype=np.float64)
         if velocity_sp.shape != (self.count, 3):
@@ -126,8 +142,16 @@ class SwarmSim:
         altitude = np.full(self.count, np.nan) if altitude_sp is None else np.asarray(altitude_sp, dtype=np.float64)
         if not (np.all(np.isfinite(velocity_sp)) and np.all(np.isfinite(yaw_rate))):
             raise ValueError("setpoints must be finite")
-        self.dynamics.step(self.state, self.control, self.substeps, velocity_sp, yaw_rate, altitude,
-                           self.motors_on, self.active)  # fmt: skip
+        self.dynamics.step(
+            self.state,
+            self.control,
+            self.substeps,
+            velocity_sp,
+            yaw_rate,
+            altitude,
+            self.motors_on,
+            self.active,
+        )
         collision, other = self.world.contacts(self.state.pos, self.active)
         ground = self.dynamics.ground_hit & self.active & (collision == NONE)
         collision[ground] = GROUND
@@ -136,7 +160,8 @@ class SwarmSim:
         self.active &= ~crashed
         self.area_time_s += self.tick_s
         self.step_count += 1
-        return StepResult(collision, other, crashed, self.active.copy(), self.sense())
+        self.sensors_frame = self.sense()
+        return StepResult(collision, other, crashed, self.active.copy(), self.sensors_frame)
 
     def sense(self) -> SensorFrame:
         sw = self.scenario.sensors
@@ -149,43 +174,51 @@ class SwarmSim:
         down_max = self.profile.sensors.range_down.max_range_m
         down = np.full(self.count, down_max)
         live = np.flatnonzero(self.active)
+        ray_dirs = np.zeros((self.count, ray_count, 3))
         if live.size and (sw.rays or sw.range_down):
-            rot = rotation_matrices(state.quat[live])
-            origins, directions, ranges = [], [], []
-            if sw.rays:
-                dirs = np.einsum("dij,rj->dri", rot, self.sensors.ray_directions_body)
-                origins.append(np.repeat(state.pos[live], ray_count, axis=0))
-                directions.append(dirs.reshape(-1, 3))
-                ranges.append(np.full(live.size * ray_count, self.sensors.ray_max_range_m))
-            if sw.range_down:
-                origins.append(state.pos[live])
-                directions.append(-rot[:, :, 2])
-                ranges.append(np.full(live.size, down_max))
-            dist, kind = self.world.cast_rays(np.concatenate(origins), np.concatenate(directions),
-                                              np.concatenate(ranges))  # fmt: skip
+            end, ray_dirs = ray_batch(
+                state.pos,
+                state.quat,
+                live,
+                self.sensors.ray_directions_body,
+                self.sensors.ray_max_range_m,
+                down_max,
+                sw.rays,
+                sw.range_down,
+            )
+            rows = state.pos[live].tolist()
+            start = ([row for row in rows for _ in range(ray_count)] if sw.rays else []) + (
+                rows if sw.range_down else []
+            )
+            dist, kind = self.world.cast_rays(start, end)
             split = live.size * ray_count if sw.rays else 0
             if sw.rays:
-                rays[live] = dist[:split].reshape(live.size, ray_count)
+                rays[live] = dist[:split].reshape(live.size, ray_count) * self.sensors.ray_max_range_m
                 ray_hit[live] = kind[:split].reshape(live.size, ray_count)
-                self._add_drone_hits(live, dirs, rays, ray_hit)
+                add_drone_hits(
+                    state.pos,
+                    self.active,
+                    ray_dirs,
+                    self.drones_per_area,
+                    self.world.radius_m,
+                    rays,
+                    ray_hit,
+                    DRONE,
+                )
             if sw.range_down:
-                down[live] = dist[split:]
+                down[live] = dist[split:] * down_max
         noisy_rays = self.sensors.rays(rays)
         noisy_down = self.sensors.range_down(down)
         uwb = self.sensors.uwb(state.pos, self.drones_per_area) if sw.uwb else None
-        return SensorFrame(gyro, accel, pose, noisy_down, noisy_rays, ray_hit, uwb)
+        return SensorFrame(gyro, accel, pose, noisy_down, noisy_rays, ray_dirs, ray_hit, uwb)
 
-    def _add_drone_hits(self, live: np.ndarray, live_dirs: np.ndarray, rays: np.ndarray, ray_hit: np.ndarray) -> None:
-        """Rays that meet another drone of the same area before any static geometry see that drone."""
+    def area_neighbours(self, positions: np.ndarray) -> np.ndarray:
+        """(D, N, 3): for each drone, `positions` of the drones of its area; NaN for itself and the crashed."""
         n = self.drones_per_area
-        dirs = np.zeros((self.count, self.sensors.ray_count, 3))
-        dirs[live] = live_dirs
-        centres = np.where(self.active[:, None], self.state.pos, 1e6).reshape(-1, n, 3)
-        to_drone = ray_sphere_distances(self.state.pos.reshape(-1, n, 3), dirs.reshape(-1, n, *dirs.shape[1:]),
-                                        centres, self.world.radius_m).reshape(rays.shape)  # fmt: skip
-        closer = (to_drone < rays) & self.active[:, None]
-        rays[closer] = to_drone[closer]
-        ray_hit[closer] = DRONE
+        known = np.where(self.active[:, None], positions, np.nan).reshape(-1, n, 3)
+        neighbours = np.repeat(known, n, axis=0)
+        neighbours[np.arange(self.count), np.arange(self.count) % n] = np.nan
+        return neighbours
 
     def close(self) -> None:
         self.world.close()

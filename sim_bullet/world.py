@@ -39,9 +39,39 @@ def area_origins(scenario: Scenario) -> np.ndarray:
     return np.stack([(k % cols) * pitch_x, (k // cols) * pitch_y], axis=1).astype(float)
 
 
-def generate_layout(scenario: Scenario, index: int, origin: np.ndarray, rng: np.random.Generator) -> AreaLayout:
-    """Walls, alleys, random obstacles and spawn points of one area (pure geometry, no PyBullet)."""
-    arena, swarm = scenario.arena, scenario.swarm
+ObstaclePrototype = tuple[str, float, float]  # kind, size (radius or half side), box aspect ratio
+POOL_FACTOR = 3  # prototypes per requested obstacle: variety across resets without creating bodies
+
+
+def draw_obstacle_pool(scenario: Scenario, rng: np.random.Generator) -> list[ObstaclePrototype]:
+    """Shapes an area draws its obstacles from. PyBullet bodies cannot be resized and creating one costs
+    about 0.27 ms (measured), so the world creates one body per prototype once and an area reset only
+    moves them."""
+    gen = scenario.arena.obstacles
+    if gen is None:
+        return []
+    return [
+        (
+            gen.kinds[rng.integers(len(gen.kinds))],
+            float(rng.uniform(*gen.size_m)),
+            float(rng.uniform(0.5, 1.0)),
+        )
+        for _ in range(POOL_FACTOR * gen.count)
+    ]
+
+
+def generate_layout(
+    scenario: Scenario,
+    index: int,
+    origin: np.ndarray,
+    rng: np.random.Generator,
+    pool: list[ObstaclePrototype] | None = None,
+) -> AreaLayout:
+    """Walls, alleys, random obstacles and spawn points of one area (pure geometry, no PyBullet).
+
+    Obstacles are prototypes of `pool` (a fresh pool if None) placed at random; `layout.obstacle_prototypes`
+    says which prototype each obstacle is, in the order they follow the fixed shapes."""
+    arena = scenario.arena
     ox, oy = float(origin[0]), float(origin[1])
     sx, sy = arena.size_m
     h = arena.height_m
@@ -69,9 +99,13 @@ def generate_layout(scenario: Scenario, index: int, origin: np.ndarray, rng: np.
                 if hi - lo > 1e-6:
                     shapes.append(Box((x, (lo + hi) / 2, h / 2), (t / 2, (hi - lo) / 2, h / 2), 0.0, "alley"))
     spawn = _spawn_points(scenario, ox, oy, shapes, rng)
+    used: list[int] = []
     if arena.obstacles is not None and arena.obstacles.count:
-        shapes += _random_obstacles(scenario, ox, oy, spawn, shapes, rng)
-    return AreaLayout(index, (ox, oy), (sx, sy), h, tuple(shapes), spawn)
+        pool = draw_obstacle_pool(scenario, rng) if pool is None else pool
+        placed = _random_obstacles(scenario, ox, oy, spawn, shapes, pool, rng)
+        shapes += [shape for _, shape in placed]
+        used = [prototype for prototype, _ in placed]
+    return AreaLayout(index, (ox, oy), (sx, sy), h, tuple(shapes), spawn, tuple(used))
 
 
 def _spawn_points(scenario: Scenario, ox: float, oy: float, shapes: list[Shape], rng) -> np.ndarray:
@@ -81,11 +115,13 @@ def _spawn_points(scenario: Scenario, ox: float, oy: float, shapes: list[Shape],
     cx, cy = ox + spawn.center_m[0], oy + spawn.center_m[1]
     placed = 0
     for _ in range(2000 * count):
-        candidate = np.array([
-            cx + rng.uniform(-0.5, 0.5) * spawn.size_m[0],
-            cy + rng.uniform(-0.5, 0.5) * spawn.size_m[1],
-            spawn.altitude_m,
-        ])
+        candidate = np.array(
+            [
+                cx + rng.uniform(-0.5, 0.5) * spawn.size_m[0],
+                cy + rng.uniform(-0.5, 0.5) * spawn.size_m[1],
+                spawn.altitude_m,
+            ]
+        )
         if placed and np.min(np.linalg.norm(points[:placed, :2] - candidate[:2], axis=1)) < spawn.min_separation_m:
             continue
         if any(_distance_to_shape(candidate[:2], s) < scenario.swarm.spawn.min_separation_m / 2 for s in shapes):
@@ -100,17 +136,27 @@ def _spawn_points(scenario: Scenario, ox: float, oy: float, shapes: list[Shape],
     )
 
 
-def _random_obstacles(scenario: Scenario, ox: float, oy: float, spawn: np.ndarray,
-                      fixed: list[Shape], rng) -> list[Shape]:  # fmt: skip
+def _random_obstacles(
+    scenario: Scenario,
+    ox: float,
+    oy: float,
+    spawn: np.ndarray,
+    fixed: list[Shape],
+    pool: list[ObstaclePrototype],
+    rng,
+) -> list[tuple[int, Shape]]:
     gen = scenario.arena.obstacles
     assert gen is not None
     sx, sy = scenario.arena.size_m
     keep_clear = [np.array([ox + w[0], oy + w[1]]) for w in scenario.mission.waypoints_m]
     keep_clear += list(spawn[:, :2])
-    placed: list[Shape] = []
-    for _ in range(500 * gen.count):
-        size = rng.uniform(*gen.size_m)
-        kind = gen.kinds[rng.integers(len(gen.kinds))]
+    placed: list[tuple[int, Shape]] = []
+    free = list(rng.permutation(len(pool)))
+    for attempt in range(500 * gen.count):
+        if not free:
+            break
+        prototype = free[attempt % len(free)]
+        kind, size, aspect = pool[prototype]
         margin = size * (math.sqrt(2) if kind == "box" else 1.0)
         x = ox + rng.uniform(-sx / 2 + margin, sx / 2 - margin)
         y = oy + rng.uniform(-sy / 2 + margin, sy / 2 - margin)
@@ -118,13 +164,15 @@ def _random_obstacles(scenario: Scenario, ox: float, oy: float, spawn: np.ndarra
         if kind == "cylinder":
             shape: Shape = Cylinder(center, size, gen.height_m, "obstacle")
         else:
-            half = (size, size * rng.uniform(0.5, 1.0), gen.height_m / 2)
+            half = (size, size * aspect, gen.height_m / 2)
             shape = Box(center, half, float(rng.uniform(-math.pi, math.pi)), "obstacle")
         if any(_distance_to_shape(q, shape) < gen.clearance_m for q in keep_clear):
             continue
-        if any(_shape_gap(shape, other) < gen.min_gap_m for other in placed + fixed if other.role != "boundary"):
+        others = [s for _, s in placed] + [s for s in fixed if s.role != "boundary"]
+        if any(_shape_gap(shape, other) < gen.min_gap_m for other in others):
             continue
-        placed.append(shape)
+        placed.append((int(prototype), shape))
+        free.remove(prototype)
         if len(placed) == gen.count:
             return placed
     raise LayoutError(
@@ -156,22 +204,6 @@ def _shape_gap(a: Shape, b: Shape) -> float:
     return _distance_to_shape(np.array(a.center_m[:2]), b) - _footprint_radius(a)
 
 
-def ray_sphere_distances(origins: np.ndarray, directions: np.ndarray, centres: np.ndarray,
-                         radius_m: float) -> np.ndarray:  # fmt: skip
-    """Distance along each ray to the first of a set of spheres, +inf where none is hit.
-
-    origins (G, A, 3), directions (G, A, R, 3) unit, centres (G, B, 3): in each of G groups, A ray
-    origins with R rays each, tested against B spheres. A sphere containing the origin is not hit.
-    """
-    rel = centres[:, None, :, :] - origins[:, :, None, :]  # (G, A, B, 3)
-    along = np.matmul(directions, rel.transpose(0, 1, 3, 2))  # (G, A, R, B)
-    dist2 = (rel * rel).sum(axis=-1)[:, :, None, :]
-    half_chord2 = radius_m * radius_m - (dist2 - along * along)
-    entry = along - np.sqrt(np.maximum(half_chord2, 0.0))
-    entry[(half_chord2 < 0.0) | (entry <= 0.0)] = np.inf
-    return entry.min(axis=-1)
-
-
 class _Scene:
     """One PyBullet DIRECT client and what its body ids stand for."""
 
@@ -190,21 +222,16 @@ class _Scene:
 
     def add_shape(self, shape: Shape, index: int) -> int:
         if isinstance(shape, Cylinder):
-            col = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=shape.radius_m, height=shape.height_m,
-                                          physicsClientId=self.client)  # fmt: skip
+            col = pb.createCollisionShape(
+                pb.GEOM_CYLINDER, radius=shape.radius_m, height=shape.height_m, physicsClientId=self.client
+            )
             orn = (0.0, 0.0, 0.0, 1.0)
         else:
-            col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=shape.half_extents_m,
-                                          physicsClientId=self.client)  # fmt: skip
+            col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=shape.half_extents_m, physicsClientId=self.client)
             orn = (0.0, 0.0, math.sin(shape.yaw_rad / 2), math.cos(shape.yaw_rad / 2))
-        body = pb.createMultiBody(0, col, basePosition=shape.center_m, baseOrientation=orn,
-                                  physicsClientId=self.client)  # fmt: skip
+        body = pb.createMultiBody(0, col, basePosition=shape.center_m, baseOrientation=orn, physicsClientId=self.client)
         self.register(body, _ROLE_CODE[shape.role], index)
         return body
-
-    def remove(self, body: int) -> None:
-        pb.removeBody(body, physicsClientId=self.client)
-        self.kind[body] = NONE
 
     def close(self) -> None:
         if pb.isConnected(self.client):
@@ -216,8 +243,8 @@ class World:
 
     Two PyBullet clients because a ray batch pays for every dynamic body the broad phase has seen move:
     with the drone spheres in the ray scene a ray costs about 1.6 us instead of 1.0 us (measured here),
-    and ray hits on drones are computed exactly as spheres instead (`ray_sphere_distances`).
-    Walls and alleys are built once; an area reset replaces only its random obstacles.
+    and ray hits on drones are computed exactly as spheres instead (`raycast.add_drone_hits`).
+    Walls, alleys and obstacle bodies are built once; an area reset moves its obstacles.
     """
 
     def __init__(self, scenario: Scenario, profile: VehicleProfile) -> None:
@@ -233,31 +260,67 @@ class World:
         sphere = pb.createCollisionShape(pb.GEOM_SPHERE, radius=self.radius_m, physicsClientId=self.touch.client)
         self.drone_bodies = []
         for d in range(self.count):
-            body = pb.createMultiBody(1.0, sphere, basePosition=(float(d), 0.0, _PARK_Z),
-                                      physicsClientId=self.touch.client)  # fmt: skip
+            body = pb.createMultiBody(
+                1.0, sphere, basePosition=(float(d), 0.0, _PARK_Z), physicsClientId=self.touch.client
+            )
             self.touch.register(body, DRONE, d)
             self.drone_bodies.append(body)
         self._parked = np.ones(self.count, dtype=bool)
         self._fixed_built = np.zeros(scenario.areas, dtype=bool)
-        self._random_bodies: list[list[tuple[_Scene, int]]] = [[] for _ in range(scenario.areas)]
+        self._pools: list[list | None] = [None] * scenario.areas
+        self._prototype_bodies: list[list[list[int]]] = [[] for _ in range(scenario.areas)]  # [ray, touch] ids
         self.layouts: list[AreaLayout | None] = [None] * scenario.areas
 
+    def set_obstacle_pools(self, rngs: list[np.random.Generator]) -> None:
+        """Draw every area's obstacle prototypes (one stream per area) and create their bodies, parked."""
+        height = self.scenario.arena.obstacles.height_m if self.scenario.arena.obstacles else 0.0
+        for area, rng in enumerate(rngs):
+            for bodies in self._prototype_bodies[area]:
+                for scene, body in zip((self.rays, self.touch), bodies, strict=True):
+                    pb.removeBody(body, physicsClientId=scene.client)
+                    scene.kind[body] = NONE
+            self._pools[area] = draw_obstacle_pool(self.scenario, rng)
+            self._prototype_bodies[area] = []
+            for j, (kind, size, aspect) in enumerate(self._pools[area]):
+                park = self._prototype_park(area, j)
+                prototype: Shape = (
+                    Cylinder(park, size, height, "obstacle")
+                    if kind == "cylinder"
+                    else Box(park, (size, size * aspect, height / 2), 0.0, "obstacle")
+                )
+                self._prototype_bodies[area].append(
+                    [scene.add_shape(prototype, -1) for scene in (self.rays, self.touch)]
+                )
+
+    @staticmethod
+    def _prototype_park(area: int, prototype: int) -> tuple[float, float, float]:
+        return (float(area * 100 + 2 * prototype), 1000.0, _PARK_Z - 10.0)
+
     def build_area(self, area: int, rng: np.random.Generator) -> AreaLayout:
-        """(Re)generate one area's obstacles and spawn points; the other areas are untouched."""
-        for scene, body in self._random_bodies[area]:
-            scene.remove(body)
-        layout = generate_layout(self.scenario, area, self.origins[area], rng)
-        bodies = []
-        for i, shape in enumerate(layout.shapes):
-            fixed = shape.role != "obstacle"
-            if fixed and self._fixed_built[area]:
-                continue
-            for scene in (self.rays, self.touch):
-                body = scene.add_shape(shape, i)
-                if not fixed:
-                    bodies.append((scene, body))
-        self._fixed_built[area] = True
-        self._random_bodies[area] = bodies
+        """(Re)generate one area's obstacles and spawn points; the other areas are untouched.
+
+        Walls are created on the first build; obstacles are the area's prototype bodies moved into place
+        (unused ones wait below the floor)."""
+        if self._pools[area] is None:
+            raise RuntimeError("set_obstacle_pools must be called before build_area")
+        layout = generate_layout(self.scenario, area, self.origins[area], rng, self._pools[area])
+        fixed = [(i, shape) for i, shape in enumerate(layout.shapes) if shape.role != "obstacle"]
+        if not self._fixed_built[area]:
+            for i, shape in fixed:
+                for scene in (self.rays, self.touch):
+                    scene.add_shape(shape, i)
+            self._fixed_built[area] = True
+        placed = dict(zip(layout.obstacle_prototypes, range(len(fixed), len(layout.shapes)), strict=True))
+        for j, bodies in enumerate(self._prototype_bodies[area]):
+            if j in placed:
+                shape = layout.shapes[placed[j]]
+                position, yaw, index = shape.center_m, getattr(shape, "yaw_rad", 0.0), placed[j]
+            else:
+                position, yaw, index = self._prototype_park(area, j), 0.0, -1
+            orientation = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+            for scene, body in zip((self.rays, self.touch), bodies, strict=True):
+                pb.resetBasePositionAndOrientation(body, position, orientation, physicsClientId=scene.client)
+                scene.index[body] = index
         self.layouts[area] = layout
         return layout
 
@@ -274,8 +337,9 @@ class World:
         for d, row in zip(live, pos[live].tolist(), strict=True):
             pb.resetBasePositionAndOrientation(self.drone_bodies[d], row, identity, physicsClientId=client)
         for d in np.flatnonzero(~active & ~self._parked).tolist():
-            pb.resetBasePositionAndOrientation(self.drone_bodies[d], (float(d), 0.0, _PARK_Z), identity,
-                                               physicsClientId=client)  # fmt: skip
+            pb.resetBasePositionAndOrientation(
+                self.drone_bodies[d], (float(d), 0.0, _PARK_Z), identity, physicsClientId=client
+            )
         self._parked = ~active.copy()
         pb.performCollisionDetection(physicsClientId=client)
         kind = np.zeros(self.count, dtype=np.int8)
@@ -295,19 +359,17 @@ class World:
                     other[d] = self.touch.index[them]
         return kind, other
 
-    def cast_rays(self, origins: np.ndarray, directions: np.ndarray,
-                  max_range_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-        """Distances along unit directions to the static geometry and floor (each ray's max range where
-        nothing is hit), and what was hit."""
-        to = origins + directions * max_range_m[:, None]
+    def cast_rays(self, start: list, end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Hit fraction along each segment start->end against the static geometry and floor (1 where nothing
+        is hit), and what was hit. `start` is a list of [x, y, z] rows: rays from one drone share its row
+        object, which halves the cost of handing 10^4 floats to PyBullet."""
         # numThreads=0: every core (pybullet's default is one thread); measured 1.0 vs 1.6 us per ray.
-        hits = pb.rayTestBatch(origins.tolist(), to.tolist(), numThreads=0, physicsClientId=self.rays.client)
+        hits = pb.rayTestBatch(start, end.tolist(), numThreads=0, physicsClientId=self.rays.client)
         ids = np.fromiter((h[0] for h in hits), dtype=np.int64, count=len(hits))
         frac = np.fromiter((h[2] for h in hits), dtype=np.float64, count=len(hits))
         hit = ids >= 0
-        dist = np.where(hit, frac * max_range_m, max_range_m)
         kind = np.where(hit, self.rays.kind[np.maximum(ids, 0)], NONE).astype(np.int8)
-        return dist, kind
+        return np.where(hit, frac, 1.0), kind
 
     def close(self) -> None:
         self.rays.close()

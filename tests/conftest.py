@@ -38,8 +38,9 @@ BASE_SCENARIO: dict[str, Any] = {
 }
 
 
-def scenario_data(base: dict[str, Any] | None = None, **dotted: Any) -> dict[str, Any]:
-    """A copy of `base` (BASE_SCENARIO by default) with dotted-key changes, e.g. **{"swarm.drones": 2}."""
+def scenario_data(base: dict[str, Any] | None = None, remove: tuple[str, ...] = (), **dotted: Any) -> dict[str, Any]:
+    """A copy of `base` (BASE_SCENARIO by default) with dotted-key changes, e.g. **{"swarm.drones": 2},
+    and without the dotted keys in `remove`."""
     data = copy.deepcopy(BASE_SCENARIO if base is None else base)
     for key, value in dotted.items():
         node = data
@@ -47,6 +48,12 @@ def scenario_data(base: dict[str, Any] | None = None, **dotted: Any) -> dict[str
         for part in parents:
             node = node.setdefault(part, {})
         node[leaf] = value
+    for key in remove:
+        node = data
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node[part]
+        del node[leaf]
     return data
 
 
@@ -59,11 +66,17 @@ def profile() -> VehicleProfile:
 def write_scenario(tmp_path: Path) -> Callable[..., str]:
     """Write a scenario file into tmp_path and return its path as a string (what SwarmSim accepts).
 
-    `data` is a whole scenario mapping (default BASE_SCENARIO); dotted keyword arguments change it."""
+    `data` is a whole scenario mapping (default BASE_SCENARIO); dotted keyword arguments change it and
+    `remove` deletes dotted keys."""
 
-    def write(data: dict[str, Any] | None = None, file_name: str = "scenario.yaml", **dotted: Any) -> str:
+    def write(
+        data: dict[str, Any] | None = None,
+        file_name: str = "scenario.yaml",
+        remove: tuple[str, ...] = (),
+        **dotted: Any,
+    ) -> str:
         path = tmp_path / file_name
-        path.write_text(yaml.safe_dump(scenario_data(data, **dotted), sort_keys=False))
+        path.write_text(yaml.safe_dump(scenario_data(data, remove, **dotted), sort_keys=False))
         return str(path)
 
     return write

@@ -17,23 +17,32 @@ import numpy as np
 import pytest
 
 from flightstack.profile import VehicleProfile
-from sim_bullet.dynamics import MOTOR_TAU, AeroSwitches, DynamicsModel, DroneState
+from sim_bullet.dynamics import MOTOR_LAG, AeroSwitches, DroneState, DynamicsModel
 from sim_bullet.sim import SwarmSim, yaw_of
 
 HIGH_ALTITUDE_M = 1.0  # far above the ground-effect cut-off (tens of propeller radii)
 
 
-def frozen_motor_model(profile: VehicleProfile, rate_hz: float, switches: AeroSwitches = AeroSwitches(),
-                       count: int = 1) -> DynamicsModel:  # fmt: skip
-    model = DynamicsModel(profile, count, count, rate_hz, switches)
-    model.params[:, MOTOR_TAU] = 1e12
+def frozen_motor_model(
+    profile: VehicleProfile, rate_hz: float, switches: AeroSwitches | None = None, count: int = 1
+) -> DynamicsModel:
+    model = DynamicsModel(profile, count, count, rate_hz, switches or AeroSwitches())
+    model.params[:, MOTOR_LAG] = 0.0  # the rotors keep whatever speed the test sets
     return model
 
 
 def open_loop_step(model: DynamicsModel, state: DroneState, control, substeps: int = 1) -> None:
     count = len(state.pos)
-    model.step(state, control, substeps, np.zeros((count, 3)), np.zeros(count), np.full(count, np.nan),
-               np.zeros(count, dtype=bool), np.ones(count, dtype=bool))  # fmt: skip
+    model.step(
+        state,
+        control,
+        substeps,
+        np.zeros((count, 3)),
+        np.zeros(count),
+        np.full(count, np.nan),
+        np.zeros(count, dtype=bool),
+        np.ones(count, dtype=bool),
+    )
 
 
 def level_state_at(model: DynamicsModel, heights_m: np.ndarray, rpm: np.ndarray):
@@ -108,10 +117,57 @@ def test_ground_effect_switch_off_gives_free_air_thrust_at_any_height(profile: V
     assert state.vel[:, 2] * rate_hz == pytest.approx(np.full(3, expected), rel=1e-9)
 
 
+def test_drag_opposes_body_velocity_in_proportion_to_rotor_speed(profile: VehicleProfile) -> None:
+    """Level, hover rpm, moving at (1, 0.5, -0.3) m/s: drag on minus off is -c sum(w rad/s) v / m per axis."""
+    rate_hz = 10_000.0
+    velocity = np.array([1.0, 0.5, -0.3])
+    accel = {}
+    for on in (True, False):
+        model = frozen_motor_model(profile, rate_hz, AeroSwitches(drag=on))
+        state, control = level_state_at(model, np.array([HIGH_ALTITUDE_M]), np.array([profile.hover_rpm]))
+        state.vel[0] = velocity
+        open_loop_step(model, state, control)
+        accel[on] = (state.vel[0] - velocity) * rate_hz
+    rotor_speed_sum = 4 * profile.hover_rpm * 2 * math.pi / 60
+    aero = profile.aerodynamics
+    coefficient = np.array([aero.drag_xy, aero.drag_xy, aero.drag_z])
+    expected = -coefficient * rotor_speed_sum * velocity / profile.airframe.mass_kg
+    assert accel[True] - accel[False] == pytest.approx(expected, rel=1e-6)
+    assert accel[False] == pytest.approx([0.0, 0.0, 0.0], abs=1e-9)  # hover thrust carries the weight
+
+
+def test_downwash_pushes_only_the_lower_drone_and_fades_when_level(profile: VehicleProfile) -> None:
+    """Pairs (lower, upper) far apart from each other, the upper drone dz above and dxy aside, hover rpm.
+    Extra downward force on the lower drone: c1 (r / 4 dz)^2 exp(-(dxy / (c2 dz + c3))^2 / 2), with dz
+    held at the profile's minimum separation below it, the force faded by dz / min_dz and capped at the
+    profile's maximum."""
+    aero, r = profile.aerodynamics, profile.airframe.propeller_radius_m
+    pairs = [(0.3, 0.01), (0.5, 0.0), (0.1, 0.0), (0.0, 0.0)]  # (dz, dxy)
+    positions = []
+    for k, (dz, dxy) in enumerate(pairs):
+        positions += [(20.0 * k, 0.0, 1.0), (20.0 * k + dxy, 0.0, 1.0 + dz)]
+    rate_hz = 10_000.0
+    accel = {}
+    for on in (True, False):
+        model = frozen_motor_model(profile, rate_hz, AeroSwitches(downwash=on), count=len(positions))
+        state, control = model.hover_state(np.array(positions))
+        open_loop_step(model, state, control)
+        accel[on] = state.vel[:, 2] * rate_hz
+    extra = (accel[True] - accel[False]) * profile.airframe.mass_kg
+    expected = []
+    for dz, dxy in pairs:
+        dz_eff = max(dz, aero.downwash_min_dz_m)
+        strength = aero.downwash_c1_n * (r / (4 * dz_eff)) ** 2 * min(1.0, dz / aero.downwash_min_dz_m)
+        width = aero.downwash_c2 * dz_eff + aero.downwash_c3_m
+        expected += [-min(strength * math.exp(-0.5 * (dxy / width) ** 2), aero.downwash_max_force_n), 0.0]
+    assert extra == pytest.approx(expected, rel=1e-6, abs=1e-12)
+    assert extra[0] < 0 and extra[2] < 0  # pushed down, never up
+    assert extra[0] == pytest.approx(-aero.downwash_max_force_n)  # 0.3 m right below: the cap holds
+    assert extra[6] == 0.0  # level drones are not in each other's wake
+
+
 @pytest.mark.parametrize("faster", ["ccw", "cw"])
-def test_yaw_reaction_torque_turns_the_body_against_the_faster_propellers(
-    profile: VehicleProfile, faster: str
-) -> None:
+def test_yaw_reaction_torque_turns_the_body_against_the_faster_propellers(profile: VehicleProfile, faster: str) -> None:
     """CCW (spin +1) rotors faster: the body yaws clockwise (negative z rate), by -sum(spin kM w^2) / Izz."""
     spin = np.asarray(profile.motors.spin, dtype=float)
     ccw = spin > 0

@@ -164,45 +164,29 @@ BAD_PROFILES = [
     pytest.param(_set("airframe.mass", 0.027), "airframe.mass", "must be a mapping", id="bare-number"),
     pytest.param(_set("airframe.mass.value", "light"), "airframe.mass.value", "number", id="string-value"),
     pytest.param(_set("battery.cells.value", True), "battery.cells.value", "number", id="bool-value"),
-    pytest.param(
-        _set("sensors.rays.count.value", 12.5), "sensors.rays.count.value", "integer", id="float-count"
-    ),
+    pytest.param(_set("sensors.rays.count.value", 12.5), "sensors.rays.count.value", "integer", id="float-count"),
     pytest.param(
         _set("airframe.inertia.value", [1e-5, 1e-5]), "airframe.inertia.value", "list of 3", id="short-vector"
     ),
-    pytest.param(
-        _set("motors.kf.source", ""), "motors.kf.source", "where the value comes from", id="empty-source"
-    ),
+    pytest.param(_set("motors.kf.source", ""), "motors.kf.source", "where the value comes from", id="empty-source"),
     pytest.param(_set("motors.kf.source", 3), "motors.kf.source", "must be a string", id="source-not-string"),
     pytest.param(_set("name", ""), "name", "non-empty", id="empty-name"),
     # out of range
     pytest.param(_set("airframe.mass.value", -0.1), "airframe.mass.value", "(0, 10]", id="negative-mass"),
     pytest.param(_set("airframe.mass.value", 27), "airframe.mass.value", "<= 10", id="mass-in-grams"),
     pytest.param(_set("environment.gravity.value", 98.1), "environment.gravity.value", "9.9", id="gravity"),
-    pytest.param(
-        _set("motors.time_constant.value", 0.6), "motors.time_constant.value", "<= 0.5", id="time-constant"
-    ),
+    pytest.param(_set("motors.time_constant.value", 0.6), "motors.time_constant.value", "<= 0.5", id="time-constant"),
     pytest.param(
         _set("sensors.pose.dropout_probability.value", 1.5),
         "sensors.pose.dropout_probability.value",
         "[0, 1]",
         id="probability",
     ),
-    pytest.param(
-        _set("motors.angles.value", [-45, -135, 135, 200]), "motors.angles.value[3]", "180", id="angle"
-    ),
-    pytest.param(
-        _set("motors.thrust_to_weight.value", 0.9), "motors.thrust_to_weight.value", "> 1", id="cannot-hover"
-    ),
-    pytest.param(
-        _set("controller.thrust_min.value", 0.96), "controller.thrust_min", "thrust_max", id="thrust-order"
-    ),
-    pytest.param(
-        _set("battery.warning_voltage.value", 3.6), "battery.warning_voltage", "critical", id="voltage-order"
-    ),
-    pytest.param(
-        _set("airframe.inertia.value", [1e-5, 1e-5, 3e-5]), "airframe.inertia", "triangle", id="inertia"
-    ),
+    pytest.param(_set("motors.angles.value", [-45, -135, 135, 200]), "motors.angles.value[3]", "180", id="angle"),
+    pytest.param(_set("motors.thrust_to_weight.value", 0.9), "motors.thrust_to_weight.value", "> 1", id="cannot-hover"),
+    pytest.param(_set("controller.thrust_min.value", 0.96), "controller.thrust_min", "thrust_max", id="thrust-order"),
+    pytest.param(_set("battery.warning_voltage.value", 3.6), "battery.warning_voltage", "critical", id="voltage-order"),
+    pytest.param(_set("airframe.inertia.value", [1e-5, 1e-5, 3e-5]), "airframe.inertia", "triangle", id="inertia"),
     pytest.param(
         _set("airframe.collision_radius.value", 0.02),
         "airframe.collision_radius",
@@ -214,9 +198,7 @@ BAD_PROFILES = [
     pytest.param(_set("motors.spin.value", [1, 1, 1, 1]), "motors.spin", "sum to 0", id="spin-all-ccw"),
     pytest.param(_set("motors.spin.value", [1, -1, 0, 0]), "motors.spin.value[2]", "one of", id="spin-zero"),
     pytest.param(_set("motors.spin.value", [2, -2, 1, -1]), "motors.spin.value[0]", "one of", id="spin-two"),
-    pytest.param(
-        _set("motors.spin.value", [1.0, -1, 1, -1]), "motors.spin.value[0]", "integer", id="spin-float"
-    ),
+    pytest.param(_set("motors.spin.value", [1.0, -1, 1, -1]), "motors.spin.value[0]", "integer", id="spin-float"),
     pytest.param(_set("motors.spin.value", [1, -1, 1]), "motors.spin.value", "list of 4", id="spin-three"),
 ]
 

@@ -53,9 +53,7 @@ def _area(index: int, origin: tuple[float, float]) -> AreaLayout:
 
 def _circle_xy(origin: tuple[float, float], t_s: np.ndarray, phase: float) -> np.ndarray:
     angle = 2 * np.pi * t_s / DURATION_S + phase
-    return np.stack(
-        [origin[0] + CIRCLE_RADIUS_M * np.cos(angle), origin[1] + CIRCLE_RADIUS_M * np.sin(angle)], -1
-    )
+    return np.stack([origin[0] + CIRCLE_RADIUS_M * np.cos(angle), origin[1] + CIRCLE_RADIUS_M * np.sin(angle)], -1)
 
 
 @pytest.fixture(scope="module")
@@ -140,9 +138,7 @@ def test_drone_dot_is_where_the_record_puts_it(record: FlightRecord, gif_frames:
     assert later not in {drone_rgb(d) for d in range(3)}
 
 
-def test_crashed_drone_is_a_grey_cross_at_its_last_position(
-    record: FlightRecord, gif_frames: list[np.ndarray]
-) -> None:
+def test_crashed_drone_is_a_grey_cross_at_its_last_position(record: FlightRecord, gif_frames: list[np.ndarray]) -> None:
     transform = area_pixel_transform(record.areas[0], 320)
     indices, _ = frame_sample_indices(record.t_s, 15, 300)
     last_alive = np.flatnonzero(record.alive[:, CRASH_DRONE])[-1]
@@ -152,9 +148,7 @@ def test_crashed_drone_is_a_grey_cross_at_its_last_position(
     assert _pixel(gif_frames[before], spot) != CRASH_RGB
 
 
-def test_obstacles_and_walls_have_their_role_colour(
-    record: FlightRecord, gif_frames: list[np.ndarray]
-) -> None:
+def test_obstacles_and_walls_have_their_role_colour(record: FlightRecord, gif_frames: list[np.ndarray]) -> None:
     area = record.areas[0]
     transform = area_pixel_transform(area, 320)
     cylinder_centre = np.add(area.origin_m, CYLINDER_OFFSET_M)

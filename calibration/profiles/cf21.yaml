@@ -124,6 +124,13 @@ aerodynamics:
     value: -0.11
     unit: "m"
     source: "gym-pybullet-drones cf2x.urdf (dw_coeff_3)"
+  downwash_max_force:
+    value: 0.2
+    unit: "N"
+    source: >-
+      assumption: the empirical fit grows as 1/dz^2 and gives ~1.9 N (7x the weight) 0.2 m below
+      another drone; momentum theory bounds it by the drag of the upper drone's wake on the lower one
+      (wake ~2 v_hover = 8 m/s, 0.5 rho v^2 Cd A with A ~ 0.005 m^2 and Cd ~ 1 gives ~0.2 N)
   downwash_min_dz:
     value: 0.2
     unit: "m"
