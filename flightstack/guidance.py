@@ -22,18 +22,22 @@ class GuidanceConfig:
     wall_gain: float = 0.8  # m/s of push at zero range
     slow_radius_m: float = 0.5  # speed ramps down inside this distance of the final waypoint
     cross_track_gain: float = 1.5  # 1/s, pull back onto the line from the previous waypoint
+    align_m: float = 0.15  # forward speed falls linearly to 10 % at this distance off the line
 
 
 class WaypointGuidance:
     """Velocity commands that walk each drone through a list of waypoints (per drone: (D, W, 3))."""
 
-    def __init__(self, waypoints_m: np.ndarray, config: GuidanceConfig = GuidanceConfig()) -> None:
+    def __init__(self, waypoints_m: np.ndarray, config: GuidanceConfig = GuidanceConfig(),
+                 start_s: np.ndarray | None = None) -> None:
         waypoints_m = np.asarray(waypoints_m, dtype=float)
         if waypoints_m.ndim != 3 or waypoints_m.shape[2] != 3 or waypoints_m.shape[1] == 0:
             raise ValueError(f"waypoints must have shape (drones, waypoints >= 1, 3), got {waypoints_m.shape}")
         self.waypoints_m = waypoints_m
         self.config = config
         self.index = np.zeros(len(waypoints_m), dtype=int)
+        # When each drone sets off; before that it holds its position (staggered departures through a gate).
+        self.start_s = np.zeros(len(waypoints_m)) if start_s is None else np.asarray(start_s, dtype=float)
 
     @property
     def finished(self) -> np.ndarray:
@@ -51,11 +55,13 @@ class WaypointGuidance:
         neighbours_m: np.ndarray,
         ray_ranges_m: np.ndarray | None = None,
         ray_dirs_world: np.ndarray | None = None,
+        time_s: float = np.inf,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Horizontal velocity (D, 3) with z = 0 and an altitude setpoint (D,) for every drone.
 
         neighbours_m: (D, K, 3) positions of the other drones each drone knows of (NaN rows for none).
         ray_ranges_m / ray_dirs_world: (D, R) and (D, R, 3) horizontal range readings and their directions.
+        time_s: mission time, compared with each drone's start time (default: everyone has started).
         """
         cfg = self.config
         last = self.waypoints_m.shape[1] - 1
@@ -67,28 +73,34 @@ class WaypointGuidance:
         target = self.targets()
         offset = target[:, :2] - pos_m[:, :2]
         distance = np.linalg.norm(offset, axis=1)
+        # On a segment (past the first waypoint) fly along it, held on its line by a cross-track pull and
+        # slowed while off the line, so a drone lines up with a gate before it goes through.
+        rows = np.arange(len(self.index))
+        previous = self.waypoints_m[rows, np.clip(self.index - 1, 0, last), :2]
+        segment = target[:, :2] - previous
+        length = np.linalg.norm(segment, axis=1)
+        on_segment = (self.index > 0) & (length > 1e-6)
+        along = segment / np.maximum(length, 1e-9)[:, None]
+        from_previous = pos_m[:, :2] - previous
+        lateral = from_previous - (from_previous * along).sum(axis=1)[:, None] * along
+        remaining = (offset * along).sum(axis=1)
+        beeline = offset / np.maximum(distance, 1e-9)[:, None]
+        direction = np.where(on_segment[:, None], along * np.sign(remaining)[:, None], beeline)
+        off_line = np.linalg.norm(lateral, axis=1)
+        align = np.where(on_segment, np.clip(1.0 - off_line / cfg.align_m, 0.1, 1.0), 1.0)
         ramp = np.where(self.index >= last, np.clip(distance / cfg.slow_radius_m, 0.0, 1.0), 1.0)
-        direction = offset / np.maximum(distance, 1e-9)[:, None]
-        # Queue: slow down behind a drone that is ahead within the separation distance, stop at half of it.
-        rel = neighbours_m[:, :, :2] - pos_m[:, None, :2]
-        rel = np.nan_to_num(rel, nan=1e9)
+        # Queue: slow down behind a drone in my path within the separation distance, stopped at half of it.
+        rel = np.nan_to_num(neighbours_m[:, :, :2] - pos_m[:, None, :2], nan=1e9)
         ahead = np.einsum("dkc,dc->dk", rel, direction)
         beside = np.linalg.norm(rel - ahead[:, :, None] * direction[:, None, :], axis=2)
         in_path = (ahead > 0.0) & (beside < 0.5 * cfg.separation_m)
         gap_ahead = np.where(in_path, np.linalg.norm(rel, axis=2), np.inf).min(axis=1)
         stop = 0.5 * cfg.separation_m
         queue = np.clip((gap_ahead - stop) / (cfg.separation_m - stop), 0.0, 1.0)
-        velocity = direction * (cfg.speed_m_s * ramp * queue)[:, None]
-        # Cross-track: once past the first waypoint, fly the segment from the previous one, not a beeline.
-        rows = np.arange(len(self.index))
-        previous = self.waypoints_m[rows, np.clip(self.index - 1, 0, last), :2]
-        segment = target[:, :2] - previous
-        length = np.linalg.norm(segment, axis=1)
-        along = segment / np.maximum(length, 1e-9)[:, None]
-        from_previous = pos_m[:, :2] - previous
-        lateral = from_previous - (from_previous * along).sum(axis=1)[:, None] * along
-        on_segment = (self.index > 0) & (length > 1e-6)
-        velocity -= np.where(on_segment[:, None], cfg.cross_track_gain * lateral, 0.0)
+        queue = np.where(self.index >= last, 1.0, queue)  # no queueing for one's own final slot
+        started = time_s >= self.start_s
+        velocity = direction * (cfg.speed_m_s * ramp * queue * align * started)[:, None]
+        velocity -= np.where((on_segment & started)[:, None], cfg.cross_track_gain * lateral, 0.0)
         # Separation from neighbours: a push growing linearly as they come closer.
         away = pos_m[:, None, :2] - neighbours_m[:, :, :2]
         gap = np.linalg.norm(away, axis=2)

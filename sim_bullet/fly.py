@@ -69,6 +69,14 @@ def goal_slots(count: int, spacing_m: float) -> np.ndarray:
     return np.array(slots[:count])
 
 
+def departure_times(pos: np.ndarray, waypoints: np.ndarray, group: int, config: GuidanceConfig) -> np.ndarray:
+    """Within each area, drones leave in order of their distance to the first waypoint, one every
+    1.5 separation distances of flight, so that they reach the first gate one at a time."""
+    distance = np.linalg.norm(waypoints[:, 0, :2] - pos[:, :2], axis=1).reshape(-1, group)
+    rank = np.argsort(np.argsort(distance, axis=1), axis=1).reshape(-1)
+    return rank * 1.5 * config.separation_m / config.speed_m_s
+
+
 def fly(
     scenario: Scenario,
     out_dir: Path,
@@ -88,18 +96,26 @@ def fly(
         origins = np.repeat(sim.world.origins, n, axis=0)
         local = np.array(scenario.mission.waypoints_m)
         waypoints = local[None, :, :] + np.concatenate([origins, np.zeros((sim.count, 1))], axis=1)[:, None, :]
-        slots = goal_slots(n, spacing_m=1.5 * scenario.swarm.zones.good_inner_m)
-        waypoints[:, -1, :2] += slots[np.arange(sim.count) % n]
-        guidance = WaypointGuidance(waypoints, GuidanceConfig(speed_m_s=scenario.mission.speed_m_s))
+        config = GuidanceConfig(speed_m_s=scenario.mission.speed_m_s)
+        departures = departure_times(sim.state.pos, waypoints, n, config)
+        # Final slots around the last waypoint: the first to leave takes the farthest slot, so nobody has
+        # to cross a slot that is already taken.
+        slots = goal_slots(n, spacing_m=config.separation_m + 0.1)
+        approach = local[-1, :2] - local[-2, :2] if len(local) > 1 else np.zeros(2)
+        far_first = np.argsort(-(slots @ approach))
+        order = np.argsort(np.argsort(departures.reshape(-1, n), axis=1), axis=1).reshape(-1)
+        waypoints[:, -1, :2] += slots[far_first[order]]
+        guidance = WaypointGuidance(waypoints, config, departures)
         recorder = FlightRecorder(sim)
         recorder.sample()
-        frame = sim.sense()
+        frame = sim.sensors_frame
         steps = round((duration_s or scenario.episode_s) / sim.tick_s)
         report_every = max(1, steps // 10)
         for step in range(steps):
             pose = frame.pose.pos_m
             neighbours = sim.area_neighbours(pose)
-            velocity, altitude = guidance.command(pose, neighbours, frame.rays_m, frame.ray_dirs_world)
+            velocity, altitude = guidance.command(pose, neighbours, frame.rays_m, frame.ray_dirs_world,
+                                                  time_s=step * sim.tick_s)
             result = sim.step(velocity, altitude_sp=altitude)
             frame = result.sensors
             recorder.sample(result)
