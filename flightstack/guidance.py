@@ -28,8 +28,9 @@ class GuidanceConfig:
 class WaypointGuidance:
     """Velocity commands that walk each drone through a list of waypoints (per drone: (D, W, 3))."""
 
-    def __init__(self, waypoints_m: np.ndarray, config: GuidanceConfig = GuidanceConfig(),
-                 start_s: np.ndarray | None = None) -> None:
+    def __init__(
+        self, waypoints_m: np.ndarray, config: GuidanceConfig = GuidanceConfig(), start_s: np.ndarray | None = None
+    ) -> None:
         waypoints_m = np.asarray(waypoints_m, dtype=float)
         if waypoints_m.ndim != 3 or waypoints_m.shape[2] != 3 or waypoints_m.shape[1] == 0:
             raise ValueError(f"waypoints must have shape (drones, waypoints >= 1, 3), got {waypoints_m.shape}")

@@ -114,8 +114,9 @@ def fly(
         for step in range(steps):
             pose = frame.pose.pos_m
             neighbours = sim.area_neighbours(pose)
-            velocity, altitude = guidance.command(pose, neighbours, frame.rays_m, frame.ray_dirs_world,
-                                                  time_s=step * sim.tick_s)
+            velocity, altitude = guidance.command(
+                pose, neighbours, frame.rays_m, frame.ray_dirs_world, time_s=step * sim.tick_s
+            )
             result = sim.step(velocity, altitude_sp=altitude)
             frame = result.sensors
             recorder.sample(result)

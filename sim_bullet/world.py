@@ -9,7 +9,10 @@ on its own from its own random stream.
 
 from __future__ import annotations
 
+import gc
 import math
+from contextlib import contextmanager
+from operator import itemgetter
 
 import numpy as np
 import pybullet as pb
@@ -23,7 +26,22 @@ from .scenario import Scenario
 NONE, GROUND, OBSTACLE, BOUNDARY, DRONE = range(5)
 KIND_NAMES = ("none", "ground", "obstacle", "boundary", "drone")
 _ROLE_CODE = {"obstacle": OBSTACLE, "alley": OBSTACLE, "boundary": BOUNDARY}
+_FIRST, _THIRD = itemgetter(0), itemgetter(2)  # body id and hit fraction of a rayTestBatch result
 _PARK_Z = -100.0  # inactive drones wait here, out of every scene
+
+
+@contextmanager
+def _no_gc():
+    """Pause the cyclic garbage collector: a ray batch hands PyBullet, and gets back, ~10^4 small lists and
+    tuples per step, which trigger collections that scan the whole heap (measured: a 256-drone step spent
+    1.6 ms there). Nothing made inside forms a cycle, so reference counting frees all of it."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
 
 
 class LayoutError(RuntimeError):
@@ -255,8 +273,14 @@ class World:
         self.radius_m = profile.airframe.collision_radius_m
         self.rays = _Scene()
         self.touch = _Scene()
-        plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=self.rays.client)
-        self.rays.register(pb.createMultiBody(0, plane, physicsClientId=self.rays.client), GROUND, -1)
+        # The floor the down rays see: one thin box per area rather than an infinite plane, whose bounding
+        # box every horizontal ray would overlap (measured 7 % of the ray cost).
+        sx, sy = scenario.arena.size_m
+        half = (sx / 2 + scenario.area_gap_m / 2, sy / 2 + scenario.area_gap_m / 2, 0.05)
+        for ox, oy in self.origins:
+            floor = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=self.rays.client)
+            body = pb.createMultiBody(0, floor, basePosition=(ox, oy, -0.05), physicsClientId=self.rays.client)
+            self.rays.register(body, GROUND, -1)
         sphere = pb.createCollisionShape(pb.GEOM_SPHERE, radius=self.radius_m, physicsClientId=self.touch.client)
         self.drone_bodies = []
         for d in range(self.count):
@@ -363,10 +387,12 @@ class World:
         """Hit fraction along each segment start->end against the static geometry and floor (1 where nothing
         is hit), and what was hit. `start` is a list of [x, y, z] rows: rays from one drone share its row
         object, which halves the cost of handing 10^4 floats to PyBullet."""
-        # numThreads=0: every core (pybullet's default is one thread); measured 1.0 vs 1.6 us per ray.
-        hits = pb.rayTestBatch(start, end.tolist(), numThreads=0, physicsClientId=self.rays.client)
-        ids = np.fromiter((h[0] for h in hits), dtype=np.int64, count=len(hits))
-        frac = np.fromiter((h[2] for h in hits), dtype=np.float64, count=len(hits))
+        with _no_gc():
+            # numThreads=0: every core (pybullet's default is one thread); measured 1.0 vs 1.6 us per ray.
+            hits = pb.rayTestBatch(start, end.tolist(), numThreads=0, physicsClientId=self.rays.client)
+            ids = np.fromiter(map(_FIRST, hits), dtype=np.int64, count=len(hits))
+            frac = np.fromiter(map(_THIRD, hits), dtype=np.float64, count=len(hits))
+            del hits
         hit = ids >= 0
         kind = np.where(hit, self.rays.kind[np.maximum(ids, 0)], NONE).astype(np.int8)
         return np.where(hit, frac, 1.0), kind
