@@ -7,7 +7,7 @@ import json
 import sys
 
 from . import __version__
-from .config import ConfigError
+from .config import run_cli
 from .profile import DEFAULT_PROFILE, load_profile
 
 
@@ -57,12 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except ConfigError as exc:
-        print(f"flightstack: configuration error: {exc}", file=sys.stderr)
-        return 2
+    return run_cli(build_parser(), argv)
 
 
 if __name__ == "__main__":

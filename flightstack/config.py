@@ -6,7 +6,9 @@ YAML file is found at load time and never becomes a silently different run.
 
 from __future__ import annotations
 
+import argparse
 import math
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -169,3 +171,13 @@ def check_vector(
     if not isinstance(value, list | tuple) or len(value) != length:
         raise ConfigError(source, key, f"must be a list of {length} numbers, got {value!r}")
     return tuple(check_number(v, source, f"{key}[{i}]", lo=lo, hi=hi, lo_open=lo_open) for i, v in enumerate(value))
+
+
+def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
+    """Parse, run the chosen subcommand (`func` default), and turn a ConfigError into exit code 2."""
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"{parser.prog}: configuration error: {exc}", file=sys.stderr)
+        return 2

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flightstack.config import ConfigError
+from flightstack.config import run_cli
 
 from .scenario import load_scenario, shipped_scenarios
 
@@ -131,12 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except ConfigError as exc:
-        print(f"sim-bullet: configuration error: {exc}", file=sys.stderr)
-        return 2
+    return run_cli(build_parser(), argv)
 
 
 if __name__ == "__main__":
