@@ -275,15 +275,16 @@ def _controller(
     fx, fy = mass * ax, mass * ay
     fh = math.sqrt(fx * fx + fy * fy)
     fh_max = min(fz * p[TAN_TILT_MAX], math.sqrt(max(t_max * t_max - fz * fz, 0.0)))
-    sat_xy = fh > fh_max
-    if sat_xy:
+    saturated_xy = fh > fh_max
+    if saturated_xy:
         fx *= fh_max / fh
         fy *= fh_max / fh
-    # Conditional integration: stop integrating in a saturated direction unless the error unwinds it.
+    # Conditional integration: no growth in a saturated direction unless the error unwinds it, so the
+    # integrator never holds more than the limited output can use.
     lim = p[VI_LIMIT]
     for axis in range(2):
         grow = p[KI_VXY] * err[axis] * dt
-        if not sat_xy or grow * vel_int[i, axis] < 0:
+        if not saturated_xy or grow * vel_int[i, axis] < 0:
             vel_int[i, axis] = _clamp(vel_int[i, axis] + grow, -lim, lim)
     grow = p[KI_VZ] * err[2] * dt
     if fz == fz_raw or grow * vel_int[i, 2] < 0:
