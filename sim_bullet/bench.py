@@ -18,6 +18,7 @@ import resource
 import sys
 import time
 from dataclasses import asdict, dataclass
+from queue import Empty
 
 import numpy as np
 
@@ -115,6 +116,19 @@ def _worker(args: tuple[int, int, float], queue) -> None:
     queue.put(asdict(run_config(*args)))
 
 
+def _result_of(proc, queue) -> dict:
+    """Wait for a worker's row; a worker that dies without one is an error, never a hang."""
+    while True:
+        try:
+            row = queue.get(timeout=1.0)
+        except Empty:
+            if not proc.is_alive():
+                raise RuntimeError(f"benchmark worker exited with code {proc.exitcode} and no result") from None
+            continue
+        proc.join()
+        return row
+
+
 def run_bench(quick: bool = False, sizes=SIZES, progress=sys.stderr) -> dict:
     seconds = 4.0 if quick else 20.0
     ctx = mp.get_context("spawn")
@@ -128,8 +142,7 @@ def run_bench(quick: bool = False, sizes=SIZES, progress=sys.stderr) -> dict:
         queue = ctx.Queue()
         proc = ctx.Process(target=_worker, args=((n, k, seconds), queue))
         proc.start()
-        row = queue.get(timeout=seconds + 300)
-        proc.join()
+        row = _result_of(proc, queue)
         results.append(row)
         print(
             f"[bench {i}/{len(sizes)}] {row['agent_steps_per_s']:,.0f} agent steps/s, "
@@ -138,14 +151,45 @@ def run_bench(quick: bool = False, sizes=SIZES, progress=sys.stderr) -> dict:
             flush=True,
         )
     per_drone_cost = [1.0 / r["agent_steps_per_s"] for r in results]
+    # Cost per decision relative to the smallest swarm: <= 1 means cost grows at most linearly.
+    relative_cost = [round(c / per_drone_cost[0], 3) for c in per_drone_cost]
     return {
         "benchmark": "sim_bullet.step",
         "quick": quick,
         "seconds_per_config": seconds,
         "configs": results,
-        # Cost per decision relative to the smallest swarm: <= 1 means cost grows at most linearly.
-        "cost_per_decision_vs_smallest": [round(c / per_drone_cost[0], 3) for c in per_drone_cost],
+        "cost_per_decision_vs_smallest": relative_cost,
+        "targets": _targets(results, relative_cost),
+        "reference": {"gym_pybullet_drones_8_drones_agent_steps_per_s": GYM_PYBULLET_DRONES_8},
     }
+
+
+GYM_PYBULLET_DRONES_8 = 3100  # REFERENCE.md section 5: 390 env steps/s x 8 drones, fewer effects, no sensors
+TARGETS = {(8, 8): 30_000.0, (8, 1): 10_000.0}  # issue 2: agent steps/s on this 2-core machine
+
+
+def _targets(results: list[dict], relative_cost: list[float]) -> list[dict]:
+    rows = []
+    for r in results:
+        target = TARGETS.get((r["drones_per_area"], r["areas"]))
+        if target is not None:
+            rows.append(
+                {
+                    "config": f"{r['drones_per_area']}x{r['areas']}",
+                    "agent_steps_per_s_target": target,
+                    "measured": r["agent_steps_per_s"],
+                    "met": r["agent_steps_per_s"] >= target,
+                }
+            )
+    rows.append(
+        {
+            "config": "linear scaling",
+            "cost_per_decision_target": "<= 1.0 of the smallest",
+            "measured": max(relative_cost),
+            "met": max(relative_cost) <= 1.0,
+        }
+    )
+    return rows
 
 
 def main_json(quick: bool) -> str:

@@ -9,6 +9,7 @@ or a reset in one area never changes another area's trajectories or random numbe
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -50,22 +51,10 @@ def yaw_of(quat: np.ndarray) -> np.ndarray:
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
-def rotation_matrices(quat: np.ndarray) -> np.ndarray:
-    x, y, z, w = quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3]
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
-        ],
-        axis=1,
-    )
-
-
 class SwarmSim:
     def __init__(
         self,
-        scenario: Scenario | str,
+        scenario: Scenario | str | Path,
         profile: VehicleProfile | None = None,
         seed: int | None = None,
         **overrides,
@@ -268,4 +257,4 @@ class FlightRecorder:
         )
 
 
-__all__ = ["DRONE", "FlightRecorder", "SensorFrame", "StepResult", "SwarmSim", "rotation_matrices", "yaw_of"]
+__all__ = ["FlightRecorder", "SensorFrame", "StepResult", "SwarmSim", "yaw_of"]
