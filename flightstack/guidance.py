@@ -95,7 +95,7 @@ class WaypointGuidance:
         ahead = np.einsum("dkc,dc->dk", rel, direction)
         beside = np.linalg.norm(rel - ahead[:, :, None] * direction[:, None, :], axis=2)
         in_path = (ahead > 0.0) & (beside < 0.5 * cfg.separation_m)
-        gap_ahead = np.where(in_path, np.linalg.norm(rel, axis=2), np.inf).min(axis=1)
+        gap_ahead = np.where(in_path, np.linalg.norm(rel, axis=2), np.inf).min(axis=1, initial=np.inf)
         stop = 0.5 * cfg.separation_m
         queue = np.clip((gap_ahead - stop) / (cfg.separation_m - stop), 0.0, 1.0)
         queue = np.where(self.index >= last, 1.0, queue)  # no queueing for one's own final slot

@@ -129,8 +129,9 @@ def _result_of(proc, queue) -> dict:
         return row
 
 
-def run_bench(quick: bool = False, sizes=SIZES, progress=sys.stderr) -> dict:
+def run_bench(quick: bool = False, sizes=SIZES, progress=None) -> dict:
     seconds = 4.0 if quick else 20.0
+    progress = progress or sys.stderr
     ctx = mp.get_context("spawn")
     results = []
     for i, (n, k) in enumerate(sizes, 1):

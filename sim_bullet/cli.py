@@ -8,9 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
-from flightstack.config import run_cli
+from flightstack.config import ConfigError, run_cli
 
 from .scenario import load_scenario, shipped_scenarios
 
@@ -23,8 +21,12 @@ def _overrides(pairs: list[str]) -> dict:
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep:
-            raise SystemExit(f"--set expects key=value, got {pair!r}")
-        out[key] = yaml.safe_load(value)
+            raise ConfigError("--set", pair, "expected key=value")
+        try:
+            out[key] = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            reason = getattr(exc, "problem", exc)
+            raise ConfigError("--set", key, f"value {value!r} is not valid YAML ({reason})") from exc
     return out
 
 
@@ -69,17 +71,12 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from .sim import SwarmSim
 
     run = Path(args.run)
-    data = np.load(run / "flight.npz")
     scenario = load_scenario(run / "scenario.yaml")
     with SwarmSim(scenario) as sim:  # rebuilds the layouts from the recorded scenario and its seed
         layouts = sim.layouts
-        zones = scenario.swarm.zones.as_dict()
-        radius = sim.profile.airframe.collision_radius_m
-    record = FlightRecord(
-        data["t_s"], data["pos_m"], data["vel_m_s"], data["alive"], data["area_of_drone"], layouts, zones
-    )
+    record = FlightRecord.load_npz(run / "flight.npz", layouts)
     render_trajectories_png(record, run / "trajectories.png", area=args.area)
-    render_gif(record, run / "flight.gif", area=args.area, drone_radius_m=radius)
+    render_gif(record, run / "flight.gif", area=args.area)
     print(f"wrote {run / 'trajectories.png'} and {run / 'flight.gif'}")
     return 0
 

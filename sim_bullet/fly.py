@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from flightstack.config import ConfigError
 from flightstack.guidance import GuidanceConfig, WaypointGuidance
 
 from .geometry import FlightRecord
@@ -84,12 +85,13 @@ def fly(
     seed: int | None = None,
     duration_s: float | None = None,
     gif: bool = True,
-    progress=sys.stderr,
+    progress=None,
 ) -> dict:
     """Fly one episode; returns the summary that is also written to summary.json."""
-    out_dir.mkdir(parents=True, exist_ok=True)
     if not scenario.mission.waypoints_m:
-        raise ValueError(f"{scenario.source}: mission.waypoints_m: scripted guidance needs waypoints")
+        raise ConfigError(scenario.source, "mission.waypoints_m", "scripted guidance needs at least one waypoint")
+    progress = progress or sys.stderr
+    out_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     with SwarmSim(scenario, seed=seed) as sim:
         n = sim.drones_per_area
@@ -148,19 +150,14 @@ def fly(
             "animation": "flight.gif" if gif else None,
         },
     }
-    np.savez_compressed(
-        out_dir / "flight.npz",
-        t_s=record.t_s,
-        pos_m=record.pos_m,
-        vel_m_s=record.vel_m_s,
-        alive=record.alive,
-        area_of_drone=record.area_of_drone,
-    )
+    record.save_npz(out_dir / "flight.npz")
     resolved = scenario_to_dict(scenario)
     resolved["seed"] = summary["seed"]
+    if duration_s is not None:
+        resolved["episode_s"] = duration_s
     (out_dir / "scenario.yaml").write_text(yaml.safe_dump(resolved, sort_keys=False))
     render_trajectories_png(record, out_dir / "trajectories.png")
     if gif:
-        render_gif(record, out_dir / "flight.gif", drone_radius_m=sim.profile.airframe.collision_radius_m)
+        render_gif(record, out_dir / "flight.gif")
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -69,3 +69,46 @@ class FlightRecord:
     zones_m: dict[str, float] = field(default_factory=dict)
     collisions: list[tuple[float, int, str]] = field(default_factory=list)  # (t_s, drone, kind)
     leader: np.ndarray | None = None  # (D,) bool, drones drawn as leaders
+    drone_radius_m: float = 0.065  # drawn size; the recorder sets the profile's collision radius
+
+    def save_npz(self, path) -> None:
+        """Everything but the area layouts, which the run's scenario and seed rebuild."""
+        np.savez_compressed(
+            path,
+            t_s=self.t_s,
+            pos_m=self.pos_m,
+            vel_m_s=self.vel_m_s,
+            alive=self.alive,
+            area_of_drone=self.area_of_drone,
+            zone_names=np.array(list(self.zones_m), dtype=str),
+            zone_radii_m=np.array(list(self.zones_m.values()), dtype=float),
+            collision_t_s=np.array([c[0] for c in self.collisions], dtype=float),
+            collision_drone=np.array([c[1] for c in self.collisions], dtype=int),
+            collision_kind=np.array([c[2] for c in self.collisions], dtype=str),
+            leader=np.zeros(0, dtype=bool) if self.leader is None else self.leader,
+            drone_radius_m=self.drone_radius_m,
+        )
+
+    @classmethod
+    def load_npz(cls, path, areas: list[AreaLayout]) -> FlightRecord:
+        with np.load(path) as data:
+            collisions = list(
+                zip(
+                    data["collision_t_s"].tolist(),
+                    data["collision_drone"].tolist(),
+                    data["collision_kind"].tolist(),
+                    strict=True,
+                )
+            )
+            return cls(
+                t_s=data["t_s"],
+                pos_m=data["pos_m"],
+                vel_m_s=data["vel_m_s"],
+                alive=data["alive"],
+                area_of_drone=data["area_of_drone"],
+                areas=areas,
+                zones_m=dict(zip(data["zone_names"].tolist(), data["zone_radii_m"].tolist(), strict=True)),
+                collisions=collisions,
+                leader=data["leader"] if data["leader"].size else None,
+                drone_radius_m=float(data["drone_radius_m"]),
+            )

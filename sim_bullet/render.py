@@ -24,8 +24,6 @@ from sim_bullet.geometry import AreaLayout, Box, Cylinder, FlightRecord, Shape
 
 RGB = tuple[int, int, int]
 
-# Half the motor-to-motor diagonal of a Crazyflie 2.1 (92 mm, Bitcraze datasheet): the drawn drone size.
-CRAZYFLIE_RADIUS_M = 0.046
 MIN_DRONE_RADIUS_PX = 3.0
 MAX_GIF_FPS = 50  # GIF delays are whole centiseconds and viewers slow down delays under 20 ms
 
@@ -327,7 +325,7 @@ def render_gif(
     max_frames: int = 300,
     width_px: int = 640,
     trail_s: float = 3.0,
-    drone_radius_m: float = CRAZYFLIE_RADIUS_M,
+    drone_radius_m: float | None = None,
 ) -> Path:
     """Write a top-down GIF of one area of `record` to `path` and return the path.
 
@@ -374,7 +372,7 @@ def render_gif(
     floor = _floor_image(layout, transform, pal)
 
     scale = transform.px_per_m
-    dot_r = max(drone_radius_m * scale, MIN_DRONE_RADIUS_PX)
+    dot_r = max((drone_radius_m or record.drone_radius_m) * scale, MIN_DRONE_RADIUS_PX)
     ring_px = [(r * scale, pal[rgb]) for r, rgb in rings]
     font_px = _header_font_px(width_px)
     font = _font(font_px)

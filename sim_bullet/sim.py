@@ -254,6 +254,7 @@ class FlightRecorder:
             zones_m=self.sim.scenario.swarm.zones.as_dict(),
             collisions=list(self.collisions),
             leader=self.leader,
+            drone_radius_m=self.sim.profile.airframe.collision_radius_m,
         )
 
 

@@ -242,3 +242,33 @@ def test_down_range_follows_the_altitude(write_scenario: Callable[..., str]) -> 
         frame = sim.step(np.zeros((1, 3)), altitude_sp=np.array([1.6])).sensors
         assert frame.range_down_m[0] == pytest.approx(sim.state.pos[0, 2], abs=1e-6)
     assert sim.state.pos[0, 2] == pytest.approx(1.6, abs=0.02)
+
+
+@pytest.mark.parametrize("latency_s", [0.0, 0.010, 1 / 48, 0.035])
+def test_pose_latency_shorter_or_not_a_whole_number_of_ticks_is_honoured(
+    profile: VehicleProfile, latency_s: float
+) -> None:
+    """Noise off, 48 Hz ticks (20.8 ms), three drones at constant but different velocities and yaw rates:
+    every fix is the true pose from exactly `latency_s` ago, pos - v * latency (10 ms is 0.48 tick, 35 ms is
+    1.68 ticks), and its age is the latency. The first ticks after the reset are skipped: the history
+    before them is the spawn pose, as for a drone that was at rest."""
+    pose = replace(profile.sensors.pose, latency_s=latency_s)
+    delayed = replace(profile, sensors=replace(profile.sensors, pose=pose))
+    switches = replace(ALL_ON, noise=False)
+    tick_s, count = 1 / 48, 3
+    suite = SensorSuite(delayed, switches, count, tick_s, np.random.default_rng(6))
+    start = np.array([[0.0, 0.0, 1.0], [2.0, -1.0, 0.5], [-3.0, 4.0, 1.5]])
+    velocity = np.array([[0.5, -0.3, 0.2], [-1.2, 0.7, 0.0], [0.0, 0.0, -0.4]])
+    yaw_rate = np.array([0.8, 2.5, 0.0])  # drone 1 crosses +-pi after 17 ms
+    yaw0 = np.array([0.1, 3.1, -1.0])
+    suite.reset(np.arange(count), start, yaw0, np.random.default_rng(7))
+    warm_up = int(latency_s / tick_s) + 1
+    for tick in range(warm_up + 20):
+        t = tick * tick_s
+        fix = suite.pose(start + velocity * t, wrapped(yaw0 + yaw_rate * t))
+        assert fix.fresh.all()
+        assert fix.age_s == pytest.approx(np.full(count, latency_s), abs=1e-15)
+        if tick < warm_up:
+            continue
+        assert np.abs(fix.pos_m - (start + velocity * (t - latency_s))).max() < 1e-9
+        assert np.abs(wrapped(fix.yaw_rad - (yaw0 + yaw_rate * (t - latency_s)))).max() < 1e-9
