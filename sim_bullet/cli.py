@@ -81,6 +81,21 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from .eval import HEADLINE, evaluate, markdown_table
+
+    out = Path(args.out) if args.out else None
+    report = evaluate(
+        args.policy, args.scenario, args.episodes, seed=args.seed, overrides=_overrides(args.set), out_dir=out
+    )
+    if args.json:
+        print(json.dumps({k: v for k, v in report.items() if k != "per_episode"}, indent=2))
+    else:
+        print(f"{report['scenario']} / {report['policy']}, {report['episodes']} episodes")
+        print(markdown_table(report["metrics"], HEADLINE))
+    return 0
+
+
 def _cmd_scenarios(args: argparse.Namespace) -> int:
     for name in shipped_scenarios():
         scenario = load_scenario(name)
@@ -121,6 +136,16 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("run", help="run directory holding flight.npz and scenario.yaml")
     render.add_argument("--area", type=int, default=0)
     render.set_defaults(func=_cmd_render)
+
+    evaluate = sub.add_parser("eval", help="fly a policy for N episodes; metrics with 95 %% intervals")
+    evaluate.add_argument("--policy", default="baseline", help="'baseline' (classical flocking)")
+    evaluate.add_argument("--scenario", default="formation", help="shipped scenario name or YAML path")
+    evaluate.add_argument("--episodes", type=int, default=20)
+    evaluate.add_argument("--seed", type=int, default=1_000_003, help="first evaluation seed (never used in training)")
+    evaluate.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
+    evaluate.add_argument("--out", help="also write eval.json and eval.md into this directory")
+    evaluate.add_argument("--json", action="store_true", help="print the summary as JSON")
+    evaluate.set_defaults(func=_cmd_eval)
 
     scenarios = sub.add_parser("scenarios", help="list the shipped scenarios")
     scenarios.set_defaults(func=_cmd_scenarios)

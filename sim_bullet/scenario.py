@@ -17,6 +17,7 @@ from typing import Any
 from flightstack.config import ConfigError, Section, check_vector, load_yaml_mapping
 
 COLLISION_KINDS = ("ground", "obstacle", "boundary", "drone")
+SLOT_POLICIES = ("random-slots", "zero-fill", "nearest-first")  # as flightstack.observation
 OBSTACLE_KINDS = ("cylinder", "box")
 
 
@@ -117,6 +118,38 @@ class Mission:
 
 
 @dataclass(frozen=True)
+class ObservationConfig:
+    neighbour_slots: int | None  # None: one slot per other drone of the swarm
+    slot_policy: str
+    dims: int  # 2: planar (altitude held), 3: with altitude
+    velocity_sigma_m_s: float  # stand-in for the onboard estimator's velocity error in training
+
+
+@dataclass(frozen=True)
+class ActionConfig:
+    max_speed_xy_m_s: float
+    max_speed_z_m_s: float
+
+
+@dataclass(frozen=True)
+class LeaderConfig:
+    """The scripted leader of phase 2: it flies waypoints, followers keep formation around it."""
+
+    enabled: bool
+    speed_m_s: float
+    waypoints: str  # "mission": the scenario's mission waypoints; "random": drawn in the arena per episode
+    random_count: int
+    margin_m: float  # random waypoints keep this far from the arena walls
+    accept_radius_m: float
+    timeout_s: float  # silence after which followers treat the leader as failed
+
+
+@dataclass(frozen=True)
+class Events:
+    leader_failure_s: tuple[float, float] | None  # the leader drops out at a time drawn in this range
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     description: str
@@ -131,6 +164,12 @@ class Scenario:
     arena: Arena
     swarm: Swarm
     mission: Mission
+    observation: ObservationConfig
+    action: ActionConfig
+    leader: LeaderConfig
+    events: Events
+    rewards: Any  # sim_bullet.rewards.RewardTable
+    formation_window_s: float  # the last part of an episode over which formation success is judged
 
 
 def scenario_path(name_or_path: str | Path) -> Path:
@@ -169,6 +208,13 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
     return data
 
 
+def with_overrides(scenario: Scenario, **overrides: Any) -> Scenario:
+    """The same scenario with dotted keys replaced, validated again (the source file is kept for errors)."""
+    if not overrides:
+        return scenario
+    return parse_scenario(apply_overrides(scenario_to_dict(scenario), overrides, scenario.source), scenario.source)
+
+
 def apply_overrides(data: dict[str, Any], overrides: dict[str, Any], source: str | Path) -> dict[str, Any]:
     data = copy.deepcopy(data)
     for dotted, value in overrides.items():
@@ -199,6 +245,12 @@ def parse_scenario(data: dict[str, Any], source: str | Path) -> Scenario:
         arena=_arena(top.section("arena")),
         swarm=_swarm(top.section("swarm")),
         mission=_mission(top.section("mission", {})),
+        observation=_observation(top.section("observation", {})),
+        action=_action(top.section("action", {})),
+        leader=_leader(top.section("leader", {})),
+        events=_events(top.section("events", {})),
+        rewards=_rewards(top.section("rewards", {})),
+        formation_window_s=top.number("formation_window_s", 5.0, lo=0, lo_open=True),
     )
     top.finish()
     _check_fits(scenario, top)
@@ -337,6 +389,60 @@ def _mission(s: Section) -> Mission:
     return mission
 
 
+def _observation(s: Section) -> ObservationConfig:
+    slots = s.raw("neighbour_slots", None)
+    if slots is not None:
+        slots = s.number("neighbour_slots", lo=1, hi=255, integer=True)
+    config = ObservationConfig(
+        neighbour_slots=slots,
+        slot_policy=s.string("slot_policy", "random-slots", choices=SLOT_POLICIES),
+        dims=s.number("dims", 2, lo=2, hi=3, integer=True),
+        velocity_sigma_m_s=s.number("velocity_sigma_m_s", 0.05, lo=0),
+    )
+    s.finish()
+    return config
+
+
+def _action(s: Section) -> ActionConfig:
+    config = ActionConfig(
+        max_speed_xy_m_s=s.number("max_speed_xy_m_s", 1.0, lo=0, lo_open=True),
+        max_speed_z_m_s=s.number("max_speed_z_m_s", 0.5, lo=0, lo_open=True),
+    )
+    s.finish()
+    return config
+
+
+def _leader(s: Section) -> LeaderConfig:
+    config = LeaderConfig(
+        enabled=s.boolean("enabled", False),
+        speed_m_s=s.number("speed_m_s", 0.3, lo=0, lo_open=True),
+        waypoints=s.string("waypoints", "random", choices=("random", "mission")),
+        random_count=s.number("random_count", 4, lo=1, hi=100, integer=True),
+        margin_m=s.number("margin_m", 1.0, lo=0),
+        accept_radius_m=s.number("accept_radius_m", 0.3, lo=0, lo_open=True),
+        timeout_s=s.number("timeout_s", 0.5, lo=0, lo_open=True),
+    )
+    s.finish()
+    return config
+
+
+def _events(s: Section) -> Events:
+    failure = s.raw("leader_failure_s", None)
+    if failure is not None:
+        failure = s.vector("leader_failure_s", 2, lo=0)
+        if failure[0] > failure[1]:
+            raise s.error("leader_failure_s", f"must be [earliest, latest], got {list(failure)}")
+    events = Events(leader_failure_s=failure)
+    s.finish()
+    return events
+
+
+def _rewards(s: Section):
+    from .rewards import RewardTable  # late: rewards imports the world, which imports this module
+
+    return RewardTable.from_section(s)
+
+
 def _check_fits(scenario: Scenario, top: Section) -> None:
     """Cross-field checks: everything placed inside the arena."""
     half_x, half_y = scenario.arena.size_m[0] / 2, scenario.arena.size_m[1] / 2
@@ -345,6 +451,12 @@ def _check_fits(scenario: Scenario, top: Section) -> None:
         raise ConfigError(top.source, "swarm.spawn", "spawn region reaches outside the arena")
     if spawn.altitude_m >= scenario.arena.height_m:
         raise ConfigError(top.source, "swarm.spawn.altitude_m", "must be below arena.height_m")
+    if scenario.events.leader_failure_s is not None and not scenario.leader.enabled:
+        raise ConfigError(top.source, "events.leader_failure_s", "a leader failure needs leader.enabled: true")
+    if scenario.events.leader_failure_s is not None and scenario.events.leader_failure_s[1] >= scenario.episode_s:
+        raise ConfigError(top.source, "events.leader_failure_s", "must fall inside the episode (episode_s)")
+    if scenario.leader.enabled and scenario.leader.waypoints == "mission" and not scenario.mission.waypoints_m:
+        raise ConfigError(top.source, "leader.waypoints", "'mission' needs mission.waypoints_m")
     for i, (x, y, z) in enumerate(scenario.mission.waypoints_m):
         if abs(x) > half_x or abs(y) > half_y or not 0 < z < scenario.arena.height_m:
             raise ConfigError(top.source, f"mission.waypoints_m[{i}]", f"waypoint {[x, y, z]} is outside the arena")

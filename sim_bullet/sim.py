@@ -18,7 +18,7 @@ from flightstack.profile import VehicleProfile, load_profile
 from .dynamics import AeroSwitches, DynamicsModel
 from .geometry import AreaLayout, FlightRecord
 from .raycast import add_drone_hits, ray_batch
-from .scenario import Scenario, load_scenario
+from .scenario import Scenario, load_scenario, with_overrides
 from .sensors import PoseFix, SensorSuite
 from .world import DRONE, GROUND, KIND_NAMES, NONE, World
 
@@ -59,7 +59,10 @@ class SwarmSim:
         seed: int | None = None,
         **overrides,
     ) -> None:
-        self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario, **overrides)
+        if isinstance(scenario, Scenario):
+            self.scenario = with_overrides(scenario, **overrides)
+        else:
+            self.scenario = load_scenario(scenario, **overrides)
         self.profile = profile or load_profile(self.scenario.profile)
         sc = self.scenario
         self.areas = sc.areas

@@ -21,3 +21,4 @@ swarm:
 mission:
   waypoints_m: [[-1.6, 0.0, 1.0], [1.6, 0.0, 1.0], [3.6, 0.0, 1.0]]
   speed_m_s: 0.5
+leader: {enabled: true, speed_m_s: 0.25, waypoints: mission}

@@ -20,3 +20,4 @@ swarm:
 mission:
   waypoints_m: [[0.0, 0.0, 1.0], [4.0, 0.0, 1.0]]
   speed_m_s: 0.5
+leader: {enabled: true, speed_m_s: 0.25, waypoints: mission}

@@ -1,0 +1,240 @@
+"""The classical baseline every results table carries: flocking with potential fields, on the observation.
+
+Reynolds' three rules in Olfati-Saber's pairwise form, plus potential-field repulsion from obstacles and
+the geofence and an attraction to the leader. It reads exactly what a learned policy reads (one observation
+vector per drone, decoded by `flightstack.observation.decode`) and answers in the policy's action space, so
+it runs through the same environment, action mapping and metrics, and a table row "baseline" differs from
+a row "PPO" only in the function from observation to action.
+
+Per drone, in its heading frame (every vector of the observation is in that frame), the velocity setpoint is
+the sum of
+- a pair term along each filled neighbour slot: attraction beyond the desired spacing, proportional to the
+  excess and averaged over the neighbours (cohesion: a pull towards the group, not one pull per
+  neighbour), and repulsion inside it that grows like 1/(d - too_close) and is summed (separation: two
+  crowding neighbours are twice the danger). It is zero exactly at the desired spacing;
+- alignment: a share of the neighbours' mean velocity (own velocity plus their mean relative velocity);
+  a velocity setpoint has no memory of its own, so matching the neighbours has to name their velocity;
+- obstacle repulsion: every ray shorter than the margin pushes opposite to its direction, with the same
+  1/range growth, averaged over the rays that see something close so that the push does not depend on
+  the ray count and walls on both sides of an alley cancel;
+- geofence repulsion from the four sides, in world axes, rotated into the heading frame;
+- for a follower that knows a leader: attraction to within a standoff distance of the leader, and a
+  feed-forward velocity towards the leader's next waypoint, fading in the last metres;
+then limited to the speed limit and divided by the action's maximum speed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightstack.action import ActionSpec
+from flightstack.observation import ObservationSpec, decode
+from flightstack.zones import ZoneRadii
+
+# Distances in a 1/d term are floored at this fraction of the term's own range, so a contact gives a
+# large but finite push (which the speed limit then caps).
+_FLOOR_FRACTION = 0.05
+
+
+@dataclass(frozen=True)
+class FlockingGains:
+    """Gains and distances of the flocking baseline, defaults sized for Crazyflie-class drones.
+
+    The desired spacing and the too-close distance are not gains: they come from the scenario's zones
+    (`FlockingBaseline.from_zones` takes the middle of the good region), so the baseline aims at the
+    same region the reward pays for.
+    """
+
+    separation_gain_m_s: float = 0.4
+    """Repulsion from one neighbour halfway in from the desired spacing to too-close; it doubles two thirds
+    of the way in (0.25 m with the default zones), which is the speed limit, and grows without bound
+    below that, so a crowding neighbour always wins over cohesion, alignment and the leader."""
+    cohesion_gain_per_s: float = 0.8
+    """m/s of pull per metre the neighbours lie beyond the desired spacing (on average): a lone neighbour
+    at the edge of sensing (2 m) pulls with 1.24 m/s, past the speed limit, one in the good region's outer
+    half with at most 0.12 m/s, so the flock gathers quickly but settles softly."""
+    alignment_gain: float = 0.3
+    """Share of the neighbours' mean velocity added to the setpoint (dimensionless); below 1 so that a
+    flock without a leader slows down instead of drifting forever."""
+    obstacle_gain_m_s: float = 0.4
+    """Obstacle repulsion at half the margin (1/range growth, zero at the margin)."""
+    obstacle_margin_m: float = 0.3
+    """Rays shorter than this push: twice the too-close radius, leaving room for the drone's own size
+    (about 0.06 m to a propeller tip) and for braking from the speed limit. Must stay below the ray
+    range, where a ray reads "nothing seen"."""
+    boundary_gain_m_s: float = 0.4
+    """Geofence repulsion at half the margin, per side."""
+    boundary_margin_m: float = 0.3
+    """Distance to a geofence side below which it pushes (same reasoning as the obstacle margin); must stay
+    below the sensing radius, where the boundary block saturates."""
+    leader_gain_per_s: float = 0.8
+    """m/s of pull towards the leader per metre beyond the standoff."""
+    leader_standoff_m: float = 0.6
+    """Followers are pulled to within this distance of the leader: the seed's good region around the
+    leader ends here (r_out)."""
+    waypoint_gain_m_s: float = 0.3
+    """Feed-forward speed towards the leader's next waypoint, so followers move with the leader instead of
+    only chasing it (a leader flies at about 0.5 m/s; the pull supplies the rest)."""
+    waypoint_fade_m: float = 0.5
+    """Inside this distance of the waypoint the feed-forward falls linearly to zero."""
+    speed_limit_m_s: float = 0.8
+    """Horizontal speed limit of the setpoint (further limited by the action's maximum speed): leaves a
+    follower 0.3 m/s to catch up with a 0.5 m/s leader."""
+
+    def __post_init__(self) -> None:
+        for name, value in vars(self).items():
+            if not (np.isfinite(value) and value >= 0.0):
+                raise ValueError(f"FlockingGains.{name} must be finite and >= 0, got {value!r}")
+        for name in ("obstacle_margin_m", "boundary_margin_m", "waypoint_fade_m", "speed_limit_m_s"):
+            if getattr(self, name) <= 0.0:
+                raise ValueError(f"FlockingGains.{name} must be > 0, got {getattr(self, name)!r}")
+
+
+class FlockingBaseline:
+    """Observation (M, size) -> action (M, dims) float32 in [-1, 1], batched over any M drones."""
+
+    def __init__(
+        self,
+        obs_spec: ObservationSpec,
+        action_spec: ActionSpec,
+        desired_spacing_m: float,
+        too_close_m: float,
+        gains: FlockingGains = FlockingGains(),
+    ) -> None:
+        if not 0.0 < too_close_m < desired_spacing_m:
+            raise ValueError(
+                f"need 0 < too_close_m < desired_spacing_m, got too_close_m={too_close_m}, "
+                f"desired_spacing_m={desired_spacing_m}"
+            )
+        if not gains.obstacle_margin_m < obs_spec.ray_range_m:
+            raise ValueError(
+                f"obstacle_margin_m {gains.obstacle_margin_m} must be below the ray range {obs_spec.ray_range_m}"
+            )
+        if not gains.boundary_margin_m < obs_spec.sense_m:
+            raise ValueError(
+                f"boundary_margin_m {gains.boundary_margin_m} must be below the sensing radius {obs_spec.sense_m}"
+            )
+        if action_spec.dims != obs_spec.dims:
+            raise ValueError(f"action dims {action_spec.dims} differ from observation dims {obs_spec.dims}")
+        self.obs_spec = obs_spec
+        self.action_spec = action_spec
+        self.desired_spacing_m = float(desired_spacing_m)
+        self.too_close_m = float(too_close_m)
+        self.gains = gains
+        angles = 2.0 * np.pi * np.arange(obs_spec.rays) / max(obs_spec.rays, 1)
+        self._ray_directions = np.stack([np.cos(angles), np.sin(angles)], axis=1)  # (R, 2), heading frame
+
+    @classmethod
+    def from_zones(
+        cls,
+        obs_spec: ObservationSpec,
+        action_spec: ActionSpec,
+        zones: ZoneRadii,
+        gains: FlockingGains = FlockingGains(),
+    ) -> FlockingBaseline:
+        """Desired spacing in the middle of the good region, repulsion steepening towards too-close."""
+        desired = 0.5 * (zones.good_inner_m + zones.good_outer_m)
+        return cls(obs_spec, action_spec, desired, zones.too_close_m, gains)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=float)
+        if obs.ndim != 2:
+            raise ValueError(f"observations must have shape (M, size), got {obs.shape}")
+        blocks = decode(self.obs_spec, obs)
+        velocity = (
+            self._pairs(blocks)
+            + self._alignment(blocks)
+            + self._obstacles(blocks)
+            + self._boundary(blocks)
+            + self._leader(blocks)
+        )
+        return self._to_action(velocity)
+
+    def _neighbours(self, blocks: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Filled-slot mask (M, K), and relative positions (M, K, dims) m and velocities m/s, zero in
+        empty slots whatever they hold."""
+        spec = self.obs_spec
+        filled = blocks["neighbour_mask"] > 0.5
+        position = np.where(filled[..., None], blocks["neighbour_position"] * spec.sense_m, 0.0)
+        velocity = np.where(filled[..., None], blocks["neighbour_velocity"] * spec.max_speed_m_s, 0.0)
+        return filled, position, velocity
+
+    def _pairs(self, blocks: dict[str, np.ndarray]) -> np.ndarray:
+        gains = self.gains
+        filled, offset, _ = self._neighbours(blocks)
+        distance = np.linalg.norm(offset, axis=-1)
+        unit = offset / np.where(distance > 1e-9, distance, np.inf)[..., None]
+        span = self.desired_spacing_m - self.too_close_m
+        clearance = np.maximum(distance - self.too_close_m, _FLOOR_FRACTION * span)
+        repulsion = np.where(
+            distance < self.desired_spacing_m, gains.separation_gain_m_s * (span / clearance - 1.0), 0.0
+        )
+        count = np.maximum(filled.sum(axis=-1, keepdims=True), 1)
+        attraction = gains.cohesion_gain_per_s * np.maximum(distance - self.desired_spacing_m, 0.0) / count
+        magnitude = np.where(filled, attraction - repulsion, 0.0)
+        return np.einsum("mk,mkd->md", magnitude, unit)
+
+    def _alignment(self, blocks: dict[str, np.ndarray]) -> np.ndarray:
+        filled, _, relative = self._neighbours(blocks)
+        count = filled.sum(axis=-1)
+        own = blocks["own_velocity"] * self.obs_spec.max_speed_m_s
+        mean_neighbour = own + relative.sum(axis=1) / np.maximum(count, 1)[:, None]
+        return np.where((count > 0)[:, None], self.gains.alignment_gain * mean_neighbour, 0.0)
+
+    def _obstacles(self, blocks: dict[str, np.ndarray]) -> np.ndarray:
+        gains = self.gains
+        ranges = blocks["rays"] * self.obs_spec.ray_range_m
+        margin = gains.obstacle_margin_m
+        close = ranges < margin
+        strength = np.where(
+            close, gains.obstacle_gain_m_s * (margin / np.maximum(ranges, _FLOOR_FRACTION * margin) - 1.0), 0.0
+        )
+        count = np.maximum(close.sum(axis=-1, keepdims=True), 1)
+        push = -(strength / count) @ self._ray_directions
+        return self._planar(push)
+
+    def _boundary(self, blocks: dict[str, np.ndarray]) -> np.ndarray:
+        gains = self.gains
+        margin = gains.boundary_margin_m
+        distance = blocks["boundary"] * self.obs_spec.sense_m  # east, west, north, south sides
+        strength = np.where(
+            distance < margin,
+            gains.boundary_gain_m_s * (margin / np.maximum(distance, _FLOOR_FRACTION * margin) - 1.0),
+            0.0,
+        )
+        east, west, north, south = np.moveaxis(strength, -1, 0)
+        push_x, push_y = west - east, south - north  # world axes: away from the nearer sides
+        cos_yaw, sin_yaw = np.moveaxis(blocks["heading"], -1, 0)
+        heading_frame = np.stack([cos_yaw * push_x + sin_yaw * push_y, -sin_yaw * push_x + cos_yaw * push_y], axis=-1)
+        return self._planar(heading_frame)
+
+    def _leader(self, blocks: dict[str, np.ndarray]) -> np.ndarray:
+        gains = self.gains
+        sense_m = self.obs_spec.sense_m
+        to_leader = blocks["leader_vector"] * sense_m  # both saturate at the sensing radius
+        to_waypoint = blocks["waypoint_vector"] * sense_m
+        follows = (blocks["leader_known"] > 0.5) & (blocks["role"][..., 0] > 0.5)
+        distance = np.linalg.norm(to_leader, axis=-1, keepdims=True)
+        pull = gains.leader_gain_per_s * np.maximum(distance - gains.leader_standoff_m, 0.0)
+        pull_velocity = pull * to_leader / np.where(distance > 1e-9, distance, np.inf)
+        waypoint_distance = np.linalg.norm(to_waypoint, axis=-1, keepdims=True)
+        feed_forward = gains.waypoint_gain_m_s * to_waypoint / np.maximum(waypoint_distance, gains.waypoint_fade_m)
+        return np.where(follows[:, None], pull_velocity + feed_forward, 0.0)
+
+    def _planar(self, horizontal: np.ndarray) -> np.ndarray:
+        """(M, 2) horizontal vector as (M, dims): zero altitude component when dims is 3."""
+        if self.obs_spec.dims == 2:
+            return horizontal
+        return np.concatenate([horizontal, np.zeros_like(horizontal[:, :1])], axis=1)
+
+    def _to_action(self, velocity: np.ndarray) -> np.ndarray:
+        spec = self.action_spec
+        limit = min(self.gains.speed_limit_m_s, spec.max_speed_xy_m_s)
+        speed = np.linalg.norm(velocity[:, :2], axis=1, keepdims=True)
+        horizontal = velocity[:, :2] * np.minimum(1.0, limit / np.maximum(speed, 1e-12))
+        action = horizontal / spec.max_speed_xy_m_s
+        if spec.dims == 3:
+            action = np.concatenate([action, velocity[:, 2:3] / spec.max_speed_z_m_s], axis=1)
+        return np.clip(action, -1.0, 1.0).astype(np.float32)

@@ -1,0 +1,267 @@
+"""The seed's reward table and its per-step rewards, batched over G training areas of N drones.
+
+Zone terms (seed report IV-B, Unity `Drone_Agent.OnActionReceived`): each drone checks its own swarm
+members (not every drone it senses) once per step, and each of the four zone flags pays its reward once if
+any member lies in that zone (`flightstack.zones`). Swarmation pays once per addition to the drone's set
+(`flightstack.swarm`), with the rebound reward in one of two forms:
+
+- "report" (default, report IV-B: R_rebound = sum_i w_i R_swarm, w_i = 1): when drone i adds a drone,
+  every other alive member of i's set (after the addition) receives rebound_factor * R_swarm, and i
+  receives R_swarm.
+- "code" (the Unity code): the joiner itself receives R_swarm + R_swarm * rebound_factor * (size - 1),
+  size being its set size after the addition; nobody else receives anything.
+
+A collision pays its penalty once, on the step it happens, together with that step's other terms. The seed
+has no floor; a crash into the ground here counts like a boundary collision.
+
+The seed's extra shaping (`Drone_Agent.AddNetReward`, not in the report) is off by default; each term has
+its own switch. As in the seed, the alive bonus, drone proximity, sensed-count change and obstacle
+proximity terms are divided by (sensed drones + ray count) when that is positive; the lost penalty is
+added after that division, undivided.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from flightstack.config import ConfigError, Section
+from flightstack.swarm import JoinEvents, SwarmMembership
+from flightstack.zones import Zone, ZoneRadii, classify
+
+from .world import BOUNDARY, DRONE, GROUND, OBSTACLE
+
+REBOUND_FORMS = ("report", "code")
+
+# "<<" of the report's |R_ocp| << |R_iscp|, read as "at least this many times": the seed's own table has
+# |R_ocp| / |R_iscp| = 60 / 80, so a stricter reading would reject the seed's values.
+MUCH_LESS = 1.25
+
+# The seed's extra shaping constants (ananya183/Multi-Drone-RL, Assets/Scripts/Drone_Agent.cs, AddNetReward
+# and the functions it calls).
+ALIVE_BONUS = 0.1  # AddSurvivalReward: every step alive
+LOST_PENALTY = -1.0  # AddLostReward: no drone sensed
+SENSED_RISE_BONUS = 20.0  # current sensed count > previous
+SENSED_SHORTFALL_PENALTY = -0.1  # per drone the current sensed count is below the largest so far
+SWARM_SHORTFALL_PENALTY = -5.0  # own swarm set smaller than the largest sensed count so far
+DRONE_PROXIMITY_BONUS = 1.0  # AddDroneProximityReward: per sensed drone closer than r_out
+# AddObstacleProximityReward: per ray with range d < r_out, (1 / ratio) * (d / r_sense - ratio) with
+# ratio = r_out / r_sense, i.e. linear from 0 at r_out to -1 at d = 0.
+
+_COLLISION_COMPONENTS = {
+    DRONE: "intra_swarm_collision",
+    OBSTACLE: "obstacle_collision",
+    BOUNDARY: "boundary_collision",
+    GROUND: "ground_collision",
+}
+_ZONE_COMPONENTS = {
+    Zone.GOOD: "good_region",
+    Zone.SENSED: "sensing_zone",
+    Zone.BAD: "bad_region",
+    Zone.TOO_CLOSE: "too_close",
+}
+_SHAPING = ("alive_bonus", "lost_penalty", "sensed_count_change", "obstacle_proximity", "drone_proximity")
+_NORMALISED_SHAPING = ("alive_bonus", "sensed_count_change", "obstacle_proximity", "drone_proximity")
+REWARD_COMPONENTS = (
+    "swarmation",
+    "rebound",
+    "good_region",
+    "sensing_zone",
+    "bad_region",
+    "too_close",
+    "intra_swarm_collision",
+    "obstacle_collision",
+    "boundary_collision",
+    "ground_collision",
+    *_SHAPING,
+    "total",
+)
+
+
+class RewardTableError(ValueError):
+    """A reward table breaks the report's priorities; `broken` lists every broken rule."""
+
+    def __init__(self, broken: list[str]) -> None:
+        self.broken = tuple(broken)
+        super().__init__("reward table breaks: " + "; ".join(broken))
+
+
+@dataclass(frozen=True)
+class RewardTable:
+    """Reward values (seed report Fig. 5, Unity `Drone_Agent.cs`) and the shaping switches.
+
+    Every field is an optional key of a scenario's `rewards:` mapping, under the same name.
+    """
+
+    swarmation: float = 200.0  # R_swarm, paid to a drone for each drone it adds to its set
+    good_region: float = 40.0  # R_good: a member in (r_in, r_out]
+    sensing_zone: float = 10.0  # a member in (r_out, r_sense]
+    intra_swarm_collision: float = -80.0  # R_iscp: collision with another drone
+    obstacle_collision: float = -60.0  # R_ocp
+    boundary_collision: float = -60.0
+    ground_collision: float = -60.0  # not in the seed (no floor there): counts like a boundary
+    too_close: float = -30.0  # R_tooclose: a member closer than r_tooclose
+    bad_region: float = -10.0  # R_bad: a member in [r_tooclose, r_in]
+    rebound_factor: float = 0.5  # rr_factor
+    rebound_form: str = "report"  # "report" (others receive the rebound) or "code" (the joiner does)
+    alive_bonus: bool = False  # ALIVE_BONUS per step
+    lost_penalty: bool = False  # LOST_PENALTY when no drone is sensed
+    sensed_count_change: bool = False  # SENSED_RISE_BONUS, SENSED_SHORTFALL_PENALTY, SWARM_SHORTFALL_PENALTY
+    obstacle_proximity: bool = False  # per ray closer than r_out, linear 0 .. -1
+    drone_proximity: bool = False  # DRONE_PROXIMITY_BONUS per sensed drone closer than r_out
+
+    @classmethod
+    def from_section(cls, section: Section) -> RewardTable:
+        """Read a `rewards:` mapping (every key optional), reject unknown keys, and check the priorities."""
+        values = {}
+        for f in fields(cls):
+            if f.name == "rebound_form":
+                values[f.name] = section.string(f.name, f.default, choices=REBOUND_FORMS)
+            elif isinstance(f.default, bool):
+                values[f.name] = section.boolean(f.name, f.default)
+            else:
+                values[f.name] = section.number(f.name, f.default)
+        section.finish()
+        table = cls(**values)
+        try:
+            validate_priorities(table)
+        except RewardTableError as exc:
+            raise ConfigError(section.source, section.path or "rewards", str(exc)) from exc
+        return table
+
+
+def _value_fields(table: RewardTable) -> list[str]:
+    return [f.name for f in fields(table) if not isinstance(f.default, bool | str)]
+
+
+def _magnitude_rules(table: RewardTable) -> list[tuple[str, bool]]:
+    """(rule, holds) for each ordering of the report (IV-B, IV-C); the ground counts as a collision."""
+    a = {name: abs(getattr(table, name)) for name in _value_fields(table)}
+    collisions = tuple(_COLLISION_COMPONENTS.values())
+    rules = [(f"|swarmation| > |{c}|", a["swarmation"] > a[c]) for c in collisions]
+    rules += [(f"|{c}| > |good_region|", a[c] > a["good_region"]) for c in collisions]
+    rules += [
+        ("|bad_region| < |too_close|", a["bad_region"] < a["too_close"]),
+        ("|too_close| < |obstacle_collision|", a["too_close"] < a["obstacle_collision"]),
+        (
+            f"|obstacle_collision| * MUCH_LESS ({MUCH_LESS}) <= |intra_swarm_collision|",
+            a["obstacle_collision"] * MUCH_LESS <= a["intra_swarm_collision"],
+        ),
+        ("good_region > |bad_region|", table.good_region > a["bad_region"]),
+    ]
+    return rules
+
+
+def validate_priorities(table: RewardTable) -> None:
+    """Raise RewardTableError listing every broken rule: signs, the report's orderings, rebound settings."""
+    broken = []
+    values = {name: getattr(table, name) for name in _value_fields(table)}
+    not_finite = [
+        f"{name} must be a finite number, got {value!r}"
+        for name, value in values.items()
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value)
+    ]
+    if not_finite:
+        raise RewardTableError(not_finite)
+    for name in ("swarmation", "good_region", "sensing_zone"):
+        if not getattr(table, name) > 0:
+            broken.append(f"{name} must be > 0 (a reward), got {getattr(table, name)!r}")
+    for name in (*_COLLISION_COMPONENTS.values(), "too_close", "bad_region"):
+        if not getattr(table, name) < 0:
+            broken.append(f"{name} must be < 0 (a penalty), got {getattr(table, name)!r}")
+    for rule, holds in _magnitude_rules(table):
+        if not holds:
+            broken.append(rule)
+    if not 0 <= table.rebound_factor <= 1:
+        broken.append(f"rebound_factor must be in [0, 1], got {table.rebound_factor!r}")
+    if table.rebound_form not in REBOUND_FORMS:
+        broken.append(f"rebound_form must be one of {list(REBOUND_FORMS)}, got {table.rebound_form!r}")
+    for name in _SHAPING:
+        if not isinstance(getattr(table, name), bool):
+            broken.append(f"{name} must be true or false, got {getattr(table, name)!r}")
+    if broken:
+        raise RewardTableError(broken)
+
+
+def compute_rewards(
+    table: RewardTable,
+    radii: ZoneRadii,
+    *,
+    distance_m: np.ndarray,
+    alive: np.ndarray,
+    membership: SwarmMembership,
+    events: JoinEvents,
+    collision: np.ndarray,
+    sensed_prev: np.ndarray,
+    sensed_now: np.ndarray,
+    sensed_largest: np.ndarray,
+    rays_m: np.ndarray,
+    ray_range_m: float,
+) -> dict[str, np.ndarray]:
+    """Every reward component of one step, each (G, N) float64, keyed as REWARD_COMPONENTS.
+
+    distance_m: (G, N, N) true distances between drones (diagonal ignored).
+    alive: (G, N) alive at the start of the step; the others get all zeros.
+    membership, events: the swarm sets after this step's `update`, and what that update did.
+    collision: (G, N) this step's collision code (sim_bullet.world NONE .. DRONE).
+    sensed_prev, sensed_now, sensed_largest: (G, N) drones sensed last step, this step, largest so far.
+    rays_m: (G, N, R) obstacle ray ranges; a reading >= ray_range_m or not finite is no hit.
+    """
+    alive = np.asarray(alive, dtype=bool)
+    g, n = alive.shape
+    distance_m = np.asarray(distance_m, dtype=float)
+    rays_m = np.asarray(rays_m, dtype=float)
+    if distance_m.shape != (g, n, n) or rays_m.shape[:2] != (g, n) or rays_m.ndim != 3:
+        raise ValueError(
+            f"distance_m must be {(g, n, n)} and rays_m {(g, n)} + (rays,), got {distance_m.shape} and {rays_m.shape}"
+        )
+    others = alive[:, None, :] & ~np.eye(n, dtype=bool)
+    fellows = membership.member & others
+    out = {name: np.zeros((g, n)) for name in REWARD_COMPONENTS}
+
+    joined = np.asarray(events.joined, dtype=bool)
+    out["swarmation"] = joined * table.swarmation
+    if table.rebound_form == "report":
+        out["rebound"] = (joined[:, :, None] & fellows).sum(axis=1) * (table.rebound_factor * table.swarmation)
+    else:
+        out["rebound"] = joined * (table.swarmation * table.rebound_factor * fellows.sum(axis=2))
+
+    zone = classify(distance_m, radii)
+    for code, name in _ZONE_COMPONENTS.items():
+        out[name] = (fellows & (zone == code)).any(axis=2) * getattr(table, name)
+
+    collision = np.asarray(collision)
+    for code, name in _COLLISION_COMPONENTS.items():
+        out[name] = (collision == code) * getattr(table, name)
+
+    sensed_prev, sensed_now, sensed_largest = (np.asarray(a) for a in (sensed_prev, sensed_now, sensed_largest))
+    if table.alive_bonus:
+        out["alive_bonus"] = np.full((g, n), ALIVE_BONUS)
+    if table.lost_penalty:
+        out["lost_penalty"] = (sensed_now == 0) * LOST_PENALTY
+    if table.sensed_count_change:
+        out["sensed_count_change"] = (
+            (sensed_now > sensed_prev) * SENSED_RISE_BONUS
+            + np.where(sensed_now < sensed_largest, sensed_largest - sensed_now, 0) * SENSED_SHORTFALL_PENALTY
+            + (membership.sizes() < sensed_largest) * SWARM_SHORTFALL_PENALTY
+        )
+    if table.obstacle_proximity:
+        ratio = radii.good_outer_m / radii.sense_m
+        with np.errstate(invalid="ignore"):
+            near = np.isfinite(rays_m) & (rays_m < ray_range_m) & (rays_m < radii.good_outer_m)
+        out["obstacle_proximity"] = np.where(near, (1 / ratio) * (rays_m / radii.sense_m - ratio), 0.0).sum(axis=2)
+    if table.drone_proximity:
+        with np.errstate(invalid="ignore"):
+            close = others & (distance_m < radii.good_outer_m)
+        out["drone_proximity"] = close.sum(axis=2) * DRONE_PROXIMITY_BONUS
+    divisor = sensed_now + rays_m.shape[2]
+    for name in _NORMALISED_SHAPING:
+        out[name] = np.where(divisor > 0, out[name] / np.maximum(divisor, 1), out[name])
+
+    parts = REWARD_COMPONENTS[:-1]
+    for name in parts:
+        out[name] = np.where(alive, out[name], 0.0).astype(np.float64)
+    out["total"] = np.sum([out[name] for name in parts], axis=0)
+    return out

@@ -1,0 +1,95 @@
+"""Stable-Baselines3 `VecEnv` over every drone of every training area: one slot per drone.
+
+One shared network acts for all slots, each with its own observation (the report's centralised learning,
+decentralised execution). A crashed drone's slot reports `done` once, then waits with a zero observation
+and zero reward until its area's episode ends ("black death", as PettingZoo-to-SB3 wrappers do), so slots
+stay aligned with drones. Areas reset on their own when their episode ends. Each finished slot episode
+puts `{"episode": {"r", "l"}}` in its info, which SB3 logs as ep_rew_mean / ep_len_mean; finished area
+episodes add `episode_metrics` and each step's `reward_components` are available to callbacks.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from .env import SwarmEnvCore
+from .scenario import Scenario
+
+
+class SwarmVecEnv(VecEnv):
+    def __init__(self, scenario: Scenario | str | Path, seed: int | None = None, **overrides) -> None:
+        self.core = SwarmEnvCore(scenario, seed=seed, auto_reset=True, **overrides)
+        size, dims = self.core.obs_spec.size, self.core.action_spec.dims
+        observation_space = spaces.Box(-np.inf, np.inf, (size,), dtype=np.float32)
+        action_space = spaces.Box(-1.0, 1.0, (dims,), dtype=np.float32)
+        super().__init__(self.core.count, observation_space, action_space)
+        self._actions = np.zeros((self.core.count, dims))
+        self._returns = np.zeros(self.core.count)
+        self._lengths = np.zeros(self.core.count, dtype=np.int64)
+        self._in_episode = np.ones(self.core.count, dtype=bool)
+        self.last_reward_components: dict[str, np.ndarray] = {}
+        self.finished_episode_metrics: list[dict] = []
+
+    def reset(self) -> np.ndarray:
+        seeds = getattr(self, "_seeds", None) or [None]
+        obs = self.core.reset(seeds[0])
+        if hasattr(self, "_reset_seeds"):
+            self._reset_seeds()
+        self._returns[:] = 0.0
+        self._lengths[:] = 0
+        self._in_episode[:] = True
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions, dtype=np.float64).reshape(self.core.count, -1)
+
+    def step_wait(self):
+        obs, reward, terminated, truncated, info = self.core.step(self._actions)
+        reward = np.where(self._in_episode, reward, 0.0).astype(np.float32)
+        self._returns += reward
+        self._lengths += self._in_episode
+        done = (terminated | truncated) & self._in_episode
+        area_restarted = np.isin(np.arange(self.core.count) // self.core.n, info.finished_areas)
+        infos: list[dict] = [{} for _ in range(self.core.count)]
+        for i in np.flatnonzero(done).tolist():
+            infos[i]["episode"] = {"r": float(self._returns[i]), "l": int(self._lengths[i])}
+            infos[i]["TimeLimit.truncated"] = bool(truncated[i])
+            if info.terminal_observation is not None and area_restarted[i]:
+                infos[i]["terminal_observation"] = info.terminal_observation[i]
+            else:
+                infos[i]["terminal_observation"] = obs[i]
+        # A slot whose drone crashed waits, done once, until its area restarts.
+        waiting = ~self._in_episode & area_restarted
+        dones = done | waiting
+        self._in_episode &= ~done
+        self._in_episode |= area_restarted
+        self._returns[area_restarted | done] = 0.0
+        self._lengths[area_restarted | done] = 0
+        obs = np.where(self._in_episode[:, None], obs, 0.0).astype(np.float32)
+        self.last_reward_components = info.reward_components
+        self.finished_episode_metrics.extend(info.episode_metrics.values())
+        return obs, reward, dones, infos
+
+    def close(self) -> None:
+        self.core.close()
+
+    def get_attr(self, attr_name, indices=None):
+        return [getattr(self.core, attr_name) for _ in self._indices(indices)]
+
+    def set_attr(self, attr_name, value, indices=None) -> None:
+        setattr(self.core, attr_name, value)
+
+    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+        return [getattr(self.core, method_name)(*method_args, **method_kwargs) for _ in self._indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False for _ in self._indices(indices)]
+
+    def _indices(self, indices) -> list[int]:
+        if indices is None:
+            return list(range(self.num_envs))
+        return [indices] if isinstance(indices, int) else list(indices)

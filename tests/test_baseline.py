@@ -1,0 +1,256 @@
+"""The flocking baseline on hand-built situations, observed through `flightstack.observation` exactly as a
+policy would see them. Expected actions are worked out from the FlockingGains defaults (separation 0.4 m/s,
+cohesion 0.8 /s, obstacle and boundary 0.4 m/s with 0.3 m margins, leader 0.8 /s to 0.6 m, feed-forward
+0.3 m/s, limit 0.8 m/s), zones 0.15 / 0.3 / 0.6 / 2 m (desired spacing 0.45 m) and a 1 m/s action."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flightstack.action import ActionSpec, action_to_velocity
+from flightstack.observation import ObservationInputs, ObservationSpec, build_observations, decode
+from flightstack.zones import ZoneRadii
+from sim_bullet.baseline import FlockingBaseline, FlockingGains
+
+ZONES = ZoneRadii(too_close_m=0.15, good_inner_m=0.3, good_outer_m=0.6, sense_m=2.0)
+SPEC = ObservationSpec(neighbour_slots=3, rays=8, slot_policy="random-slots", sense_m=ZONES.sense_m)
+ACTION = ActionSpec()
+BASELINE = FlockingBaseline.from_zones(SPEC, ACTION, ZONES)
+FAR_FENCE = (-50.0, 50.0, -50.0, 50.0)  # geofence sides farther than sensing: boundary reads 1
+
+
+def observe(
+    positions,
+    velocities=None,
+    yaw=None,
+    rays_m=None,
+    leader: int = -1,
+    waypoint=(0.0, 0.0, 1.0),
+    geofence=FAR_FENCE,
+    spec: ObservationSpec = SPEC,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Observations (N, size) of one group of drones at these positions (N, 2 or 3), and their yaws (N,)."""
+    positions = np.asarray(positions, dtype=float)
+    drones = len(positions)
+    pos = np.zeros((1, drones, 3))
+    pos[0, :, : positions.shape[1]] = positions
+    if positions.shape[1] == 2:
+        pos[0, :, 2] = 1.0
+    vel = np.zeros((1, drones, 3))
+    if velocities is not None:
+        velocities = np.asarray(velocities, dtype=float)
+        vel[0, :, : velocities.shape[1]] = velocities
+    yaw_rad = np.zeros(drones) if yaw is None else np.broadcast_to(np.asarray(yaw, dtype=float), (drones,))
+    rays = np.full((1, drones, spec.rays), np.inf) if rays_m is None else np.asarray(rays_m, dtype=float)[None]
+    role = np.zeros((1, drones), dtype=int)
+    if leader >= 0:
+        role[0, leader] = 1
+    inputs = ObservationInputs(
+        pos_m=pos,
+        vel_m_s=vel,
+        yaw_rad=yaw_rad[None].copy(),
+        alive=np.ones((1, drones), dtype=bool),
+        rays_m=rays,
+        geofence_m=np.array([geofence], dtype=float),
+        sensed_counts=np.zeros((1, drones, 3), dtype=int),
+        leader=np.array([leader]),
+        leader_waypoint_m=np.array([waypoint], dtype=float),
+        role=role,
+    )
+    return build_observations(spec, inputs, np.random.default_rng(seed))[0], yaw_rad
+
+
+def test_desired_spacing_is_the_middle_of_the_good_region() -> None:
+    assert BASELINE.desired_spacing_m == pytest.approx(0.45)
+    assert BASELINE.too_close_m == 0.15
+    with pytest.raises(ValueError, match="too_close_m"):
+        FlockingBaseline(SPEC, ACTION, desired_spacing_m=0.1, too_close_m=0.15)
+    with pytest.raises(ValueError, match="separation_gain_m_s"):
+        FlockingGains(separation_gain_m_s=-1.0)
+    short_rays = ObservationSpec(neighbour_slots=3, rays=8, ray_range_m=0.3)  # a margin ray would read "nothing"
+    with pytest.raises(ValueError, match="obstacle_margin_m"):
+        FlockingBaseline.from_zones(short_rays, ACTION, ZONES)
+    with pytest.raises(ValueError, match="boundary_margin_m"):
+        FlockingBaseline.from_zones(SPEC, ACTION, ZONES, FlockingGains(boundary_margin_m=2.0))
+
+
+def test_drones_too_close_are_pushed_apart_more_steeply_as_they_close_in() -> None:
+    # 0.35 m apart: clearance 0.2 of 0.3 -> 0.4 * (0.3 / 0.2 - 1) = 0.2 m/s; at 0.30 m: 0.4 m/s; at 0.25 m:
+    # 0.8 m/s, the limit. Faster than linear: each 5 cm closer doubles the push.
+    for gap_m, push in ((0.35, 0.2), (0.30, 0.4), (0.25, 0.8)):
+        obs, _ = observe([[0.0, 0.0], [gap_m, 0.0]])
+        np.testing.assert_allclose(BASELINE(obs), [[-push, 0.0], [push, 0.0]], atol=1e-5)
+
+
+def test_drones_far_apart_are_pulled_together() -> None:
+    # 1.2 m apart: 0.8 /s * (1.2 - 0.45) m = 0.6 m/s towards each other, along the diagonal.
+    offset = 1.2 * np.array([0.6, 0.8])
+    obs, _ = observe([[0.0, 0.0], offset])
+    np.testing.assert_allclose(BASELINE(obs), [0.6 * np.array([0.6, 0.8]), -0.6 * np.array([0.6, 0.8])], atol=1e-5)
+
+
+def test_cohesion_is_averaged_and_separation_summed_over_neighbours() -> None:
+    # Two neighbours 1.2 m ahead on either side of the x axis pull with the mean of their pulls: 0.6 m/s
+    # times cos(angle) along x. Two neighbours 0.30 m away on both sides push 0.4 m/s each, and cancel.
+    half_angle = np.arctan2(0.3, 1.2)
+    spots = 1.2 * np.array([[np.cos(half_angle), np.sin(half_angle)], [np.cos(half_angle), -np.sin(half_angle)]])
+    obs, _ = observe([[0.0, 0.0], *spots])
+    np.testing.assert_allclose(BASELINE(obs)[0], [0.6 * np.cos(half_angle), 0.0], atol=1e-5)
+    obs, _ = observe([[0.0, 0.0], [0.0, 0.3], [0.3, 0.0]])
+    np.testing.assert_allclose(BASELINE(obs)[0], [-0.4, -0.4], atol=1e-5)
+
+
+def test_at_the_desired_spacing_the_pair_term_vanishes() -> None:
+    obs, _ = observe([[0.0, 0.0], [0.45, 0.0], [0.0, -0.45]])
+    np.testing.assert_allclose(BASELINE(obs)[0], [0.0, 0.0], atol=1e-5)
+    obs, _ = observe([[0.0, 0.0], [0.45 * np.cos(1.0), 0.45 * np.sin(1.0)]], yaw=0.7)
+    np.testing.assert_allclose(BASELINE(obs), np.zeros((2, 2)), atol=1e-5)
+
+
+def test_alignment_matches_a_share_of_the_neighbours_velocity() -> None:
+    # At the desired spacing, the neighbour flies 0.5 m/s north and this drone hovers: 0.3 * 0.5 m/s north.
+    obs, _ = observe([[0.0, 0.0], [0.45, 0.0]], velocities=[[0.0, 0.0], [0.0, 0.5]])
+    np.testing.assert_allclose(BASELINE(obs)[0], [0.0, 0.15], atol=1e-5)
+    # The drone flying north is told its neighbour's velocity, times 0.3: zero, slow down.
+    np.testing.assert_allclose(BASELINE(obs)[1], [0.0, 0.0], atol=1e-5)
+
+
+def test_an_obstacle_ray_close_in_front_pushes_backwards() -> None:
+    rays = np.full((1, SPEC.rays), np.inf)
+    rays[0, 0] = 0.1  # ray 0 is forward: 0.4 * (0.3 / 0.1 - 1) = 0.8 m/s back
+    for yaw in (0.0, 2.0):
+        obs, yaws = observe([[0.0, 0.0]], yaw=yaw, rays_m=rays)
+        action = BASELINE(obs)
+        np.testing.assert_allclose(action, [[-0.8, 0.0]], atol=1e-5)
+        world = action_to_velocity(ACTION, action, yaws)
+        np.testing.assert_allclose(world[0, :2], [-0.8 * np.cos(yaw), -0.8 * np.sin(yaw)], atol=1e-5)
+    rays[0, 0] = 0.2  # farther: 0.4 * (1.5 - 1) = 0.2 m/s; beyond the margin nothing
+    np.testing.assert_allclose(BASELINE(observe([[0.0, 0.0]], rays_m=rays)[0]), [[-0.2, 0.0]], atol=1e-5)
+    rays[0, 0] = 0.35
+    np.testing.assert_allclose(BASELINE(observe([[0.0, 0.0]], rays_m=rays)[0]), [[0.0, 0.0]], atol=1e-6)
+
+
+def test_walls_on_both_sides_of_an_alley_cancel_and_a_corner_pushes_out_of_it() -> None:
+    rays = np.full((1, SPEC.rays), np.inf)
+    rays[0, [2, 6]] = 0.2  # left and right (90 and 270 degrees) at the same range
+    np.testing.assert_allclose(BASELINE(observe([[0.0, 0.0]], rays_m=rays)[0]), [[0.0, 0.0]], atol=1e-6)
+    rays[0, 6] = np.inf
+    rays[0, 0] = 0.2  # front and left: back and to the right, each half of 0.2 m/s (mean over the two rays)
+    np.testing.assert_allclose(BASELINE(observe([[0.0, 0.0]], rays_m=rays)[0]), [[-0.1, -0.1]], atol=1e-5)
+
+
+def test_the_geofence_pushes_inwards_in_world_axes_whatever_the_heading() -> None:
+    fence = (-1.0, 1.0, -1.0, 1.0)
+    for yaw in (0.0, np.pi / 2, 2.5):
+        # 0.1 m from the east side: 0.4 * (0.3 / 0.1 - 1) = 0.8 m/s west.
+        obs, yaws = observe([[0.9, 0.0]], yaw=yaw, geofence=fence)
+        world = action_to_velocity(ACTION, BASELINE(obs), yaws)
+        np.testing.assert_allclose(world[0, :2], [-0.8, 0.0], atol=1e-5)
+        # In the south-west corner, 0.2 m from both sides: 0.2 m/s north and 0.2 m/s east.
+        obs, yaws = observe([[-0.8, -0.8]], yaw=yaw, geofence=fence)
+        world = action_to_velocity(ACTION, BASELINE(obs), yaws)
+        np.testing.assert_allclose(world[0, :2], [0.2, 0.2], atol=1e-5)
+
+
+def test_a_follower_far_from_the_leader_moves_towards_it() -> None:
+    # Leader 3 m away (beyond sensing: not a neighbour, its vector saturates at 2 m): pull 0.8 * (2 - 0.6)
+    # plus feed-forward 0.3 towards its waypoint (at the leader), over the 0.8 m/s limit.
+    direction = np.array([0.8, -0.6])
+    obs, _ = observe([[0.0, 0.0], 3.0 * direction], leader=1, waypoint=(2.4, -1.8, 1.0))
+    action = BASELINE(obs)
+    np.testing.assert_allclose(action[0], 0.8 * direction, atol=1e-5)
+    # The leader itself knows no leader: its (overridden) action has no leader term, and a follower
+    # without a known leader has none either.
+    np.testing.assert_allclose(action[1], [0.0, 0.0], atol=1e-6)
+    obs, _ = observe([[0.0, 0.0], 3.0 * direction], leader=-1)
+    np.testing.assert_allclose(BASELINE(obs), np.zeros((2, 2)), atol=1e-6)
+    # Hand-edited: the same leader vector with the flag cleared, or read by a drone whose role is leader.
+    obs, _ = observe([[0.0, 0.0], 3.0 * direction], leader=1, waypoint=(2.4, -1.8, 1.0))
+    unknown, as_leader = obs[:1].copy(), obs[:1].copy()
+    decode(SPEC, unknown)["leader_known"][...] = 0.0  # decode's blocks are views: this writes `unknown`
+    decode(SPEC, as_leader)["role"][...] = [0.0, 1.0]
+    np.testing.assert_allclose(BASELINE(unknown), [[0.0, 0.0]], atol=1e-6)
+    np.testing.assert_allclose(BASELINE(as_leader), [[0.0, 0.0]], atol=1e-6)
+
+
+def test_within_the_standoff_a_follower_only_feeds_forward_towards_the_waypoint() -> None:
+    # Leader 0.45 m away (desired spacing, inside the 0.6 m standoff), waypoint 2 m north of the follower
+    # and 0.25 m north: feed-forward 0.3 m/s north, and 0.3 * 0.25 / 0.5 = 0.15 m/s in the fade.
+    obs, _ = observe([[0.0, 0.0], [0.45, 0.0]], leader=1, waypoint=(0.0, 2.0, 1.0))
+    np.testing.assert_allclose(BASELINE(obs)[0], [0.0, 0.3], atol=1e-5)
+    obs, _ = observe([[0.0, 0.0], [0.45, 0.0]], leader=1, waypoint=(0.0, 0.25, 1.0))
+    np.testing.assert_allclose(BASELINE(obs)[0], [0.0, 0.15], atol=1e-5)
+
+
+def test_empty_slots_contribute_nothing_whatever_they_hold() -> None:
+    obs, _ = observe([[0.0, 0.0], [0.3, 0.0]], velocities=[[0.1, 0.0], [0.0, 0.2]])
+    expected = BASELINE(obs)
+    blocks = decode(SPEC, obs)  # views into obs: writing them writes the observation
+    empty = blocks["neighbour_mask"] < 0.5
+    assert empty.sum() == 4  # two drones, one neighbour each in three slots
+    rng = np.random.default_rng(5)
+    blocks["neighbour_position"][empty] = rng.uniform(-1.0, 1.0, (4, 2))
+    blocks["neighbour_velocity"][empty] = rng.uniform(-1.0, 1.0, (4, 2))
+    np.testing.assert_array_equal(BASELINE(obs), expected)
+    blocks["neighbour_position"][empty] = np.nan  # an onboard assembler may mark unknowns so
+    blocks["neighbour_velocity"][empty] = np.nan
+    np.testing.assert_array_equal(BASELINE(obs), expected)
+    lone, _ = observe([[0.0, 0.0]])
+    blocks = decode(SPEC, lone)
+    blocks["neighbour_position"][...] = 0.05  # garbage at 0.1 m in every (empty) slot
+    np.testing.assert_array_equal(BASELINE(lone), [[0.0, 0.0]])
+
+
+def test_actions_are_float32_in_range_for_any_observation() -> None:
+    rng = np.random.default_rng(0)
+    for dims, max_speed in ((2, 1.0), (3, 0.5)):
+        spec = ObservationSpec(neighbour_slots=5, rays=12, dims=dims)
+        baseline = FlockingBaseline.from_zones(spec, ActionSpec(dims=dims, max_speed_xy_m_s=max_speed), ZONES)
+        obs = rng.uniform(-1.0, 1.0, (2000, spec.size))
+        blocks = decode(spec, obs)
+        for name in ("neighbour_mask", "leader_known", "role"):
+            blocks[name][...] = rng.integers(0, 2, blocks[name].shape)
+        blocks["rays"][...] = rng.uniform(0.0, 1.0, blocks["rays"].shape) ** 4  # many close, some zero
+        blocks["boundary"][...] = rng.uniform(0.0, 1.0, blocks["boundary"].shape) ** 4
+        blocks["rays"][:50] = 0.0
+        blocks["neighbour_position"][:50] = 0.0  # contact: neighbours at zero distance
+        action = baseline(obs)
+        assert action.dtype == np.float32 and action.shape == (2000, dims)
+        assert np.isfinite(action).all() and np.abs(action).max() <= 1.0
+        # The horizontal speed limit is 0.8 m/s or the action's maximum speed, whichever is lower, and the
+        # random pile reaches it somewhere.
+        speed = np.linalg.norm(action[:, :2], axis=1) * max_speed
+        assert speed.max() == pytest.approx(min(0.8, max_speed), rel=1e-6)
+
+
+def test_the_world_velocity_does_not_depend_on_the_headings() -> None:
+    # A group near the geofence's north-east corner, with a leader, walls seen by rays and velocities:
+    # everything the baseline reads. Turning every drone by a multiple of the ray spacing turns its
+    # observation (rays rotate by whole indices) and must leave its world velocity unchanged.
+    positions = np.array([[0.6, 0.5], [0.95, 0.75], [0.2, 0.1], [0.55, 0.25], [-0.9, 0.6]])
+    velocities = np.array([[0.1, 0.0], [-0.2, 0.1], [0.0, 0.3], [0.4, -0.1], [0.0, 0.0]])
+    rays_world = np.full((5, SPEC.rays), np.inf)  # ray r of a drone with yaw 0 looks at 2 pi r / R
+    rays_world[0, [1, 2]] = [0.12, 0.25]
+    rays_world[3, 5] = 0.18
+    fence = (-1.0, 1.1, -1.0, 0.9)
+    args = {"velocities": velocities, "leader": 4, "waypoint": (1.5, -0.5, 1.0), "geofence": fence}
+    obs, yaws = observe(positions, rays_m=rays_world, **args, seed=1)
+    reference = action_to_velocity(ACTION, BASELINE(obs), yaws)
+    assert np.abs(reference[:4]).max() > 0.1  # the followers do move
+    turns = np.array([1, 3, 6, 2, 7])  # in units of the ray spacing
+    rays_body = np.stack([np.roll(row, -k) for row, k in zip(rays_world, turns, strict=True)])
+    obs, yaws = observe(positions, yaw=2.0 * np.pi * turns / SPEC.rays, rays_m=rays_body, **args, seed=2)
+    np.testing.assert_allclose(action_to_velocity(ACTION, BASELINE(obs), yaws), reference, atol=1e-5)
+
+
+def test_with_altitude_a_neighbour_right_above_pushes_down() -> None:
+    spec = ObservationSpec(neighbour_slots=2, rays=4, dims=3, slot_policy="nearest-first")
+    action_spec = ActionSpec(dims=3)
+    baseline = FlockingBaseline.from_zones(spec, action_spec, ZONES)
+    obs, _ = observe([[0.0, 0.0, 1.0], [0.0, 0.0, 1.3]], spec=spec)
+    # 0.3 m below: 0.4 m/s down, i.e. 0.8 of the 0.5 m/s vertical range; the one above goes up.
+    np.testing.assert_allclose(baseline(obs), [[0.0, 0.0, -0.8], [0.0, 0.0, 0.8]], atol=1e-5)
+    with pytest.raises(ValueError, match="dims"):
+        FlockingBaseline.from_zones(spec, ActionSpec(dims=2), ZONES)
