@@ -19,7 +19,7 @@ the sum of
   the ray count and walls on both sides of an alley cancel;
 - geofence repulsion from the four sides, in world axes, rotated into the heading frame;
 - for a follower that knows a leader: attraction to within a standoff distance of the leader, and a
-  feed-forward velocity towards the leader's next waypoint, fading in the last metres;
+  feed-forward velocity along the leader's course to its next waypoint, fading as the leader arrives;
 then limited to the speed limit and divided by the action's maximum speed.
 """
 
@@ -58,12 +58,12 @@ class FlockingGains:
     alignment_gain: float = 0.3
     """Share of the neighbours' mean velocity added to the setpoint (dimensionless); below 1 so that a
     flock without a leader slows down instead of drifting forever."""
-    obstacle_gain_m_s: float = 0.4
+    obstacle_gain_m_s: float = 0.5
     """Obstacle repulsion at half the margin (1/range growth, zero at the margin)."""
-    obstacle_margin_m: float = 0.3
-    """Rays shorter than this push: twice the too-close radius, leaving room for the drone's own size
-    (about 0.06 m to a propeller tip) and for braking from the speed limit. Must stay below the ray
-    range, where a ray reads "nothing seen"."""
+    obstacle_margin_m: float = 0.5
+    """Rays shorter than this push: the drone's own size (about 0.065 m to a propeller tip) plus the
+    distance to brake from the speed limit with margin. Must stay below the ray range, where a ray reads
+    "nothing seen"."""
     boundary_gain_m_s: float = 0.4
     """Geofence repulsion at half the margin, per side."""
     boundary_margin_m: float = 0.3
@@ -75,10 +75,13 @@ class FlockingGains:
     """Followers are pulled to within this distance of the leader: the seed's good region around the
     leader ends here (r_out)."""
     waypoint_gain_m_s: float = 0.3
-    """Feed-forward speed towards the leader's next waypoint, so followers move with the leader instead of
-    only chasing it (a leader flies at about 0.5 m/s; the pull supplies the rest)."""
+    """Feed-forward speed along the leader's course (from the leader to its next waypoint), so followers
+    move with the leader instead of only chasing it; the pull supplies the rest."""
     waypoint_fade_m: float = 0.5
-    """Inside this distance of the waypoint the feed-forward falls linearly to zero."""
+    """When the leader is within this distance of its waypoint the feed-forward falls linearly to zero."""
+    rendezvous_gain_per_s: float = 0.25
+    """Without a leader, m/s of pull per metre towards the geofence's centre (estimated from the boundary
+    block): groups that cannot sense each other meet there instead of forming separate flocks."""
     speed_limit_m_s: float = 0.8
     """Horizontal speed limit of the setpoint (further limited by the action's maximum speed): leaves a
     follower 0.3 m/s to catch up with a 0.5 m/s leader."""
@@ -149,6 +152,7 @@ class FlockingBaseline:
             + self._obstacles(blocks)
             + self._boundary(blocks)
             + self._leader(blocks)
+            + self._rendezvous(blocks)
         )
         return self._to_action(velocity)
 
@@ -219,9 +223,24 @@ class FlockingBaseline:
         distance = np.linalg.norm(to_leader, axis=-1, keepdims=True)
         pull = gains.leader_gain_per_s * np.maximum(distance - gains.leader_standoff_m, 0.0)
         pull_velocity = pull * to_leader / np.where(distance > 1e-9, distance, np.inf)
-        waypoint_distance = np.linalg.norm(to_waypoint, axis=-1, keepdims=True)
-        feed_forward = gains.waypoint_gain_m_s * to_waypoint / np.maximum(waypoint_distance, gains.waypoint_fade_m)
+        # Feed-forward along the leader's own course (leader to its waypoint), the same for every follower,
+        # so followers fly parallel to the leader instead of converging on its waypoint.
+        course = to_waypoint - to_leader
+        course_length = np.linalg.norm(course, axis=-1, keepdims=True)
+        feed_forward = gains.waypoint_gain_m_s * course / np.maximum(course_length, gains.waypoint_fade_m)
         return np.where(follows[:, None], pull_velocity + feed_forward, 0.0)
+
+    def _rendezvous(self, blocks: dict[str, np.ndarray]) -> np.ndarray:
+        """Towards the geofence centre, half the east-west and north-south distance differences (world),
+        for drones that follow no leader."""
+        east, west, north, south = np.moveaxis(blocks["boundary"] * self.obs_spec.sense_m, -1, 0)
+        world = 0.5 * np.stack([east - west, north - south], axis=-1) * self.gains.rendezvous_gain_per_s
+        cos_yaw, sin_yaw = np.moveaxis(blocks["heading"], -1, 0)
+        heading_frame = np.stack(
+            [cos_yaw * world[:, 0] + sin_yaw * world[:, 1], -sin_yaw * world[:, 0] + cos_yaw * world[:, 1]], axis=-1
+        )
+        leaderless = blocks["leader_known"] < 0.5
+        return self._planar(np.where(leaderless[:, None], heading_frame, 0.0))
 
     def _planar(self, horizontal: np.ndarray) -> np.ndarray:
         """(M, 2) horizontal vector as (M, dims): zero altitude component when dims is 3."""

@@ -205,6 +205,7 @@ class SwarmEnvCore:
             distance_m=distance,
             collision=result.collision.reshape(G, N),
             crashed=result.crashed.reshape(G, N),
+            excused=~sim.motors_on.reshape(G, N),
             leader=self.leader,
             rewards=rewards,
             time_s=self.tick * self.tick_s,

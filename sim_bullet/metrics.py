@@ -96,12 +96,15 @@ class EpisodeTracker:
         distance_m: np.ndarray,
         collision: np.ndarray,
         crashed: np.ndarray,
+        excused: np.ndarray,
         leader: np.ndarray,
         rewards: dict[str, np.ndarray],
         time_s: np.ndarray,
     ) -> None:
         """One tick of every area. Arrays are grouped: pos (G,N,3), alive (G,N) after the step, distance
-        (G,N,N), collision/crashed (G,N) of this step, leader (G,), rewards {name: (G,N)}, time_s (G,)."""
+        (G,N,N), collision/crashed (G,N) of this step, excused (G,N) drones whose loss is a scripted event
+        (the failed leader) and not counted as lost, leader (G,), rewards {name: (G,N)}, time_s (G,)."""
+        crashed = crashed & ~excused
         formed = in_formation(distance_m, alive, self.radii)
         zones = classify(distance_m, self.radii)
         both = pairs_alive(alive)

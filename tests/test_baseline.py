@@ -16,7 +16,9 @@ from sim_bullet.baseline import FlockingBaseline, FlockingGains
 ZONES = ZoneRadii(too_close_m=0.15, good_inner_m=0.3, good_outer_m=0.6, sense_m=2.0)
 SPEC = ObservationSpec(neighbour_slots=3, rays=8, slot_policy="random-slots", sense_m=ZONES.sense_m)
 ACTION = ActionSpec()
-BASELINE = FlockingBaseline.from_zones(SPEC, ACTION, ZONES)
+# The hand-computed numbers below use these gains; the rendezvous term is tested on its own.
+GAINS = FlockingGains(obstacle_gain_m_s=0.4, obstacle_margin_m=0.3, rendezvous_gain_per_s=0.0)
+BASELINE = FlockingBaseline.from_zones(SPEC, ACTION, ZONES, GAINS)
 FAR_FENCE = (-50.0, 50.0, -50.0, 50.0)  # geofence sides farther than sensing: boundary reads 1
 
 
@@ -175,13 +177,28 @@ def test_a_follower_far_from_the_leader_moves_towards_it() -> None:
     np.testing.assert_allclose(BASELINE(as_leader), [[0.0, 0.0]], atol=1e-6)
 
 
-def test_within_the_standoff_a_follower_only_feeds_forward_towards_the_waypoint() -> None:
-    # Leader 0.45 m away (desired spacing, inside the 0.6 m standoff), waypoint 2 m north of the follower
-    # and 0.25 m north: feed-forward 0.3 m/s north, and 0.3 * 0.25 / 0.5 = 0.15 m/s in the fade.
+def test_within_the_standoff_a_follower_only_feeds_forward_along_the_leader_course() -> None:
+    # Leader 0.45 m east (desired spacing, inside the 0.6 m standoff), its waypoint 2 m north of the
+    # follower: feed-forward 0.3 m/s along the leader's course (waypoint minus leader), the same for every
+    # follower; when the leader is within the 0.5 m fade of its waypoint the speed falls linearly.
     obs, _ = observe([[0.0, 0.0], [0.45, 0.0]], leader=1, waypoint=(0.0, 2.0, 1.0))
-    np.testing.assert_allclose(BASELINE(obs)[0], [0.0, 0.3], atol=1e-5)
-    obs, _ = observe([[0.0, 0.0], [0.45, 0.0]], leader=1, waypoint=(0.0, 0.25, 1.0))
-    np.testing.assert_allclose(BASELINE(obs)[0], [0.0, 0.15], atol=1e-5)
+    course = np.array([-0.45, 2.0])
+    np.testing.assert_allclose(BASELINE(obs)[0], 0.3 * course / np.linalg.norm(course), atol=1e-5)
+    obs, _ = observe([[0.0, 0.0], [0.45, 0.0]], leader=1, waypoint=(0.45, 0.25, 1.0))
+    np.testing.assert_allclose(BASELINE(obs)[0], [0.0, 0.3 * 0.25 / 0.5], atol=1e-5)
+
+
+def test_without_a_leader_drones_are_drawn_towards_the_geofence_centre() -> None:
+    """Groups out of each other's sensing range meet at the centre; a follower of a leader is not drawn."""
+    baseline = FlockingBaseline.from_zones(SPEC, ACTION, ZONES, FlockingGains(rendezvous_gain_per_s=0.25))
+    fence = (-1.5, 1.5, -1.5, 1.5)  # 3 m square: every side within sensing, none within the margin
+    lone, _ = observe([[-0.5, 0.4]], geofence=fence)
+    world = action_to_velocity(ACTION, baseline(lone), np.zeros(1))
+    assert world[0, 0] > 0 and world[0, 1] < 0  # towards the centre, from the west-north quadrant
+    obs, _ = observe([[-0.5, 0.4], [-0.05, 0.4]], leader=1, waypoint=(-0.05, 0.4, 1.0), geofence=fence)
+    follower = baseline(obs)[0]
+    reference = BASELINE(obs)[0]
+    np.testing.assert_allclose(follower, reference, atol=1e-6)
 
 
 def test_empty_slots_contribute_nothing_whatever_they_hold() -> None:

@@ -4,7 +4,7 @@ description: >
   silence, elect a new leader among the connected swarm, which inherits the remaining waypoints.
 seed: 0
 areas: 1
-episode_s: 50.0
+episode_s: 60.0
 physics: {rate_hz: 240, policy_rate_hz: 48, ground_effect: true, drag: true, downwash: true}
 sensors: {noise: true, rays: true, ray_max_range_m: 2.0}
 arena:
@@ -15,5 +15,5 @@ swarm:
   drones: 6
   spawn: {center_m: [0.0, 0.0], size_m: [2.0, 2.0], altitude_m: 1.0, min_separation_m: 0.45}
   zones: {too_close_m: 0.15, good_inner_m: 0.3, good_outer_m: 0.6, sense_m: 2.0}
-leader: {enabled: true, speed_m_s: 0.25, waypoints: random, random_count: 4, margin_m: 1.2, timeout_s: 0.5}
+leader: {enabled: true, speed_m_s: 0.3, waypoints: random, random_count: 3, margin_m: 1.2, timeout_s: 0.5}
 events: {leader_failure_s: [8.0, 20.0]}

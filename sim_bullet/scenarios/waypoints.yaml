@@ -15,4 +15,4 @@ swarm:
   drones: 6
   spawn: {center_m: [0.0, 0.0], size_m: [2.0, 2.0], altitude_m: 1.0, min_separation_m: 0.45}
   zones: {too_close_m: 0.15, good_inner_m: 0.3, good_outer_m: 0.6, sense_m: 2.0}
-leader: {enabled: true, speed_m_s: 0.25, waypoints: random, random_count: 4, margin_m: 1.2}
+leader: {enabled: true, speed_m_s: 0.3, waypoints: random, random_count: 3, margin_m: 1.2}
