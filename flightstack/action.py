@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import math
 import operator
-from dataclasses import dataclass, fields
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
+
+from .specs import number_text, spec_from_metadata
 
 ACTION_VERSION = "swarm-act-v1"
 METADATA_PREFIX = "action."
@@ -21,12 +22,6 @@ _FLOAT_FIELDS = ("max_speed_xy_m_s", "max_speed_z_m_s")
 
 class ActionSpecError(ValueError):
     """An action spec or its metadata is malformed: the message names the field."""
-
-
-def _number_text(value: float) -> str:
-    """Shortest text that reads back as exactly `value` ("1" for 1.0, "0.5" for 0.5)."""
-    text = repr(float(value))
-    return text[:-2] if text.endswith(".0") else text
 
 
 @dataclass(frozen=True)
@@ -67,8 +62,7 @@ class ActionSpec:
     def spec_id(self) -> str:
         """Changes whenever the meaning of an action value changes; numbers are written exactly."""
         return (
-            f"{ACTION_VERSION}/D{self.dims}/xy{_number_text(self.max_speed_xy_m_s)}"
-            f"/z{_number_text(self.max_speed_z_m_s)}"
+            f"{ACTION_VERSION}/D{self.dims}/xy{number_text(self.max_speed_xy_m_s)}/z{number_text(self.max_speed_z_m_s)}"
         )
 
     def to_metadata(self) -> dict[str, str]:
@@ -87,36 +81,16 @@ class ActionSpec:
         """The spec `to_metadata` wrote. Other keys are ignored; an unknown version, a missing or malformed
         entry, or a spec id that disagrees with the fields raises ActionSpecError naming the key."""
 
-        def entry(key: str) -> str:
-            full = METADATA_PREFIX + key
-            if full not in metadata:
-                raise ActionSpecError(f"{full}: missing from the metadata")
-            value = metadata[full]
-            if not isinstance(value, str):
-                raise ActionSpecError(f"{full}: must be a string, got {type(value).__name__}")
-            return value
-
-        version = entry("version")
-        if version != ACTION_VERSION:
-            raise ActionSpecError(
-                f"{METADATA_PREFIX}version: unknown action version {version!r} (this stack knows {ACTION_VERSION!r})"
-            )
-        values: dict[str, Any] = {}
-        for spec_field in fields(cls):
-            key = spec_field.name
-            text = entry(key)
-            try:
-                values[key] = float(text) if key in _FLOAT_FIELDS else int(text)
-            except ValueError:
-                raise ActionSpecError(f"{METADATA_PREFIX}{key}: malformed value {text!r}") from None
-        try:
-            spec = cls(**values)
-        except ActionSpecError as exc:
-            raise ActionSpecError(f"{METADATA_PREFIX}{exc}") from None
-        if entry("spec_id") != spec.spec_id:
-            raise ActionSpecError(
-                f"{METADATA_PREFIX}spec_id: {entry('spec_id')!r} disagrees with the fields ({spec.spec_id!r})"
-            )
+        converters = {name: (float if name in _FLOAT_FIELDS else int) for name in ("dims", *_FLOAT_FIELDS)}
+        spec, _ = spec_from_metadata(
+            cls,
+            metadata,
+            prefix=METADATA_PREFIX,
+            version=ACTION_VERSION,
+            what="action",
+            error=ActionSpecError,
+            converters=converters,
+        )
         return spec
 
 

@@ -18,10 +18,11 @@ from __future__ import annotations
 import json
 import math
 import operator
-from dataclasses import dataclass, fields
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
+
+from .specs import number_text, spec_from_metadata
 
 SLOT_POLICIES = ("random-slots", "zero-fill", "nearest-first")
 OBSERVATION_VERSION = "swarm-obs-v1"
@@ -32,12 +33,6 @@ _INT_FIELDS = ("neighbour_slots", "rays", "dims")
 
 class ObservationSpecError(ValueError):
     """An observation spec, its metadata or an observation does not fit: the message names the field."""
-
-
-def _number_text(value: float) -> str:
-    """Shortest text that reads back as exactly `value` ("2" for 2.0, "0.1" for 0.1)."""
-    text = repr(float(value))
-    return text[:-2] if text.endswith(".0") else text
 
 
 @dataclass(frozen=True)
@@ -120,7 +115,7 @@ class ObservationSpec:
         """Changes whenever the layout or the meaning of a value changes; numbers are written exactly."""
         return (
             f"{OBSERVATION_VERSION}/K{self.neighbour_slots}/R{self.rays}/D{self.dims}/{self.slot_policy}"
-            f"/s{_number_text(self.sense_m)}/v{_number_text(self.max_speed_m_s)}/r{_number_text(self.ray_range_m)}"
+            f"/s{number_text(self.sense_m)}/v{number_text(self.max_speed_m_s)}/r{number_text(self.ray_range_m)}"
         )
 
     def to_metadata(self) -> dict[str, str]:
@@ -144,42 +139,16 @@ class ObservationSpec:
         """The spec `to_metadata` wrote. Other keys are ignored; an unknown version, a missing or malformed
         entry, or a spec id or layout that disagrees with the fields raises ObservationSpecError naming the key."""
 
-        def entry(key: str) -> str:
-            full = METADATA_PREFIX + key
-            if full not in metadata:
-                raise ObservationSpecError(f"{full}: missing from the metadata")
-            value = metadata[full]
-            if not isinstance(value, str):
-                raise ObservationSpecError(f"{full}: must be a string, got {type(value).__name__}")
-            return value
-
-        version = entry("version")
-        if version != OBSERVATION_VERSION:
-            raise ObservationSpecError(
-                f"{METADATA_PREFIX}version: unknown observation version {version!r} (this stack knows "
-                f"{OBSERVATION_VERSION!r})"
-            )
-        values: dict[str, Any] = {}
-        for spec_field in fields(cls):
-            key = spec_field.name
-            text = entry(key)
-            try:
-                if key in _INT_FIELDS:
-                    values[key] = int(text)
-                elif key in _FLOAT_FIELDS:
-                    values[key] = float(text)
-                else:
-                    values[key] = text
-            except ValueError:
-                raise ObservationSpecError(f"{METADATA_PREFIX}{key}: malformed value {text!r}") from None
-        try:
-            spec = cls(**values)
-        except ObservationSpecError as exc:
-            raise ObservationSpecError(f"{METADATA_PREFIX}{exc}") from None
-        if entry("spec_id") != spec.spec_id:
-            raise ObservationSpecError(
-                f"{METADATA_PREFIX}spec_id: {entry('spec_id')!r} disagrees with the fields ({spec.spec_id!r})"
-            )
+        converters = {name: int for name in _INT_FIELDS} | {name: float for name in _FLOAT_FIELDS}
+        spec, entry = spec_from_metadata(
+            cls,
+            metadata,
+            prefix=METADATA_PREFIX,
+            version=OBSERVATION_VERSION,
+            what="observation",
+            error=ObservationSpecError,
+            converters=converters,
+        )
         try:
             layout = [(str(name), int(size)) for name, size in json.loads(entry("layout"))]
         except (ValueError, TypeError):
