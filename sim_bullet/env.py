@@ -48,6 +48,8 @@ class StepInfo:
 
 
 class SwarmEnvCore:
+    render_mode = None  # no interactive rendering: flights are rendered from records (render.py)
+
     def __init__(
         self, scenario: Scenario | str | Path, seed: int | None = None, auto_reset: bool = True, **overrides
     ) -> None:
@@ -77,14 +79,18 @@ class SwarmEnvCore:
         self.membership = SwarmMembership(self.groups, self.n)
         self.monitor = LeaderMonitor(sc.leader.timeout_s)
         self.monitor.observe(np.ones(self.groups, dtype=bool), 0.0)  # sizes it: every leader just heard
-        self._seed = sc.seed if seed is None else seed
-        self.reset(self._seed)
+        self._initial_seed = sc.seed if seed is None else seed
+        self.reset(self._initial_seed)
+        self._pristine = True  # the first reset() replays the constructor's episode instead of moving on
 
     # -- episodes ----------------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> np.ndarray:
-        self._seed = self._seed if seed is None else seed
-        self.sim.reset(self._seed)
-        root = np.random.SeedSequence([self._seed, 0x5A4D])
+        """All areas start new episodes; without a seed the random streams continue (see SwarmSim.reset)."""
+        if seed is None and getattr(self, "_pristine", False):
+            seed = self._initial_seed
+        self._pristine = False
+        self.sim.reset(seed)
+        root = np.random.SeedSequence([*self.sim.episode_seed, 0x5A4D])
         obs_seq, *area_seqs = root.spawn(1 + self.groups)
         self.obs_rng = np.random.default_rng(obs_seq)
         self.area_rngs = [np.random.default_rng(s) for s in area_seqs]
@@ -258,7 +264,7 @@ class SwarmEnvCore:
         for g in np.flatnonzero(due).tolist():
             self.sim.motors_on[g * self.n + self.leader[g]] = False
             self.failed[g] = True
-            self.tracker.areas[g].leader_failed_s = float((self.tick[g] + 1) * self.tick_s)
+            self.tracker.areas[g].leader_failed_s = float(self.tick[g] * self.tick_s)  # motors off from now
 
     def _take_over(self, alive: np.ndarray, sensed: np.ndarray) -> None:
         """Followers notice a silent leader after the timeout and elect a new one (flightstack's rule)."""

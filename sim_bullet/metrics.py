@@ -152,7 +152,7 @@ class EpisodeTracker:
             ),
             "waypoints_reached": a.waypoints_reached,
             "waypoints_total": a.waypoints_total,
-            "mission_completed": bool(a.waypoints_total and a.waypoints_reached == a.waypoints_total),
+            "mission_completed": (a.waypoints_reached == a.waypoints_total) if a.waypoints_total else None,
             "mission_time_s": a.mission_done_s,
             "leader_failed_s": a.leader_failed_s,
             "leader_takeover_s": a.takeover_s,

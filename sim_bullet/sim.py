@@ -77,13 +77,18 @@ class SwarmSim:
         self.area_of_drone = np.arange(self.count) // self.drones_per_area
         self.motors_on = np.ones(self.count, dtype=bool)
         self._seed = sc.seed if seed is None else seed
+        self._unseeded_resets = 0
         self.reset(self._seed)
 
     # -- episode control -------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> SensorFrame:
-        """Rebuild every area from `seed` (the scenario's seed by default)."""
-        self._seed = self._seed if seed is None else seed
-        root = np.random.SeedSequence(self._seed)
+        """Rebuild every area from `seed`. Without a seed, a new episode: the next seed of the stream that the
+        last given seed started (as Gymnasium's reset does), never a replay of the previous episode."""
+        if seed is None:
+            self._unseeded_resets += 1
+        else:
+            self._seed, self._unseeded_resets = seed, 0
+        root = np.random.SeedSequence([self._seed, self._unseeded_resets])
         sensor_seq, pool_seq, *area_seqs = root.spawn(2 + self.areas)
         self.sensor_rng = np.random.default_rng(sensor_seq)
         self.area_rngs = [np.random.default_rng(s) for s in area_seqs]
@@ -96,6 +101,11 @@ class SwarmSim:
         self.reset_areas(np.arange(self.areas))
         self.sensors_frame = self.sense()
         return self.sensors_frame
+
+    @property
+    def episode_seed(self) -> tuple[int, int]:
+        """(the last seed given, unseeded resets since): what the current random streams derive from."""
+        return self._seed, self._unseeded_resets
 
     def reset_areas(self, areas) -> None:
         """New layout, spawn and sensor biases for these areas only, from each area's own random stream."""

@@ -6,6 +6,7 @@ failure is pinned to one second, episodes last a few seconds. Drone d of area g 
 
 from __future__ import annotations
 
+import itertools
 import warnings
 from pathlib import Path
 from typing import Any
@@ -20,7 +21,8 @@ from flightstack.action import velocity_to_action
 from flightstack.config import ConfigError
 from flightstack.observation import ObservationInputs, build_observations, decode
 from sim_bullet.env import FOLLOWER, LEADER, REWARD_COMPONENTS, SwarmEnvCore
-from sim_bullet.scenario import scenario_path, shipped_scenarios
+from sim_bullet.eval import baseline_policy
+from sim_bullet.scenario import load_scenario, scenario_path, shipped_scenarios, with_overrides
 
 EAST = np.array([1.0, 0.0, 0.0])
 
@@ -121,7 +123,7 @@ def test_reset_without_a_seed_starts_a_new_episode() -> None:
     env.reset(seed=3)
     assert np.array_equal(env.core.sim.state.pos, seeded)
     env.reset()
-    assert not np.array_equal(env.core.sim.state.pos, seeded)
+    assert not np.array_equal(env.core.sim.state.pos, seeded), "reset() replayed the episode of seed 3"
     env.close()
 
 
@@ -130,18 +132,23 @@ def test_a_crashed_drone_gets_zero_observation_and_zero_reward_until_reset(tmp_p
     core = SwarmEnvCore(str(small_arena(tmp_path)), seed=0, auto_reset=False)
     crashed_at = None
     for step in range(150):
-        obs, reward, terminated, truncated, info = core.step(east_actions(core, [0]) if crashed_at is None else 0 * obs)
+        obs, reward, terminated, truncated, info = core.step(
+            east_actions(core, [0]) if crashed_at is None else np.zeros((3, 2))
+        )
         if crashed_at is None:
             if info.crashed[0]:
                 crashed_at = step
                 assert terminated[0] and not truncated[0] and not info.alive[0]
                 assert info.reward_components["boundary_collision"][0] < 0  # the crash pays its penalty
+            else:
+                assert np.all(decode(core.obs_spec, obs)["neighbour_mask"].sum(axis=1) == 2)  # all in range
             continue
         assert not info.crashed[0] and not terminated[0] and not truncated[0] and not info.alive[0]
         assert np.all(obs[0] == 0.0)
         assert reward[0] == 0.0
         assert all(np.all(v[0] == 0.0) for v in info.reward_components.values())
         assert info.alive[1:].all() and obs[1:].any(axis=1).all()
+        assert np.all(decode(core.obs_spec, obs[1:])["neighbour_mask"].sum(axis=1) == 1)  # it left their views
     assert crashed_at is not None, "drone 0 never reached the wall"
     obs = core.reset()
     assert core.sim.active.all() and obs[0].any()
@@ -248,14 +255,17 @@ def test_a_vertical_action_climbs_when_the_observation_is_three_dimensional(tmp_
 
 
 def test_the_scripted_leader_ignores_its_action_and_earns_nothing() -> None:
+    """Two runs that differ only in the leader's (wild) action are identical; the followers fly the baseline
+    so that none of them blocks the leader's path (its guidance queues behind a drone in the way)."""
     runs = []
     for wild in ([1.0e6, -1.0e6], [-1.0, 1.0]):
         core = SwarmEnvCore("waypoints", seed=0, episode_s=4.0)
-        first_waypoint = core._waypoints[0, 0].copy()
-        start = np.linalg.norm(core.sim.state.pos[0, :2] - first_waypoint[:2])
-        trace = []
+        policy = baseline_policy(core)
+        first_waypoint = core._waypoints[0, 0, :2].copy()
+        start = np.linalg.norm(core.sim.state.pos[0, :2] - first_waypoint)
+        obs, trace = core.observe(), []
         for _ in range(96):
-            actions = np.zeros((core.count, 2))
+            actions = policy(obs)
             actions[0] = wild
             obs, reward, _, _, info = core.step(actions)
             assert info.role[0] == LEADER and np.all(info.role[1:] == FOLLOWER)
@@ -264,8 +274,8 @@ def test_the_scripted_leader_ignores_its_action_and_earns_nothing() -> None:
             trace.append((obs, reward, core.sim.state.pos.copy()))
         roles = decode(core.obs_spec, obs)["role"]
         assert roles[0].tolist() == [0.0, 1.0] and np.all(roles[1:] == [1.0, 0.0])
-        end = np.linalg.norm(core.sim.state.pos[0, :2] - first_waypoint[:2])
-        assert end < start - 0.3 or core.guidance.index[0] > 0  # 0.25 m/s for 2 s, towards the waypoint
+        end = np.linalg.norm(core.sim.state.pos[0, :2] - first_waypoint)
+        assert end < start - 0.2  # about 0.25 m/s for 2 s, towards the waypoint
         runs.append(trace)
         core.close()
     for (obs_a, reward_a, pos_a), (obs_b, reward_b, pos_b) in zip(*runs, strict=True):
@@ -273,7 +283,9 @@ def test_the_scripted_leader_ignores_its_action_and_earns_nothing() -> None:
 
 
 def test_reward_components_sum_to_the_total() -> None:
-    core = SwarmEnvCore("formation", seed=1, episode_s=2.0, **{"rewards.alive_bonus": True, "rewards.drone_proximity": True})
+    core = SwarmEnvCore(
+        "formation", seed=1, episode_s=2.0, **{"rewards.alive_bonus": True, "rewards.drone_proximity": True}
+    )
     rng = np.random.default_rng(0)
     seen_nonzero = set()
     for _ in range(60):
@@ -284,25 +296,28 @@ def test_reward_components_sum_to_the_total() -> None:
         np.testing.assert_allclose(parts, components["total"])
         np.testing.assert_allclose(reward, components["total"], rtol=1e-6)
         seen_nonzero |= {name for name, value in components.items() if np.any(value != 0)}
-    assert {"swarmation", "good_region", "alive_bonus", "drone_proximity", "total"} <= seen_nonzero
+    assert {"swarmation", "rebound", "sensing_zone", "alive_bonus", "total"} <= seen_nonzero
     core.close()
 
 
 # -- leader failure and takeover ----------------------------------------------------------------------------
 def test_a_failed_leader_is_replaced_after_the_timeout() -> None:
-    core = SwarmEnvCore("leader_failure", seed=0, auto_reset=False, episode_s=3.0, **{"events.leader_failure_s": [1.0, 1.0]})
+    core = SwarmEnvCore(
+        "leader_failure", seed=0, auto_reset=False, episode_s=3.0, **{"events.leader_failure_s": [1.0, 1.0]}
+    )
     tick, timeout = core.tick_s, core.scenario.leader.timeout_s
     motors_off_s = takeover_s = new_leader = metrics = None
     for step in range(1, core.episode_ticks + 1):
-        _, reward, _, _, info = core.step(np.zeros((core.count, 2)))
+        obs, reward, _, _, info = core.step(np.zeros((core.count, 2)))
         now = step * tick
         if motors_off_s is None and not core.sim.motors_on[0]:
             motors_off_s = now
-        if takeover_s is None and core.leader[0] != 0:
-            takeover_s, new_leader = now, int(core.leader[0])
-        if new_leader is not None:
+        if new_leader is not None:  # a leader from the step after its election: its action was a follower's
             assert info.role[new_leader] == LEADER and info.role[0] == FOLLOWER
             assert reward[new_leader] == 0.0
+        if takeover_s is None and core.leader[0] != 0:
+            takeover_s, new_leader = now, int(core.leader[0])
+            assert info.role[new_leader] == LEADER
         elif motors_off_s is None:
             assert info.role[0] == LEADER
         if info.episode_metrics:
@@ -315,6 +330,11 @@ def test_a_failed_leader_is_replaced_after_the_timeout() -> None:
     assert metrics is not None
     assert metrics["leader_failed_s"] == pytest.approx(1.0, abs=tick + 1e-9)
     assert metrics["leader_takeover_s"] == pytest.approx(timeout, abs=2 * tick + 1e-9)
+    assert metrics["drones_lost"] == 0  # the scripted failure is not a loss
+    blocks = decode(core.obs_spec, obs)
+    assert blocks["role"][new_leader].tolist() == [0.0, 1.0]
+    followers = [i for i in range(core.count) if i not in (0, new_leader)]
+    assert np.all(blocks["leader_known"][followers] == 1.0) and blocks["leader_known"][new_leader] == 0.0
     core.close()
 
 
@@ -341,7 +361,7 @@ def test_the_new_leader_flies_the_remaining_waypoints() -> None:
             break
     assert core.leader[0] not in (0, -1)
     assert at_failure is not None and at_failure >= 1
-    assert all(b >= a for a, b in zip(reached, reached[1:], strict=False)), "waypoints_reached went back"
+    assert all(b >= a for a, b in itertools.pairwise(reached)), "waypoints_reached went back"
     assert metrics is not None and metrics["waypoints_reached"] > at_failure
     assert metrics["waypoints_total"] == 4
     core.close()
@@ -406,7 +426,11 @@ BAD_SECTIONS = {
     "unknown rewards key": ("formation", {"rewards.swarmation_bonus": 10.0}, "rewards.swarmation_bonus"),
     "bad slot policy": ("formation", {"observation.slot_policy": "random"}, "observation.slot_policy"),
     "failure without leader": ("formation", {"events.leader_failure_s": [1.0, 2.0]}, "events.leader_failure_s"),
-    "failure after the episode": ("leader_failure", {"events.leader_failure_s": [8.0, 60.0]}, "events.leader_failure_s"),
+    "failure after the episode": (
+        "leader_failure",
+        {"events.leader_failure_s": [8.0, 60.0]},
+        "events.leader_failure_s",
+    ),
     "episode shorter than failure": ("leader_failure", {"episode_s": 10.0}, "events.leader_failure_s"),
     "failure range reversed": ("leader_failure", {"events.leader_failure_s": [20.0, 8.0]}, "events.leader_failure_s"),
     "good region beats a collision": ("formation", {"rewards.good_region": 100.0}, "rewards"),
@@ -437,3 +461,21 @@ def test_a_bad_override_through_make_env_names_the_shipped_file() -> None:
         sim_bullet.make_env("leader_failure", **{"leader.timeout": 1.0})
     assert raised.value.key == "leader.timeout"
     assert str(scenario_path("leader_failure")) in str(raised.value)
+
+
+@pytest.mark.parametrize("name", shipped_scenarios())
+def test_with_overrides_round_trips_and_revalidates(name: str) -> None:
+    scenario = load_scenario(name)
+    assert with_overrides(scenario, seed=scenario.seed) == scenario
+    changed = with_overrides(scenario, **{"rewards.good_region": 30.0, "observation.slot_policy": "zero-fill"})
+    assert changed.rewards.good_region == 30.0 and changed.observation.slot_policy == "zero-fill"
+    assert changed.source == scenario.source
+    with pytest.raises(ConfigError) as raised:
+        with_overrides(scenario, **{"observation.slot_policy": "shuffled"})
+    assert raised.value.key == "observation.slot_policy" and scenario.source in str(raised.value)
+
+
+def test_a_loaded_scenario_with_overrides_drives_the_core() -> None:
+    core = SwarmEnvCore(load_scenario("formation"), seed=0, episode_s=1.0, **{"swarm.drones": 3})
+    assert core.episode_ticks == 48 and core.count == 3 and core.obs_spec.neighbour_slots == 2
+    core.close()
