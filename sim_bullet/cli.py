@@ -82,17 +82,46 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    from flightstack.policy_runtime import PolicyFileError
+
     from .eval import HEADLINE, evaluate, markdown_table
 
     out = Path(args.out) if args.out else None
-    report = evaluate(
-        args.policy, args.scenario, args.episodes, seed=args.seed, overrides=_overrides(args.set), out_dir=out
-    )
+    try:
+        report = evaluate(
+            args.policy, args.scenario, args.episodes, seed=args.seed, overrides=_overrides(args.set), out_dir=out
+        )
+    except PolicyFileError as exc:
+        print(f"sim-bullet: policy refused: {exc}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps({k: v for k, v in report.items() if k != "per_episode"}, indent=2))
     else:
         print(f"{report['scenario']} / {report['policy']}, {report['episodes']} episodes")
         print(markdown_table(report["metrics"], HEADLINE))
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from .train import load_train_config, train
+
+    if args.resume:
+        run = Path(args.resume)
+        saved = json.loads((run / "config.json").read_text())
+        config = load_train_config(args.config or saved["source"], **_overrides(args.set))
+        train(config, run, resume=True)
+    else:
+        config = load_train_config(args.config, **_overrides(args.set))
+        run = train(config, Path(args.out) if args.out else None)
+    print(f"policy: {run / 'final.zip'}")
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .export import export
+
+    result = export(args.model, args.out)
+    print(json.dumps({k: v for k, v in result.items() if k != "metadata"}, indent=2))
     return 0
 
 
@@ -138,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     render.set_defaults(func=_cmd_render)
 
     evaluate = sub.add_parser("eval", help="fly a policy for N episodes; metrics with 95 %% intervals")
-    evaluate.add_argument("--policy", default="baseline", choices=["baseline"], help="'baseline' (classical flocking)")
+    evaluate.add_argument("--policy", default="baseline", help="'baseline' (classical flocking) or an exported .onnx")
     evaluate.add_argument("--scenario", default="formation", help="shipped scenario name or YAML path")
     evaluate.add_argument("--episodes", type=int, default=20)
     evaluate.add_argument("--seed", type=int, default=1_000_003, help="first evaluation seed (never used in training)")
@@ -146,6 +175,18 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--out", help="also write eval.json and eval.md into this directory")
     evaluate.add_argument("--json", action="store_true", help="print the summary as JSON")
     evaluate.set_defaults(func=_cmd_eval)
+
+    training = sub.add_parser("train", help="train the shared swarm policy with PPO through the curriculum")
+    training.add_argument("--config", help="training config YAML (e.g. sim_bullet/configs/ppo_curriculum.yaml)")
+    training.add_argument("--out", help="run directory (default runs/train-<name>-<time>)")
+    training.add_argument("--resume", help="continue the run in this directory from its latest checkpoint")
+    training.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    training.set_defaults(func=_cmd_train)
+
+    exporting = sub.add_parser("export", help="export a trained policy to ONNX (parity-checked against torch)")
+    exporting.add_argument("model", help="a run's final.zip or checkpoints/latest.zip")
+    exporting.add_argument("--out", required=True, help="the .onnx file to write")
+    exporting.set_defaults(func=_cmd_export)
 
     scenarios = sub.add_parser("scenarios", help="list the shipped scenarios")
     scenarios.set_defaults(func=_cmd_scenarios)

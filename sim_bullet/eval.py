@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from flightstack.config import ConfigError
+
 from .baseline import FlockingBaseline
 from .env import SwarmEnvCore
 from .scenario import Scenario, load_scenario
@@ -33,6 +35,17 @@ def baseline_policy(core: SwarmEnvCore) -> Policy:
         desired_spacing_m=(zones.good_inner_m + zones.good_outer_m) / 2,
         too_close_m=zones.too_close_m,
     )
+
+
+def policy_factory(policy: str) -> Callable[[SwarmEnvCore], Policy]:
+    """'baseline', or a path to an exported ONNX policy (refused unless its specs match the scenario's)."""
+    if policy == "baseline":
+        return baseline_policy
+    if policy.endswith(".onnx"):
+        from flightstack.policy_runtime import OnnxPolicy
+
+        return lambda core: OnnxPolicy(policy, core.obs_spec, core.action_spec)
+    raise ConfigError("--policy", policy, "must be 'baseline' or a path to an exported .onnx policy")
 
 
 def run_episodes(
@@ -140,9 +153,7 @@ def evaluate(
     out_dir: Path | None = None,
 ) -> dict:
     scenario = load_scenario(scenario_name, **(overrides or {}))
-    if policy != "baseline":
-        raise ValueError(f"unknown policy {policy!r}: this release evaluates 'baseline' (ONNX policies come next)")
-    per_episode = run_episodes(scenario, baseline_policy, episodes, seed=seed)
+    per_episode = run_episodes(scenario, policy_factory(policy), episodes, seed=seed)
     report = {
         "scenario": scenario.name,
         "policy": policy,

@@ -1,0 +1,312 @@
+"""`sim-bullet train --config FILE`: PPO (Stable-Baselines3) with one network shared by every drone.
+
+The run walks the curriculum's phases (or one scenario): every drone of every training area is a slot of
+one `SwarmVecEnv`; rewards are normalised by a running return estimate (VecNormalize); every
+`eval.every_steps` the current policy flies evaluation episodes of the phase's scenario and the phase is
+left once the curriculum's thresholds hold. A run directory under `runs/` holds the resolved config,
+TensorBoard logs (SB3's rollout/train scalars plus every reward component and the episode metrics),
+checkpoints (`checkpoints/latest.zip` with its reward normaliser and `state.json`) and `progress.jsonl`;
+`--resume RUN_DIR` continues from the latest checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from flightstack.config import ConfigError, Section, load_yaml_mapping
+
+from .curriculum import Phase, load_curriculum
+from .eval import run_episodes, summarise
+from .scenario import load_scenario
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    n_steps: int = 256
+    batch_size: int = 4096
+    n_epochs: int = 5
+    learning_rate: float = 3e-4
+    linear_lr: bool = True  # decay the learning rate linearly to zero over total_steps (as the seed's run)
+    gamma: float = 0.99
+    gae_lambda: float = 0.9
+    ent_coef: float = 0.005
+    clip_range: float = 0.2
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    encoder: str = "mlp"  # "mlp" on the flat observation, or "deepset": permutation-invariant neighbour encoder
+    net_arch: tuple[int, ...] = (128, 128)
+    deepset_width: int = 64
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    name: str
+    seed: int = 1
+    curriculum: str | None = "default"
+    scenario: str | None = None  # instead of a curriculum: one scenario
+    phases: tuple[str, ...] = ()  # a subset of the curriculum's phases, in its order
+    areas: int = 8
+    total_steps: int = 20_000_000
+    max_wall_s: float = 3600.0
+    normalize_reward: bool = True
+    eval_every_steps: int = 500_000
+    eval_episodes: int = 16
+    checkpoint_every_steps: int = 1_000_000
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    source: str = ""
+
+
+def load_train_config(path: str | Path, **overrides) -> TrainConfig:
+    path = Path(path)
+    top = Section({**load_yaml_mapping(path), **overrides}, path)
+    ppo_s = top.section("ppo", {})
+    ppo = PPOConfig(
+        n_steps=ppo_s.number("n_steps", 256, lo=8, integer=True),
+        batch_size=ppo_s.number("batch_size", 4096, lo=8, integer=True),
+        n_epochs=ppo_s.number("n_epochs", 5, lo=1, integer=True),
+        learning_rate=ppo_s.number("learning_rate", 3e-4, lo=0, lo_open=True),
+        linear_lr=ppo_s.boolean("linear_lr", True),
+        gamma=ppo_s.number("gamma", 0.99, lo=0, hi=1),
+        gae_lambda=ppo_s.number("gae_lambda", 0.9, lo=0, hi=1),
+        ent_coef=ppo_s.number("ent_coef", 0.005, lo=0),
+        clip_range=ppo_s.number("clip_range", 0.2, lo=0, lo_open=True),
+        vf_coef=ppo_s.number("vf_coef", 0.5, lo=0),
+        max_grad_norm=ppo_s.number("max_grad_norm", 0.5, lo=0, lo_open=True),
+    )
+    ppo_s.finish()
+    pol_s = top.section("policy", {})
+    arch = pol_s.raw("net_arch", [128, 128])
+    if not isinstance(arch, list) or not arch or not all(isinstance(w, int) and w > 0 for w in arch):
+        raise pol_s.error("net_arch", f"must be a list of positive layer widths, got {arch!r}")
+    policy = PolicyConfig(
+        encoder=pol_s.string("encoder", "mlp", choices=("mlp", "deepset")),
+        net_arch=tuple(arch),
+        deepset_width=pol_s.number("deepset_width", 64, lo=4, integer=True),
+    )
+    pol_s.finish()
+    curriculum = top.raw("curriculum", "default")
+    scenario = top.raw("scenario", None)
+    if (curriculum is None) == (scenario is None):
+        raise top.error("scenario", "give exactly one of curriculum and scenario")
+    phases = top.raw("phases", [])
+    if not isinstance(phases, list) or not all(isinstance(p, str) for p in phases):
+        raise top.error("phases", f"must be a list of phase names, got {phases!r}")
+    eval_s = top.section("eval", {})
+    config = TrainConfig(
+        name=top.string("name"),
+        seed=top.number("seed", 1, lo=0, integer=True),
+        curriculum=curriculum,
+        scenario=scenario,
+        phases=tuple(phases),
+        areas=top.number("areas", 8, lo=1, hi=512, integer=True),
+        total_steps=top.number("total_steps", 20_000_000, lo=1, integer=True),
+        max_wall_s=top.number("max_wall_s", 3600.0, lo=1),
+        normalize_reward=top.boolean("normalize_reward", True),
+        eval_every_steps=eval_s.number("every_steps", 500_000, lo=1, integer=True),
+        eval_episodes=eval_s.number("episodes", 16, lo=1, integer=True),
+        checkpoint_every_steps=top.number("checkpoint_every_steps", 1_000_000, lo=1, integer=True),
+        ppo=ppo,
+        policy=policy,
+        source=str(path),
+    )
+    eval_s.finish()
+    top.finish()
+    return config
+
+
+def training_phases(config: TrainConfig) -> list[Phase]:
+    if config.scenario is not None:
+        return [Phase(config.scenario, load_scenario(config.scenario), 0, {})]
+    phases = list(load_curriculum(config.curriculum).phases)
+    if config.phases:
+        known = [p.name for p in phases]
+        unknown = [name for name in config.phases if name not in known]
+        if unknown:
+            raise ConfigError(config.source, "phases", f"unknown phases {unknown} (curriculum has {known})")
+        phases = [p for p in phases if p.name in config.phases]
+    return phases
+
+
+def config_hash(config: TrainConfig) -> str:
+    import hashlib
+
+    data = json.dumps({k: v for k, v in asdict(config).items() if k != "source"}, sort_keys=True)
+    return hashlib.sha256(data.encode()).hexdigest()[:16]
+
+
+def phase_env(config: TrainConfig, phases: list[Phase], index: int):
+    """The phase's SwarmVecEnv (seeded per phase) and its reward normaliser wrapped around it."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from .vec_env import SwarmVecEnv
+
+    env = SwarmVecEnv(phases[index].scenario, seed=config.seed + 1000 * index, areas=config.areas)
+    return env, VecNormalize(env, norm_obs=False, norm_reward=config.normalize_reward, gamma=config.ppo.gamma)
+
+
+def train(config: TrainConfig, run_dir: Path | None = None, resume: bool = False, progress=None) -> Path:
+    """Train; returns the run directory (its `final.zip` is the policy)."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from .policy_net import policy_kwargs
+
+    torch.set_num_threads(1)  # the simulator uses the other core's time; small MLPs do not gain from threads
+    progress = progress or sys.stderr
+    phases = training_phases(config)
+    run_dir = run_dir or Path("runs") / f"train-{config.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    checkpoints = run_dir / "checkpoints"
+    checkpoints.mkdir(parents=True, exist_ok=True)
+    state = {"phase": 0, "steps": 0, "wall_s": 0.0, "promotions": []}
+    if resume and (checkpoints / "state.json").exists():
+        state = json.loads((checkpoints / "state.json").read_text())
+    else:
+        (run_dir / "config.json").write_text(json.dumps({**asdict(config), "hash": config_hash(config)}, indent=2))
+
+    env, venv = phase_env(config, phases, state["phase"])
+    spec = env.core.obs_spec
+    lr = config.ppo.learning_rate
+    schedule = (lambda remaining: lr * remaining) if config.ppo.linear_lr else lr
+    if resume and (checkpoints / "latest.zip").exists():
+        venv = VecNormalize.load(str(checkpoints / "vecnormalize.pkl"), env)
+        model = PPO.load(checkpoints / "latest.zip", env=venv, device="cpu")
+    else:
+        p = config.ppo
+        model = PPO(
+            "MlpPolicy", venv, n_steps=p.n_steps, batch_size=p.batch_size, n_epochs=p.n_epochs,
+            learning_rate=schedule, gamma=p.gamma, gae_lambda=p.gae_lambda, ent_coef=p.ent_coef,
+            clip_range=p.clip_range, vf_coef=p.vf_coef, max_grad_norm=p.max_grad_norm, seed=config.seed,
+            policy_kwargs=policy_kwargs(config.policy, spec), tensorboard_log=str(run_dir / "tb"), device="cpu",
+            verbose=0,
+        )  # fmt: skip
+    callback = _TrainingCallback(config, phases, state, run_dir, env, venv, spec, progress)
+    try:
+        model.learn(
+            config.total_steps - state["steps"], callback=callback, reset_num_timesteps=not resume,
+            tb_log_name="ppo",
+        )  # fmt: skip
+    finally:
+        callback.save(model, final=True)
+        venv.close()
+    return run_dir
+
+
+def _make_callback_class():
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class TrainingCallback(BaseCallback):
+        def __init__(self, config, phases, state, run_dir, env, venv, spec, progress):
+            super().__init__()
+            self.config, self.phases, self.state, self.run_dir = config, phases, state, run_dir
+            self.env, self.venv, self.spec, self.progress = env, venv, spec, progress
+            self.started = time.perf_counter() - state["wall_s"]
+            self.next_eval = state["steps"] + config.eval_every_steps
+            self.next_checkpoint = state["steps"] + config.checkpoint_every_steps
+            self.next_line = state["steps"]
+            self.component_sums: dict[str, float] = {}
+            self.component_count = 0
+
+        def _on_step(self) -> bool:
+            steps = self.state["steps"] = self.num_timesteps  # continues across --resume
+            for name, values in self.env.last_reward_components.items():
+                self.component_sums[name] = self.component_sums.get(name, 0.0) + float(values.mean())
+            self.component_count += 1
+            wall = time.perf_counter() - self.started
+            self.state["wall_s"] = wall
+            if steps >= self.next_line:
+                self._report(steps, wall)
+                self.next_line = steps + min(100_000, max(self.config.total_steps // 20, 1))
+            if steps >= self.next_eval:
+                self.next_eval = steps + self.config.eval_every_steps
+                if self._evaluate_and_maybe_promote(steps):
+                    return False
+            if steps >= self.next_checkpoint:
+                self.next_checkpoint = steps + self.config.checkpoint_every_steps
+                self.save(self.model)
+            return wall < self.config.max_wall_s
+
+        def _report(self, steps: int, wall: float) -> None:
+            rate = steps / max(wall, 1e-9)
+            remaining = (self.config.total_steps - steps) / max(rate, 1e-9)
+            finished = self.env.finished_episode_metrics[-64:]
+            line = {
+                "steps": steps, "wall_s": round(wall, 1), "steps_per_s": round(rate),
+                "phase": self.phases[self.state["phase"]].name,
+            }  # fmt: skip
+            for name in ("formation_success", "intra_swarm_collisions", "followers_in_good_region_fraction"):
+                values = [m[name] for m in finished if m.get(name) is not None]
+                if values:
+                    line[name] = round(float(np.mean(values)), 3)
+                    self.logger.record(f"metrics/{name}", float(np.mean(values)))
+            for name, total in self.component_sums.items():
+                self.logger.record(f"reward/{name}", total / max(self.component_count, 1))
+            self.component_sums, self.component_count = {}, 0
+            self.logger.record("curriculum/phase", self.state["phase"])
+            print(f"[train {self.config.name}] {steps:,} steps, {rate:,.0f} steps/s, ETA {remaining / 60:.0f} min, "
+                  f"phase {line['phase']}, " + ", ".join(f"{k} {v}" for k, v in line.items() if k in
+                  ("formation_success", "intra_swarm_collisions", "followers_in_good_region_fraction")),
+                  file=self.progress, flush=True)  # fmt: skip
+            with (self.run_dir / "progress.jsonl").open("a") as out:
+                out.write(json.dumps(line) + "\n")
+
+        def _evaluate_and_maybe_promote(self, steps: int) -> bool:
+            phase = self.phases[self.state["phase"]]
+            model = self.model
+
+            def factory(core):
+                return lambda obs: model.predict(obs, deterministic=True)[0]
+
+            episodes = run_episodes(phase.scenario, factory, self.config.eval_episodes, seed=10_000 + steps % 997,
+                                    batch=self.config.eval_episodes, progress=open("/dev/null", "w"))  # fmt: skip
+            means = {name: s["mean"] for name, s in summarise(episodes).items()}
+            for name in ("formation_success", "intra_swarm_collisions", "followers_in_good_region_fraction",
+                         "alley_passage_fraction", "mission_completed", "drones_lost_fraction"):  # fmt: skip
+                if name in means:
+                    self.logger.record(f"eval/{name}", means[name])
+            with (self.run_dir / "evals.jsonl").open("a") as out:
+                out.write(json.dumps({"steps": steps, "phase": phase.name, "metrics": means}) + "\n")
+            promote = phase.promote_when and phase.promoted(means) and steps >= phase.min_steps
+            if promote and self.state["phase"] + 1 < len(self.phases):
+                self.state["promotions"].append({"phase": phase.name, "steps": steps, "metrics": means})
+                self.state["phase"] += 1
+                print(f"[train {self.config.name}] promoted past {phase.name} at {steps:,} steps", file=self.progress)
+                self._switch_phase()
+            return False
+
+        def _switch_phase(self) -> None:
+            index = self.state["phase"]
+            env, venv = phase_env(self.config, self.phases, index)
+            if env.core.obs_spec.spec_id != self.spec.spec_id:
+                name = self.phases[index].name
+                raise ConfigError(self.config.source, "phases", f"phase {name} changes the observation spec")
+            venv.ret_rms = self.venv.ret_rms
+            self.model.set_env(venv)
+            self.model._last_obs = venv.reset()
+            self.venv.close()
+            self.env, self.venv = env, venv
+
+        def save(self, model, final: bool = False) -> None:
+            checkpoints = self.run_dir / "checkpoints"
+            model.save(checkpoints / "latest.zip")
+            self.venv.save(str(checkpoints / "vecnormalize.pkl"))
+            (checkpoints / "state.json").write_text(json.dumps(self.state, indent=2))
+            if final:
+                model.save(self.run_dir / "final.zip")
+
+    return TrainingCallback
+
+
+def _TrainingCallback(*args):
+    return _make_callback_class()(*args)
