@@ -134,7 +134,7 @@ def test_eval_cli_writes_json_and_markdown(tmp_path: Path, capsys: pytest.Captur
 
 
 def test_evaluate_rejects_an_unknown_policy() -> None:
-    with pytest.raises(ValueError, match=r"unknown policy 'ppo-latest'.*baseline"):
+    with pytest.raises(ValueError, match=r"ppo-latest.*'baseline' or a path to an exported .onnx"):
         evaluate("ppo-latest", "formation", 1, overrides={"episode_s": 1.0})
 
 
