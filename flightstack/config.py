@@ -7,6 +7,7 @@ YAML file is found at load time and never becomes a silently different run.
 from __future__ import annotations
 
 import argparse
+import copy
 import math
 import sys
 from collections.abc import Sequence
@@ -171,6 +172,21 @@ def check_vector(
     if not isinstance(value, list | tuple) or len(value) != length:
         raise ConfigError(source, key, f"must be a list of {length} numbers, got {value!r}")
     return tuple(check_number(v, source, f"{key}[{i}]", lo=lo, hi=hi, lo_open=lo_open) for i, v in enumerate(value))
+
+
+def apply_overrides(data: dict[str, Any], overrides: dict[str, Any], source: str | Path) -> dict[str, Any]:
+    """A copy of `data` with dotted keys (`"swarm.drones"`) set to new values, creating mappings on the way."""
+    data = copy.deepcopy(data)
+    for dotted, value in overrides.items():
+        node = data
+        parts = dotted.split(".")
+        for part in parts[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(source, dotted, f"override: {part!r} is not a mapping")
+            node = child
+        node[parts[-1]] = value
+    return data
 
 
 def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:

@@ -107,8 +107,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     if args.resume:
         run = Path(args.resume)
-        saved = json.loads((run / "config.json").read_text())
-        config = load_train_config(args.config or saved["source"], **_overrides(args.set))
+        config = load_train_config(args.config or run / "config.yaml", **_overrides(args.set))
         train(config, run, resume=True)
     else:
         config = load_train_config(args.config, **_overrides(args.set))

@@ -45,10 +45,11 @@ def export(model_path: str | Path, out_path: str | Path, *, parity_observations:
     from .train import load_train_config, training_phases
 
     model_path, out_path = Path(model_path), Path(out_path)
-    run_dir = model_path.parent
+    run_dir = model_path.parent.parent if model_path.parent.name == "checkpoints" else model_path.parent
     config = json.loads((run_dir / "config.json").read_text())
     model = PPO.load(model_path, device="cpu")
-    scenario = training_phases(load_train_config(config["source"]))[0].scenario
+    # the resolved config the run trained with (overrides applied), not the YAML it started from
+    scenario = training_phases(load_train_config(run_dir / "config.yaml"))[0].scenario
     from .env import SwarmEnvCore
 
     probe = SwarmEnvCore(scenario, areas=1)

@@ -7,14 +7,13 @@ relative to the area's centre; the world builder places the K areas side by side
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import importlib.resources
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from flightstack.config import ConfigError, Section, check_vector, load_yaml_mapping
+from flightstack.config import ConfigError, Section, apply_overrides, check_vector, load_yaml_mapping
 
 COLLISION_KINDS = ("ground", "obstacle", "boundary", "drone")
 SLOT_POLICIES = ("random-slots", "zero-fill", "nearest-first")  # as flightstack.observation
@@ -213,20 +212,6 @@ def with_overrides(scenario: Scenario, **overrides: Any) -> Scenario:
     if not overrides:
         return scenario
     return parse_scenario(apply_overrides(scenario_to_dict(scenario), overrides, scenario.source), scenario.source)
-
-
-def apply_overrides(data: dict[str, Any], overrides: dict[str, Any], source: str | Path) -> dict[str, Any]:
-    data = copy.deepcopy(data)
-    for dotted, value in overrides.items():
-        node = data
-        parts = dotted.split(".")
-        for part in parts[:-1]:
-            child = node.setdefault(part, {})
-            if not isinstance(child, dict):
-                raise ConfigError(source, dotted, f"override: {part!r} is not a mapping")
-            node = child
-        node[parts[-1]] = value
-    return data
 
 
 def parse_scenario(data: dict[str, Any], source: str | Path) -> Scenario:

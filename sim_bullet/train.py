@@ -11,6 +11,7 @@ checkpoints (`checkpoints/latest.zip` with its reward normaliser and `state.json
 
 from __future__ import annotations
 
+import copy
 import json
 import sys
 import time
@@ -18,8 +19,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 
-from flightstack.config import ConfigError, Section, load_yaml_mapping
+from flightstack.config import ConfigError, Section, apply_overrides, load_yaml_mapping
 
 from .curriculum import Phase, load_curriculum
 from .eval import run_episodes, summarise
@@ -65,11 +67,14 @@ class TrainConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     source: str = ""
+    raw: dict = field(default_factory=dict, compare=False)  # the resolved YAML mapping, overrides applied
 
 
 def load_train_config(path: str | Path, **overrides) -> TrainConfig:
+    """Read and validate a training config; overrides use dotted keys (`ppo.n_steps=64`)."""
     path = Path(path)
-    top = Section({**load_yaml_mapping(path), **overrides}, path)
+    raw = apply_overrides(load_yaml_mapping(path), overrides, path)
+    top = Section(copy.deepcopy(raw), path)
     ppo_s = top.section("ppo", {})
     ppo = PPOConfig(
         n_steps=ppo_s.number("n_steps", 256, lo=8, integer=True),
@@ -119,6 +124,7 @@ def load_train_config(path: str | Path, **overrides) -> TrainConfig:
         ppo=ppo,
         policy=policy,
         source=str(path),
+        raw=raw,
     )
     eval_s.finish()
     top.finish()
@@ -141,7 +147,7 @@ def training_phases(config: TrainConfig) -> list[Phase]:
 def config_hash(config: TrainConfig) -> str:
     import hashlib
 
-    data = json.dumps({k: v for k, v in asdict(config).items() if k != "source"}, sort_keys=True)
+    data = json.dumps({k: v for k, v in asdict(config).items() if k not in ("source", "raw")}, sort_keys=True)
     return hashlib.sha256(data.encode()).hexdigest()[:16]
 
 
@@ -173,7 +179,10 @@ def train(config: TrainConfig, run_dir: Path | None = None, resume: bool = False
     if resume and (checkpoints / "state.json").exists():
         state = json.loads((checkpoints / "state.json").read_text())
     else:
-        (run_dir / "config.json").write_text(json.dumps({**asdict(config), "hash": config_hash(config)}, indent=2))
+        # config.yaml is what --resume and export read back; config.json records the hash and source.
+        (run_dir / "config.yaml").write_text(yaml.safe_dump(config.raw, sort_keys=False))
+        summary = {k: v for k, v in asdict(config).items() if k != "raw"}
+        (run_dir / "config.json").write_text(json.dumps({**summary, "hash": config_hash(config)}, indent=2))
 
     env, venv = phase_env(config, phases, state["phase"])
     spec = env.core.obs_spec
@@ -199,7 +208,7 @@ def train(config: TrainConfig, run_dir: Path | None = None, resume: bool = False
         )  # fmt: skip
     finally:
         callback.save(model, final=True)
-        venv.close()
+        callback.venv.close()
     return run_dir
 
 
@@ -217,6 +226,7 @@ def _make_callback_class():
             self.next_line = state["steps"]
             self.component_sums: dict[str, float] = {}
             self.component_count = 0
+            self.pending_switch = False
 
         def _on_step(self) -> bool:
             steps = self.state["steps"] = self.num_timesteps  # continues across --resume
@@ -280,10 +290,17 @@ def _make_callback_class():
             promote = phase.promote_when and phase.promoted(means) and steps >= phase.min_steps
             if promote and self.state["phase"] + 1 < len(self.phases):
                 self.state["promotions"].append({"phase": phase.name, "steps": steps, "metrics": means})
-                self.state["phase"] += 1
-                print(f"[train {self.config.name}] promoted past {phase.name} at {steps:,} steps", file=self.progress)
-                self._switch_phase()
+                self.pending_switch = True  # at the end of this rollout: SB3 is still stepping the old env
             return False
+
+        def _on_rollout_end(self) -> None:
+            if self.pending_switch:
+                self.pending_switch = False
+                name = self.phases[self.state["phase"]].name
+                self.state["phase"] += 1
+                print(f"[train {self.config.name}] promoted past {name} at {self.num_timesteps:,} steps",
+                      file=self.progress, flush=True)  # fmt: skip
+                self._switch_phase()
 
         def _switch_phase(self) -> None:
             index = self.state["phase"]
@@ -293,7 +310,9 @@ def _make_callback_class():
                 raise ConfigError(self.config.source, "phases", f"phase {name} changes the observation spec")
             venv.ret_rms = self.venv.ret_rms
             self.model.set_env(venv)
+            # The next rollout starts from the new phase's first observations.
             self.model._last_obs = venv.reset()
+            self.model._last_episode_starts = np.ones(venv.num_envs, dtype=bool)
             self.venv.close()
             self.env, self.venv = env, venv
 
