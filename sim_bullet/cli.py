@@ -124,6 +124,14 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_card(args: argparse.Namespace) -> int:
+    from .model_card import write_card
+
+    card = write_card(Path(args.run), Path(args.policy), Path(args.out), episodes=args.episodes)
+    print(f"wrote {card}")
+    return 0
+
+
 def _cmd_scenarios(args: argparse.Namespace) -> int:
     for name in shipped_scenarios():
         scenario = load_scenario(name)
@@ -186,6 +194,13 @@ def build_parser() -> argparse.ArgumentParser:
     exporting.add_argument("model", help="a run's final.zip or checkpoints/latest.zip")
     exporting.add_argument("--out", required=True, help="the .onnx file to write")
     exporting.set_defaults(func=_cmd_export)
+
+    card = sub.add_parser("card", help="evaluate a policy and the baseline everywhere; write its model card")
+    card.add_argument("run", help="the training run directory")
+    card.add_argument("--policy", required=True, help="the exported .onnx policy")
+    card.add_argument("--out", required=True, help="directory to ship into, e.g. policies/NAME")
+    card.add_argument("--episodes", type=int, default=100)
+    card.set_defaults(func=_cmd_card)
 
     scenarios = sub.add_parser("scenarios", help="list the shipped scenarios")
     scenarios.set_defaults(func=_cmd_scenarios)

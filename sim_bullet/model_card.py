@@ -1,0 +1,134 @@
+"""`sim-bullet card RUN_DIR --policy FILE.onnx --out DIR`: the model card of a shipped policy.
+
+Writes the training curves the seed report shows (its figures 8-11: cumulative reward, episode length,
+learning rate, policy loss) as one PNG from the run's TensorBoard logs, evaluates the policy and the
+classical baseline on every scenario and on swarm sizes 3, 6 and 12 (evaluation seeds only), and writes
+`model_card.md` with the training config, steps, wall time and the results table, plus `evaluation.json`.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .eval import EVAL_SEED, policy_factory, run_episodes, summarise
+from .scenario import load_scenario
+
+CURVES = (
+    ("rollout/ep_rew_mean", "cumulative reward per episode"),
+    ("rollout/ep_len_mean", "episode length (steps)"),
+    ("train/learning_rate", "learning rate"),
+    ("train/policy_gradient_loss", "policy loss"),
+)
+SCENARIOS = ("formation", "waypoints", "obstacles", "narrow_alley", "leader_failure")
+SWARM_SIZES = (3, 6, 12)
+TABLE_METRICS = (
+    ("formation_success", "formation success"),
+    ("followers_in_good_region_fraction", "followers in good region"),
+    ("intra_swarm_collisions", "intra-swarm collisions / episode"),
+    ("collisions.obstacle", "obstacle collisions / episode"),
+    ("drones_lost_fraction", "drones lost"),
+    ("alley_passage_fraction", "alley passage"),
+    ("mission_completed", "mission completed"),
+)
+
+
+def read_scalars(run_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    series: dict[str, tuple[list, list]] = {}
+    for events in sorted((run_dir / "tb").rglob("events.out.tfevents.*")):
+        accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
+        accumulator.Reload()
+        for tag in accumulator.Tags()["scalars"]:
+            steps, values = series.setdefault(tag, ([], []))
+            for event in accumulator.Scalars(tag):
+                steps.append(event.step)
+                values.append(event.value)
+    return {tag: (np.array(s), np.array(v)) for tag, (s, v) in series.items()}
+
+
+def plot_curves(run_dir: Path, out_png: Path) -> Path:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    scalars = read_scalars(run_dir)
+    figure = Figure(figsize=(10, 7), dpi=120)
+    FigureCanvasAgg(figure)
+    for i, (tag, title) in enumerate(CURVES):
+        axis = figure.add_subplot(2, 2, i + 1)
+        if tag in scalars:
+            steps, values = scalars[tag]
+            order = np.argsort(steps)
+            axis.plot(steps[order] / 1e6, values[order], color="#1f77b4", linewidth=1.2)
+        axis.set_title(title)
+        axis.set_xlabel("agent steps (millions)")
+        axis.grid(alpha=0.3)
+    figure.suptitle(f"training curves: {run_dir.name}")
+    figure.tight_layout()
+    figure.savefig(out_png)
+    return out_png
+
+
+def evaluate_everywhere(policy: str, episodes: int, progress=None) -> dict[str, dict]:
+    progress = progress or sys.stderr
+    results = {}
+    for name in SCENARIOS:
+        scenario = load_scenario(name)
+        episodes_run = run_episodes(scenario, policy_factory(policy), episodes, seed=EVAL_SEED, progress=progress)
+        results[name] = summarise(episodes_run)
+    for drones in SWARM_SIZES:
+        scenario = load_scenario("formation", **{"swarm.drones": drones, "observation.neighbour_slots": 5})
+        results[f"formation, {drones} drones"] = summarise(
+            run_episodes(scenario, policy_factory(policy), episodes, seed=EVAL_SEED, progress=progress)
+        )
+    return results
+
+
+def results_table(policy_results: dict, baseline_results: dict) -> str:
+    header = "| scenario | policy | " + " | ".join(label for _, label in TABLE_METRICS) + " |"
+    rows = [header, "|" + "---|" * (len(TABLE_METRICS) + 2)]
+    for scenario in policy_results:
+        for label, results in (("PPO", policy_results), ("baseline", baseline_results)):
+            cells = []
+            for metric, _ in TABLE_METRICS:
+                s = results[scenario].get(metric)
+                cells.append("-" if s is None else f"{s['mean']:.2f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]")
+            rows.append(f"| {scenario} | {label} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def write_card(run_dir: Path, onnx_path: Path, out_dir: Path, episodes: int = 100) -> Path:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    shipped = out_dir / onnx_path.name
+    if onnx_path.resolve() != shipped.resolve():
+        shutil.copyfile(onnx_path, shipped)
+    config = json.loads((run_dir / "config.json").read_text())
+    state = json.loads((run_dir / "checkpoints" / "state.json").read_text())
+    plot_curves(run_dir, out_dir / "training_curves.png")
+    policy_results = evaluate_everywhere(str(shipped), episodes)
+    baseline_results = evaluate_everywhere("baseline", episodes)
+    evaluation = {"policy": policy_results, "baseline": baseline_results, "episodes": episodes, "seed": EVAL_SEED}
+    (out_dir / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
+    shutil.copyfile(run_dir / "config.yaml", out_dir / "training_config.yaml")
+    card = f"""# Model card: {shipped.stem}
+
+- **Policy file**: `{shipped.name}` (ONNX, dynamic batch; observation/action specs and config hash in its metadata)
+- **Training**: `sim-bullet train --config training_config.yaml` (config hash `{config["hash"]}`), PPO
+  (Stable-Baselines3), one network shared by every drone of {config["areas"]} training areas,
+  encoder `{config["policy"]["encoder"]}`, net {config["policy"]["net_arch"]}
+- **Steps**: {state["steps"]:,} agent steps in {state["wall_s"] / 60:.0f} min of wall time on this 2-core machine
+- **Curriculum**: phases reached {state["phase"] + 1}; promotions {[p["phase"] for p in state["promotions"]]}
+- **Evaluation**: {episodes} episodes per row, sensor noise on, seeds from {EVAL_SEED} (never used in training);
+  mean [95 % bootstrap interval]; reproduce with `sim-bullet card RUN --policy {shipped.name} --out DIR`
+
+![training curves](training_curves.png)
+
+{results_table(policy_results, baseline_results)}
+"""
+    (out_dir / "model_card.md").write_text(card)
+    return out_dir / "model_card.md"
