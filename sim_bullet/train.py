@@ -286,7 +286,17 @@ def _make_callback_class():
                 if name in means:
                     self.logger.record(f"eval/{name}", means[name])
             with (self.run_dir / "evals.jsonl").open("a") as out:
-                out.write(json.dumps({"steps": steps, "phase": phase.name, "metrics": means}) + "\n")
+                out.write(
+                    json.dumps(
+                        {
+                            "steps": steps,
+                            "wall_s": round(self.state["wall_s"], 1),
+                            "phase": phase.name,
+                            "metrics": means,
+                        }
+                    )
+                    + "\n"
+                )
             promote = phase.promote_when and phase.promoted(means) and steps >= phase.min_steps
             if promote and self.state["phase"] + 1 < len(self.phases):
                 self.state["promotions"].append({"phase": phase.name, "steps": steps, "metrics": means})
