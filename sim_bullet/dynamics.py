@@ -223,29 +223,15 @@ def _clamp(value: float, lo: float, hi: float) -> float:
 
 
 @njit(cache=True, error_model="numpy", fastmath=_FAST, inline="always")
-def _controller(
-    i,
-    p,
-    dt,
-    alloc_inv,
-    R,
-    pos,
-    vel,
-    omega,
-    vel_int,
-    rate_int,
-    prev_vel,
-    prev_omega,
-    yaw_sp,
-    vel_sp,
-    yaw_rate_sp,
-    alt_sp,
-    rpm_cmd,
-    scratch,
-):
+def _controller(i, p, dt, alloc_inv, R, body, memory, setpoint, rpm_cmd, scratch):
     """PX4-style cascade for drone i; writes the commanded motor speeds into rpm_cmd (4,).
 
-    scratch is a (4, 4) work array, so that the hot loop allocates nothing."""
+    body = (pos, vel, omega), memory = the controller state (vel_int, rate_int, prev_vel, prev_omega,
+    yaw_sp), setpoint = (vel_sp, yaw_rate_sp, alt_sp); scratch is a (4, 4) work array, so that the hot
+    loop allocates nothing."""
+    pos, vel, omega = body
+    vel_int, rate_int, prev_vel, prev_omega, yaw_sp = memory
+    vel_sp, yaw_rate_sp, alt_sp = setpoint
     g = p[GRAVITY]
     mass = p[MASS]
     # Velocity setpoint, limited like PX4's MPC_XY_VEL_MAX / MPC_Z_VEL_MAX.
@@ -404,6 +390,9 @@ def _step_kernel(
     torque = np.zeros((count, 3))
     rpm_cmd = np.empty(4)
     scratch = np.empty((4, 4))
+    body = (pos, vel, omega)
+    memory = (vel_int, rate_int, prev_vel, prev_omega, yaw_sp)
+    setpoint = (vel_sp, yaw_rate_sp, alt_sp)
     for i in range(count):
         ground_hit[i] = False
     for _ in range(n_sub):
@@ -417,26 +406,7 @@ def _step_kernel(
             p = params[i]
             R = rot[i]
             if motors_on[i]:
-                _controller(
-                    i,
-                    p,
-                    dt,
-                    alloc_inv,
-                    R,
-                    pos,
-                    vel,
-                    omega,
-                    vel_int,
-                    rate_int,
-                    prev_vel,
-                    prev_omega,
-                    yaw_sp,
-                    vel_sp,
-                    yaw_rate_sp,
-                    alt_sp,
-                    rpm_cmd,
-                    scratch,
-                )
+                _controller(i, p, dt, alloc_inv, R, body, memory, setpoint, rpm_cmd, scratch)
             else:
                 rpm_cmd[:] = 0.0
             lag = p[MOTOR_LAG]
