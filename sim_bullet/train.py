@@ -212,6 +212,13 @@ def train(config: TrainConfig, run_dir: Path | None = None, resume: bool = False
     return run_dir
 
 
+def _score(means: dict[str, float]) -> float:
+    """One number to rank evaluations of a phase: formation and passage count, collisions and losses cost."""
+    gains = means.get("formation_success", 0.0) + means.get("alley_passage_fraction", 0.0)
+    gains += means.get("mission_completed", 0.0)
+    return gains - means.get("intra_swarm_collisions", 0.0) - means.get("drones_lost_fraction", 0.0)
+
+
 def _make_callback_class():
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -297,6 +304,12 @@ def _make_callback_class():
                     )
                     + "\n"
                 )
+            # Keep the best policy of each phase: PPO's last iterate is not always its best.
+            score = _score(means)
+            best = self.state.setdefault("best", {})
+            if score > best.get(phase.name, {}).get("score", -np.inf):
+                best[phase.name] = {"score": score, "steps": steps, "metrics": means}
+                self.model.save(self.run_dir / "checkpoints" / f"best-{phase.name}.zip")
             promote = phase.promote_when and phase.promoted(means) and steps >= phase.min_steps
             if promote and self.state["phase"] + 1 < len(self.phases):
                 self.state["promotions"].append({"phase": phase.name, "steps": steps, "metrics": means})

@@ -100,6 +100,10 @@ def test_the_run_directory_holds_config_checkpoint_and_final_policy(trained: dic
     assert config_hash(load_train_config(run / "config.yaml")) == config_hash(config)
     for name in ("latest.zip", "vecnormalize.pkl", "state.json"):
         assert (run / "checkpoints" / name).stat().st_size > 0
+    best = json.loads((run / "checkpoints" / "state.json").read_text())["best"]
+    for phase, entry in best.items():  # the best evaluation of each phase is kept as its own policy
+        assert (run / "checkpoints" / f"best-{phase}.zip").stat().st_size > 0
+        assert entry["steps"] > 0 and "formation_success" in entry["metrics"]
     state = json.loads((run / "checkpoints" / "state.json").read_text())
     assert state["phase"] == 0 and state["promotions"] == []
     assert config.total_steps <= state["steps"] < config.total_steps + ROLLOUT
