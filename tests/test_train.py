@@ -101,6 +101,7 @@ def test_the_run_directory_holds_config_checkpoint_and_final_policy(trained: dic
     for name in ("latest.zip", "vecnormalize.pkl", "state.json"):
         assert (run / "checkpoints" / name).stat().st_size > 0
     best = json.loads((run / "checkpoints" / "state.json").read_text())["best"]
+    assert best, "the run evaluated, so a best policy must have been kept"
     for phase, entry in best.items():  # the best evaluation of each phase is kept as its own policy
         assert (run / "checkpoints" / f"best-{phase}.zip").stat().st_size > 0
         assert entry["steps"] > 0 and "formation_success" in entry["metrics"]
