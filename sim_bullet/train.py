@@ -12,6 +12,7 @@ checkpoints (`checkpoints/latest.zip` with its reward normaliser and `state.json
 from __future__ import annotations
 
 import copy
+import io
 import json
 import sys
 import time
@@ -286,7 +287,7 @@ def _make_callback_class():
                 return lambda obs: model.predict(obs, deterministic=True)[0]
 
             episodes = run_episodes(phase.scenario, factory, self.config.eval_episodes, seed=10_000 + steps % 997,
-                                    batch=self.config.eval_episodes, progress=open("/dev/null", "w"))  # fmt: skip
+                                    batch=self.config.eval_episodes, progress=io.StringIO())  # fmt: skip
             means = {name: s["mean"] for name, s in summarise(episodes).items()}
             for name in ("formation_success", "intra_swarm_collisions", "followers_in_good_region_fraction",
                          "alley_passage_fraction", "mission_completed", "drones_lost_fraction"):  # fmt: skip
