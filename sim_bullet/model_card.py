@@ -115,6 +115,11 @@ def write_card(run_dir: Path, onnx_path: Path, out_dir: Path, episodes: int = 10
     evaluation = {"policy": policy_results, "baseline": baseline_results, "episodes": episodes, "seed": EVAL_SEED}
     (out_dir / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
     shutil.copyfile(run_dir / "config.yaml", out_dir / "training_config.yaml")
+    best = state.get("best", {})
+    best_lines = "; ".join(
+        f"{phase} at {entry['steps']:,} steps (formation success {entry['metrics'].get('formation_success', 0):.2f})"
+        for phase, entry in best.items()
+    ) or "none"
     card = f"""# Model card: {shipped.stem}
 
 - **Policy file**: `{shipped.name}` (ONNX, dynamic batch; observation/action specs and config hash in its metadata)
@@ -122,6 +127,7 @@ def write_card(run_dir: Path, onnx_path: Path, out_dir: Path, episodes: int = 10
   (Stable-Baselines3), one network shared by every drone of {config["areas"]} training areas,
   encoder `{config["policy"]["encoder"]}`, net {config["policy"]["net_arch"]}
 - **Steps**: {state["steps"]:,} agent steps in {state["wall_s"] / 60:.0f} min of wall time on this 2-core machine
+- **Best evaluations kept per phase** (in-training, 16 episodes): {best_lines}
 - **Curriculum**: phases reached {state["phase"] + 1}; promotions {[p["phase"] for p in state["promotions"]]}
 - **Evaluation**: {episodes} episodes per row, sensor noise on, seeds from {EVAL_SEED} (never used in training);
   mean [95 % bootstrap interval]; reproduce with `sim-bullet card RUN --policy {shipped.name} --out DIR`
