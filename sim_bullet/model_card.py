@@ -89,6 +89,48 @@ def evaluate_everywhere(policy: str, episodes: int, progress=None) -> dict[str, 
     return results
 
 
+def _mean(results: dict, scenario: str, metric: str) -> float | None:
+    entry = results.get(scenario, {}).get(metric)
+    return None if entry is None else entry["mean"]
+
+
+def target_checks(results: dict) -> list[tuple[str, bool]]:
+    """Issue 4's targets, each with whether the evaluation means meet it (a missing metric fails)."""
+
+    def at_least(scenario, metric, bound):
+        value = _mean(results, scenario, metric)
+        return value is not None and value >= bound
+
+    def at_most(scenario, metric, bound):
+        value = _mean(results, scenario, metric)
+        return value is not None and value <= bound
+
+    def formation_target(name):
+        return at_least(name, "formation_success", 0.95) and at_most(name, "intra_swarm_collisions", 0.0)
+
+    alley = (
+        at_least("narrow_alley", "alley_passage_fraction", 0.9)
+        and at_most("narrow_alley", "intra_swarm_collisions", 0.0)
+        and at_most("narrow_alley", "collisions.obstacle", 0.02 * 6)  # 2 % of the 6 drones, per episode
+    )
+    waypoints = at_least("waypoints", "formation_success", 0.95) and at_least(
+        "waypoints", "followers_in_good_region_fraction", 0.9
+    )
+    checks = [
+        ("formation: success >= 95 %, zero intra-swarm collisions", formation_target("formation")),
+        ("waypoints: success >= 95 %, followers in a good region >= 90 %", waypoints),
+        ("narrow_alley: >= 90 % through, no intra-swarm collision, obstacle collisions <= 2 % of drones", alley),
+        (
+            "leader_failure: mission completed after takeover >= 90 %",
+            at_least("leader_failure", "mission_completed", 0.9),
+        ),
+    ]
+    for drones in SWARM_SIZES:
+        name = f"formation, {drones} drones"
+        checks.append((f"{name}: the formation target", formation_target(name)))
+    return checks
+
+
 def results_table(policy_results: dict, baseline_results: dict) -> str:
     header = "| scenario | policy | " + " | ".join(label for _, label in TABLE_METRICS) + " |"
     rows = [header, "|" + "---|" * (len(TABLE_METRICS) + 2)]
@@ -117,9 +159,10 @@ def write_card(run_dir: Path, onnx_path: Path, out_dir: Path, episodes: int = 10
     shutil.copyfile(run_dir / "config.yaml", out_dir / "training_config.yaml")
     best = state.get("best", {})
     best_lines = "; ".join(
-        f"{phase} at {entry['steps']:,} steps (formation success {entry['metrics'].get('formation_success', 0):.2f})"
+        f"{phase} at {entry['steps']:,} steps, formation success {entry['metrics'].get('formation_success', 0):.2f}"
         for phase, entry in best.items()
-    ) or "none"
+    )
+    best_lines = best_lines or "none"
     card = f"""# Model card: {shipped.stem}
 
 - **Policy file**: `{shipped.name}` (ONNX, dynamic batch; observation/action specs and config hash in its metadata)
@@ -133,6 +176,12 @@ def write_card(run_dir: Path, onnx_path: Path, out_dir: Path, episodes: int = 10
   mean [95 % bootstrap interval]; reproduce with `sim-bullet card RUN --policy {shipped.name} --out DIR`
 
 ![training curves](training_curves.png)
+
+## Targets (issue 4)
+
+{chr(10).join(f"- [{'x' if met else ' '}] {label}" for label, met in target_checks(policy_results))}
+
+## Evaluation
 
 {results_table(policy_results, baseline_results)}
 """

@@ -31,3 +31,29 @@ def test_results_table_has_one_row_per_scenario_and_policy() -> None:
     assert len(lines) == 4
     assert lines[2].startswith("| formation | PPO | 0.95 [0.90, 1.00]")
     assert lines[3].startswith("| formation | baseline | - ")
+
+
+def test_targets_are_checked_against_the_evaluation_means() -> None:
+    from sim_bullet.model_card import target_checks
+
+    def row(**means):
+        return {name: {"mean": value, "ci95": [value, value], "n": 1} for name, value in means.items()}
+
+    good = {"formation_success": 0.97, "intra_swarm_collisions": 0.0}
+    results = {
+        "formation": row(**good),
+        "waypoints": row(formation_success=0.96, followers_in_good_region_fraction=0.95),
+        "narrow_alley": row(alley_passage_fraction=0.93, intra_swarm_collisions=0.0, **{"collisions.obstacle": 0.05}),
+        "leader_failure": row(mission_completed=0.92),
+        "formation, 3 drones": row(**good),
+        "formation, 6 drones": row(**good),
+        "formation, 12 drones": row(formation_success=0.97, intra_swarm_collisions=0.01),
+    }
+    met = dict(target_checks(results))
+    assert met["formation: success >= 95 %, zero intra-swarm collisions"]
+    assert all(value for label, value in met.items() if "12 drones" not in label)
+    assert not met["formation, 12 drones: the formation target"]  # one collision in 100 episodes fails it
+    results["narrow_alley"] = row(alley_passage_fraction=0.93, intra_swarm_collisions=0.0)  # metric missing
+    assert not dict(target_checks(results))[
+        "narrow_alley: >= 90 % through, no intra-swarm collision, obstacle collisions <= 2 % of drones"
+    ]
