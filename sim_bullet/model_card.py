@@ -163,8 +163,10 @@ def write_card(run_dir: Path, onnx_path: Path, out_dir: Path, episodes: int = 10
         for phase, entry in best.items()
     )
     best_lines = best_lines or "none"
+    checks = target_checks(policy_results)
     card = f"""# Model card: {shipped.stem}
 
+- **Status**: meets {sum(met for _, met in checks)} of {len(checks)} of issue 4's targets (checklist below)
 - **Policy file**: `{shipped.name}` (ONNX, dynamic batch; observation/action specs and config hash in its metadata)
 - **Training**: `sim-bullet train --config training_config.yaml` (config hash `{config["hash"]}`), PPO
   (Stable-Baselines3), one network shared by every drone of {config["areas"]} training areas,
@@ -179,7 +181,7 @@ def write_card(run_dir: Path, onnx_path: Path, out_dir: Path, episodes: int = 10
 
 ## Targets (issue 4)
 
-{chr(10).join(f"- [{'x' if met else ' '}] {label}" for label, met in target_checks(policy_results))}
+{chr(10).join(f"- [{'x' if met else ' '}] {label}" for label, met in checks)}
 
 ## Evaluation
 
