@@ -26,6 +26,7 @@ from flightstack.config import ConfigError, Section, apply_overrides, load_yaml_
 
 from .curriculum import Phase, load_curriculum
 from .eval import run_episodes, summarise
+from .imitation import PretrainConfig, freeze_all_but_critic, pretrain
 from .scenario import load_scenario
 
 
@@ -67,6 +68,7 @@ class TrainConfig:
     checkpoint_every_steps: int = 1_000_000
     ppo: PPOConfig = field(default_factory=PPOConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
     source: str = ""
     raw: dict = field(default_factory=dict, compare=False)  # the resolved YAML mapping, overrides applied
 
@@ -101,6 +103,20 @@ def load_train_config(path: str | Path, **overrides) -> TrainConfig:
         deepset_width=pol_s.number("deepset_width", 64, lo=4, integer=True),
     )
     pol_s.finish()
+    pre_s = top.section("pretrain", {})
+    pre = PretrainConfig(
+        teacher=pre_s.string("teacher", "none", choices=("none", "baseline")),
+        rounds=pre_s.number("rounds", 4, lo=1, hi=20, integer=True),
+        steps_per_round=pre_s.number("steps_per_round", 50_000, lo=100, integer=True),
+        epochs=pre_s.number("epochs", 6, lo=1, integer=True),
+        batch_size=pre_s.number("batch_size", 2048, lo=8, integer=True),
+        learning_rate=pre_s.number("learning_rate", 1e-3, lo=0, lo_open=True),
+        log_std=pre_s.number("log_std", -1.2, lo=-5, hi=1),
+        critic_warmup_steps=pre_s.number("critic_warmup_steps", 0, lo=0, integer=True),
+    )
+    pre_s.finish()
+    if pre.teacher == "none":
+        pre = PretrainConfig(**{**asdict(pre), "teacher": None})
     curriculum = top.raw("curriculum", "default")
     scenario = top.raw("scenario", None)
     if (curriculum is None) == (scenario is None):
@@ -124,6 +140,7 @@ def load_train_config(path: str | Path, **overrides) -> TrainConfig:
         checkpoint_every_steps=top.number("checkpoint_every_steps", 1_000_000, lo=1, integer=True),
         ppo=ppo,
         policy=policy,
+        pretrain=pre,
         source=str(path),
         raw=raw,
     )
@@ -201,6 +218,11 @@ def train(config: TrainConfig, run_dir: Path | None = None, resume: bool = False
             policy_kwargs=policy_kwargs(config.policy, spec), tensorboard_log=str(run_dir / "tb"), device="cpu",
             verbose=0,
         )  # fmt: skip
+        if config.pretrain.teacher is not None:
+            scenarios = [phase.scenario for phase in phases]
+            summary = pretrain(model.policy, config.pretrain, scenarios, config.areas, config.seed, progress)
+            (run_dir / "pretrain.json").write_text(json.dumps(summary, indent=2))
+            model.save(checkpoints / "pretrained.zip")
     callback = _TrainingCallback(config, phases, state, run_dir, env, venv, spec, progress)
     try:
         model.learn(
@@ -235,6 +257,14 @@ def _make_callback_class():
             self.component_sums: dict[str, float] = {}
             self.component_count = 0
             self.pending_switch = False
+            self.critic_warmup = state["steps"] < config.pretrain.critic_warmup_steps
+
+        def _on_training_start(self) -> None:
+            if self.critic_warmup:
+                freeze_all_but_critic(self.model.policy, True)
+                steps = self.config.pretrain.critic_warmup_steps
+                print(f"[train {self.config.name}] critic warm-up: only the value function trains for {steps:,} steps",
+                      file=self.progress, flush=True)  # fmt: skip
 
         def _on_step(self) -> bool:
             steps = self.state["steps"] = self.num_timesteps  # continues across --resume
@@ -318,6 +348,11 @@ def _make_callback_class():
             return False
 
         def _on_rollout_end(self) -> None:
+            if self.critic_warmup and self.num_timesteps >= self.config.pretrain.critic_warmup_steps:
+                self.critic_warmup = False
+                freeze_all_but_critic(self.model.policy, False)
+                print(f"[train {self.config.name}] critic warm-up over at {self.num_timesteps:,} steps: "
+                      "the whole policy trains", file=self.progress, flush=True)  # fmt: skip
             if self.pending_switch:
                 self.pending_switch = False
                 name = self.phases[self.state["phase"]].name

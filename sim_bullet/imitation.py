@@ -1,0 +1,148 @@
+"""A warm start for PPO: imitate the classical baseline with DAgger before reinforcement learning begins.
+
+PPO from a random network spends most of its budget rediscovering what the flocking baseline already
+does (gather, keep the spacing, follow the leader); the report's 15 hours are largely that. The baseline
+reads exactly the policy's observation and answers in its action space (`baseline.py`), so it can label
+any observation the student meets, which is what DAgger needs (Ross, Gordon and Bagnell, 2011): round 0
+flies the teacher, each later round flies a mixture that hands more and more ticks to the student,
+every follower's observation is labelled with the teacher's action, and the student is fitted to the
+aggregate by least squares on its action mean. Then PPO starts from a policy that flies like the
+baseline and improves on what the reward pays for and the baseline cannot do (queueing through an
+alley, no contact at all).
+
+Two details keep PPO from wrecking the warm start: the action noise is set small after fitting
+(`log_std`), and the critic, which knows nothing yet, trains alone for `critic_warmup_steps` (every other
+parameter frozen) so the first policy updates do not follow advantages of a random value function.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .env import FOLLOWER, SwarmEnvCore
+from .eval import baseline_policy
+from .scenario import Scenario
+
+VALUE_PARAMETERS = ("mlp_extractor.value_net", "value_net")  # SB3 ActorCriticPolicy's critic-only parts
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    teacher: str | None = None  # "baseline" to warm-start from the flocking baseline; None: no pre-training
+    rounds: int = 4  # DAgger rounds; round r flies the teacher on a share 0.5**r of the ticks
+    steps_per_round: int = 50_000  # follower decisions collected per scenario per round
+    epochs: int = 6  # passes over the aggregate dataset after each round
+    batch_size: int = 2048
+    learning_rate: float = 1e-3
+    log_std: float = -1.2  # the Gaussian's log standard deviation PPO starts from (std 0.30)
+    critic_warmup_steps: int = 0  # PPO steps that train only the critic
+
+
+def _actor_parameters(policy) -> list:
+    return [p for name, p in policy.named_parameters() if not name.startswith((*VALUE_PARAMETERS, "log_std"))]
+
+
+def freeze_all_but_critic(policy, frozen: bool) -> None:
+    """Critic warm-up: while frozen, only the value branch and head receive gradients."""
+    for name, parameter in policy.named_parameters():
+        parameter.requires_grad_(not frozen or name.startswith(VALUE_PARAMETERS))
+
+
+def _collect(core: SwarmEnvCore, teacher, student, teacher_share: float, decisions: int, rng) -> tuple:
+    """Fly `core` with a per-area mixture of teacher and student; every live follower's observation, labelled."""
+    observations, labels = [], []
+    collected = 0
+    n = core.n
+    obs = core.observe()
+    while collected < decisions:
+        label = teacher(obs)
+        live = core.sim.active & (core.role.reshape(-1) == FOLLOWER)
+        observations.append(obs[live].astype(np.float32))
+        labels.append(label[live].astype(np.float32))
+        collected += int(live.sum())
+        if teacher_share >= 1.0:
+            action = label
+        else:
+            by_teacher = np.repeat(rng.random(core.groups) < teacher_share, n)  # whole areas: no mixed swarms
+            action = np.where(by_teacher[:, None], label, student(obs))
+        obs, *_ = core.step(action)
+    return np.concatenate(observations), np.concatenate(labels)
+
+
+def _fit(policy, optimizer, observations: np.ndarray, labels: np.ndarray, epochs: int, batch_size: int, rng):
+    import torch
+
+    obs_t = torch.as_tensor(observations)
+    lab_t = torch.as_tensor(labels)
+    losses = []
+    for _ in range(epochs):
+        order = torch.as_tensor(rng.permutation(len(obs_t)))
+        total, batches = 0.0, 0
+        for start in range(0, len(order), batch_size):
+            index = order[start : start + batch_size]
+            mean = policy.get_distribution(obs_t[index]).distribution.mean
+            loss = torch.mean((mean - lab_t[index]) ** 2)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            total += float(loss.detach())
+            batches += 1
+        losses.append(total / max(batches, 1))
+    return losses
+
+
+def pretrain(policy, config: PretrainConfig, scenarios: list[Scenario], areas: int, seed: int, progress=None) -> dict:
+    """DAgger from the baseline on every scenario in `scenarios`; returns a summary for the run directory."""
+    import torch
+
+    if config.teacher != "baseline":
+        raise ValueError(f"unknown teacher {config.teacher!r}: only 'baseline' is implemented")
+    progress = progress or sys.stderr
+    rng = np.random.default_rng(seed)
+    optimizer = torch.optim.Adam(_actor_parameters(policy), lr=config.learning_rate)
+    cores = [SwarmEnvCore(sc, seed=seed + 7919 * i, auto_reset=True, areas=areas) for i, sc in enumerate(scenarios)]
+    teachers = [baseline_policy(core) for core in cores]
+
+    def student(obs: np.ndarray) -> np.ndarray:
+        return policy.predict(obs.astype(np.float32), deterministic=False)[0]
+
+    data_obs: list[np.ndarray] = []
+    data_labels: list[np.ndarray] = []
+    rounds = []
+    started = time.perf_counter()
+    try:
+        for r in range(config.rounds):
+            share = 0.5**r
+            for core, teacher in zip(cores, teachers, strict=True):
+                obs, labels = _collect(core, teacher, student, share, config.steps_per_round, rng)
+                data_obs.append(obs)
+                data_labels.append(labels)
+            all_obs, all_labels = np.concatenate(data_obs), np.concatenate(data_labels)
+            policy.set_training_mode(True)
+            losses = _fit(policy, optimizer, all_obs, all_labels, config.epochs, config.batch_size, rng)
+            policy.set_training_mode(False)
+            rounds.append({"round": r, "teacher_share": share, "dataset": len(all_obs), "mse": losses[-1]})
+            wall = time.perf_counter() - started
+            eta = wall / (r + 1) * (config.rounds - r - 1)
+            print(f"[pretrain] round {r + 1}/{config.rounds}: teacher share {share:.3f}, {len(all_obs):,} "
+                  f"labelled decisions, action MSE {losses[-1]:.4f}, {wall:.0f} s, ETA {eta:.0f} s",
+                  file=progress, flush=True)  # fmt: skip
+    finally:
+        for core in cores:
+            core.close()
+    with torch.no_grad():
+        policy.log_std.fill_(config.log_std)
+    return {
+        "teacher": config.teacher,
+        "scenarios": [sc.name for sc in scenarios],
+        "rounds": rounds,
+        "wall_s": round(time.perf_counter() - started, 1),
+        "log_std": config.log_std,
+    }
+
+
+__all__ = ["PretrainConfig", "freeze_all_but_critic", "pretrain"]
