@@ -151,7 +151,8 @@ def load_train_config(path: str | Path, **overrides) -> TrainConfig:
 
 def training_phases(config: TrainConfig) -> list[Phase]:
     if config.scenario is not None:
-        return [Phase(config.scenario, load_scenario(config.scenario), 0, {})]
+        scenario = load_scenario(config.scenario)
+        return [Phase(scenario.name, scenario, 0, {})]  # the scenario's own name, never its path
     phases = list(load_curriculum(config.curriculum).phases)
     if config.phases:
         known = [p.name for p in phases]

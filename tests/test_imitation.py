@@ -1,0 +1,118 @@
+"""The DAgger warm start: the student learns the baseline's actions, PPO then starts with a critic-only phase.
+
+Real environment, real baseline, real SB3 policy; a 3-drone, 2 s-episode scenario keeps it short.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+
+from flightstack.config import ConfigError
+from sim_bullet.env import FOLLOWER, SwarmEnvCore
+from sim_bullet.eval import baseline_policy
+from sim_bullet.imitation import PretrainConfig, freeze_all_but_critic, pretrain
+from sim_bullet.scenario import load_scenario
+from sim_bullet.train import load_train_config, train
+from sim_bullet.vec_env import SwarmVecEnv
+from tests.test_train import ROLLOUT, tiny_config, tiny_scenario, write_yaml
+
+
+def held_out(scenario, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Follower observations of baseline flights on seeds pretraining never saw, with the baseline's actions."""
+    core = SwarmEnvCore(scenario, seed=seed, auto_reset=True, areas=2)
+    teacher = baseline_policy(core)
+    observations, labels = [], []
+    obs = core.observe()
+    for _ in range(60):
+        action = teacher(obs)
+        live = core.sim.active & (core.role.reshape(-1) == FOLLOWER)
+        observations.append(obs[live])
+        labels.append(action[live])
+        obs, *_ = core.step(action)
+    core.close()
+    return np.concatenate(observations).astype(np.float32), np.concatenate(labels)
+
+
+def mean_error(model: PPO, obs: np.ndarray, labels: np.ndarray) -> float:
+    with torch.no_grad():
+        mean = model.policy.get_distribution(torch.as_tensor(obs)).distribution.mean.numpy()
+    return float(np.mean((mean - labels) ** 2))
+
+
+@pytest.fixture(scope="module")
+def scenario(tmp_path_factory: pytest.TempPathFactory):
+    return load_scenario(tiny_scenario(tmp_path_factory.mktemp("imitation"), "formation"))
+
+
+def test_dagger_fits_the_baseline_on_observations_it_never_saw(scenario) -> None:
+    torch.manual_seed(0)
+    env = SwarmVecEnv(scenario, seed=5, areas=2)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, device="cpu", policy_kwargs={"net_arch": [64, 64]})
+    obs, labels = held_out(scenario, seed=999)
+    before = mean_error(model, obs, labels)
+    config = PretrainConfig(teacher="baseline", rounds=2, steps_per_round=3000, epochs=20, batch_size=256)
+    summary = pretrain(model.policy, config, [scenario], areas=2, seed=3, progress=io.StringIO())
+    after = mean_error(model, obs, labels)
+    env.close()
+    assert after < 0.3 * before, (before, after)
+    assert [r["teacher_share"] for r in summary["rounds"]] == [1.0, 0.5]
+    assert summary["rounds"][1]["dataset"] > summary["rounds"][0]["dataset"] >= 3000
+    assert np.allclose(model.policy.log_std.detach().numpy(), config.log_std)
+
+
+def test_the_critic_warm_up_leaves_the_actor_untouched(scenario) -> None:
+    env = SwarmVecEnv(scenario, seed=5, areas=2)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=2, device="cpu")
+    before = {name: p.detach().clone() for name, p in model.policy.named_parameters()}
+    freeze_all_but_critic(model.policy, True)
+    model.learn(64 * env.num_envs)
+    changed = {name for name, p in model.policy.named_parameters() if not torch.equal(p, before[name])}
+    assert changed and all(name.startswith(("mlp_extractor.value_net", "value_net")) for name in changed), changed
+    freeze_all_but_critic(model.policy, False)
+    assert all(p.requires_grad for p in model.policy.parameters())
+    env.close()
+
+
+def test_a_warm_started_run_records_its_pretraining(tmp_path: Path) -> None:
+    data = tiny_config(
+        tmp_path,
+        total_steps=3 * ROLLOUT,
+        pretrain={"teacher": "baseline", "rounds": 1, "steps_per_round": 500, "critic_warmup_steps": ROLLOUT},
+    )
+    progress = io.StringIO()
+    run = train(load_train_config(write_yaml(tmp_path / "train.yaml", data)), tmp_path / "run", progress=progress)
+    summary = json.loads((run / "pretrain.json").read_text())
+    assert summary["teacher"] == "baseline" and summary["rounds"][0]["dataset"] >= 500
+    assert (run / "checkpoints" / "pretrained.zip").exists()
+    text = progress.getvalue()
+    assert "critic warm-up: only the value function trains" in text
+    assert "critic warm-up over at" in text
+    assert json.loads((run / "config.json").read_text())["pretrain"]["critic_warmup_steps"] == ROLLOUT
+
+
+@pytest.mark.parametrize(
+    ("pretrain_section", "key"),
+    [
+        ({"teacher": "expert"}, "pretrain.teacher"),
+        ({"teacher": "baseline", "rounds": 0}, "pretrain.rounds"),
+        ({"teacher": "baseline", "log_std": 3}, "pretrain.log_std"),
+        ({"teacher": "baseline", "warmup": 10}, "pretrain.warmup"),
+    ],
+)
+def test_a_bad_pretrain_section_names_the_key(tmp_path: Path, pretrain_section: dict, key: str) -> None:
+    path = write_yaml(tmp_path / "train.yaml", tiny_config(tmp_path, pretrain=pretrain_section))
+    with pytest.raises(ConfigError) as caught:
+        load_train_config(path)
+    assert caught.value.key == key
+
+
+def test_without_a_pretrain_section_there_is_no_teacher(tmp_path: Path) -> None:
+    config = load_train_config(write_yaml(tmp_path / "train.yaml", tiny_config(tmp_path)))
+    assert config.pretrain.teacher is None
