@@ -199,6 +199,7 @@ class SwarmEnvCore:
             sensed_largest=self.sensed[:, :, 2],
             rays_m=frame.rays_m.reshape(G, N, -1),
             ray_range_m=self.obs_spec.ray_range_m,
+            leader=self.leader,
         )
         self.membership.remove(result.crashed.reshape(G, N))  # after its last rewards: out of every view
         leader_mask = (role == LEADER).reshape(G, N)

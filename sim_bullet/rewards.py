@@ -11,6 +11,12 @@ any member lies in that zone (`flightstack.zones`). Swarmation pays once per add
 - "code" (the Unity code): the joiner itself receives R_swarm + R_swarm * rebound_factor * (size - 1),
   size being its set size after the addition; nobody else receives anything.
 
+Leader group (`leader_group`, off by default): the report's GoodRegionReward is "a reward for staying within
+an optimal region around the leader" (IV-A), but its zone terms, as the seed code computes them, pay for
+any member nearby, so a group that leaves the leader behind is paid as well as one that follows it. With
+a value v > 0 every follower in the leader's connected group (alive drones linked within the sensing
+radius, true distances) receives v per step; no leader (before a takeover) pays nothing.
+
 A collision pays its penalty once, on the step it happens, together with that step's other terms. The seed
 has no floor; a crash into the ground here counts like a boundary collision.
 
@@ -28,6 +34,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from flightstack.config import ConfigError, Section
+from flightstack.leadership import connected_components
 from flightstack.swarm import JoinEvents, SwarmMembership
 from flightstack.zones import Zone, ZoneRadii, classify
 
@@ -69,6 +76,7 @@ REWARD_COMPONENTS = (
     "rebound",
     "good_region",
     "sensing_zone",
+    "leader_group",
     "bad_region",
     "too_close",
     "intra_swarm_collision",
@@ -98,6 +106,7 @@ class RewardTable:
     swarmation: float = 200.0  # R_swarm, paid to a drone for each drone it adds to its set
     good_region: float = 40.0  # R_good: a member in (r_in, r_out]
     sensing_zone: float = 10.0  # a member in (r_out, r_sense]
+    leader_group: float = 0.0  # per step in the leader's connected group (module docstring); 0: off
     intra_swarm_collision: float = -80.0  # R_iscp: collision with another drone
     obstacle_collision: float = -60.0  # R_ocp
     boundary_collision: float = -60.0
@@ -142,6 +151,7 @@ def _magnitude_rules(table: RewardTable) -> list[tuple[str, bool]]:
     collisions = tuple(_COLLISION_COMPONENTS.values())
     rules = [(f"|swarmation| > |{c}|", a["swarmation"] > a[c]) for c in collisions]
     rules += [(f"|{c}| > |good_region|", a[c] > a["good_region"]) for c in collisions]
+    rules += [(f"|{c}| > leader_group", a[c] > a["leader_group"]) for c in collisions]
     rules += [
         ("|bad_region| < |too_close|", a["bad_region"] < a["too_close"]),
         ("|too_close| < |obstacle_collision|", a["too_close"] < a["obstacle_collision"]),
@@ -168,6 +178,8 @@ def validate_priorities(table: RewardTable) -> None:
     for name in ("swarmation", "good_region", "sensing_zone"):
         if not getattr(table, name) > 0:
             broken.append(f"{name} must be > 0 (a reward), got {getattr(table, name)!r}")
+    if not table.leader_group >= 0:
+        broken.append(f"leader_group must be >= 0 (a reward, 0 turns it off), got {table.leader_group!r}")
     for name in (*_COLLISION_COMPONENTS.values(), "too_close", "bad_region"):
         if not getattr(table, name) < 0:
             broken.append(f"{name} must be < 0 (a penalty), got {getattr(table, name)!r}")
@@ -199,6 +211,7 @@ def compute_rewards(
     sensed_largest: np.ndarray,
     rays_m: np.ndarray,
     ray_range_m: float,
+    leader: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Every reward component of one step, each (G, N) float64, keyed as REWARD_COMPONENTS.
 
@@ -208,6 +221,7 @@ def compute_rewards(
     collision: (G, N) this step's collision code (sim_bullet.world NONE .. DRONE).
     sensed_prev, sensed_now, sensed_largest: (G, N) drones sensed last step, this step, largest so far.
     rays_m: (G, N, R) obstacle ray ranges; a reading >= ray_range_m or not finite is no hit.
+    leader: (G,) the leader's index in each area, -1 for none (only the leader_group term reads it).
     """
     alive = np.asarray(alive, dtype=bool)
     g, n = alive.shape
@@ -231,6 +245,16 @@ def compute_rewards(
     zone = classify(distance_m, radii)
     for code, name in _ZONE_COMPONENTS.items():
         out[name] = (fellows & (zone == code)).any(axis=2) * getattr(table, name)
+
+    if table.leader_group and leader is not None:
+        leader = np.asarray(leader)
+        linked = others & alive[:, :, None] & (distance_m <= radii.sense_m)
+        labels = connected_components(linked, alive)
+        rows = np.flatnonzero(leader >= 0)
+        group = np.zeros((g, n), dtype=bool)
+        group[rows] = labels[rows] == labels[rows, leader[rows]][:, None]
+        group[rows, leader[rows]] = False
+        out["leader_group"] = (group & alive) * table.leader_group
 
     collision = np.asarray(collision)
     for code, name in _COLLISION_COMPONENTS.items():

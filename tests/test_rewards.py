@@ -360,3 +360,25 @@ def test_drone_proximity_counts_only_drones_strictly_inside_r_out() -> None:
     inside = np.nextafter(RADII.good_outer_m, 0.0)
     r = step(table, xs=(0.0, RADII.good_outer_m, -inside), sensed_now=np.zeros((1, 3), int))
     assert r["drone_proximity"][0, 0] == pytest.approx(1 / 4)  # only the drone just inside; divisor 0 + 4 rays
+
+
+def test_leader_group_pays_followers_linked_to_the_leader_only() -> None:
+    table = dataclasses.replace(TABLE, leader_group=20.0)
+    # 0 (leader) - 1 - 2 are chained within the 2 m sensing radius; 3 and 4 are a pair left 5 m behind.
+    xs = (0.0, 1.5, 3.0, 8.0, 8.5)
+    r = step(table, xs=xs, leader=np.array([0]))
+    assert r["leader_group"][0].tolist() == [0.0, 20.0, 20.0, 0.0, 0.0]
+    assert r["total"][0, 1] - r["total"][0, 3] == pytest.approx(20.0)
+    # a chain broken by a dead link: drone 1 out, drone 2 is 3 m from the leader
+    alive = np.array([[True, False, True, True, True]])
+    assert step(table, xs=xs, leader=np.array([0]), alive=alive)["leader_group"][0].tolist() == [0.0] * 5
+    # no leader (before a takeover), or the term switched off: nothing
+    assert not step(table, xs=xs, leader=np.array([-1]))["leader_group"].any()
+    assert not step(TABLE, xs=xs, leader=np.array([0]))["leader_group"].any()
+
+
+def test_leader_group_must_not_be_negative_nor_outweigh_a_collision() -> None:
+    with pytest.raises(RewardTableError, match="leader_group must be >= 0"):
+        validate_priorities(dataclasses.replace(TABLE, leader_group=-1.0))
+    with pytest.raises(RewardTableError, match=r"\|intra_swarm_collision\| > leader_group"):
+        validate_priorities(dataclasses.replace(TABLE, leader_group=100.0))
