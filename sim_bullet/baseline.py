@@ -17,6 +17,10 @@ the sum of
 - obstacle repulsion: every ray shorter than the margin pushes opposite to its direction, with the same
   1/range growth, averaged over the rays that see something close so that the push does not depend on
   the ray count and walls on both sides of an alley cancel;
+- sliding: before the separation and obstacle pushes are added, the part of every other term that points
+  along a close ray is removed, in proportion to how close (all of it at contact, none at the margin). Crowding
+  neighbours, the pull to the leader and cohesion then move a drone along a wall instead of into it:
+  in a 0.5 m alley a sideways shove from a neighbour is what puts drones into the walls;
 - geofence repulsion from the four sides, in world axes, rotated into the heading frame;
 - for a follower that knows a leader: attraction to within a standoff distance of the leader, and a
   feed-forward velocity along the leader's course to its next waypoint, fading as the leader arrives;
@@ -60,6 +64,12 @@ class FlockingGains:
     flock without a leader slows down instead of drifting forever."""
     obstacle_gain_m_s: float = 0.5
     """Obstacle repulsion at half the margin (1/range growth, zero at the margin)."""
+    yield_m: float = 0.5
+    """A drone slows down for a neighbour ahead of it (within 45 degrees of where it is going) closer than
+    this, to a stop at too-close: drones queue through a gap instead of arriving side by side."""
+    obstacle_slide: float = 1.0
+    """Share of the into-the-obstacle component removed from the other terms at contact (0 turns sliding
+    off); it falls linearly to zero at the obstacle margin."""
     obstacle_margin_m: float = 0.5
     """Rays shorter than this push: the drone's own size (about 0.065 m to a propeller tip) plus the
     distance to brake from the speed limit with margin. Must stay below the ray range, where a ray reads
@@ -146,15 +156,16 @@ class FlockingBaseline:
         if obs.ndim != 2:
             raise ValueError(f"observations must have shape (M, size), got {obs.shape}")
         blocks = decode(self.obs_spec, obs)
-        velocity = (
-            self._pairs(blocks)
+        cohesion, separation = self._pairs(blocks)
+        steer = (
+            cohesion
             + self._alignment(blocks)
-            + self._obstacles(blocks)
             + self._boundary(blocks)
             + self._leader(blocks)
             + self._rendezvous(blocks)
         )
-        return self._to_action(velocity)
+        steer = self._yield(blocks, steer)
+        return self._to_action(self._slide(blocks, steer) + separation + self._obstacles(blocks))
 
     def _neighbours(self, blocks: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Filled-slot mask (M, K), and relative positions (M, K, dims) m and velocities m/s, zero in
@@ -165,7 +176,8 @@ class FlockingBaseline:
         velocity = np.where(filled[..., None], blocks["neighbour_velocity"] * spec.max_speed_m_s, 0.0)
         return filled, position, velocity
 
-    def _pairs(self, blocks: dict[str, np.ndarray]) -> np.ndarray:
+    def _pairs(self, blocks: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(cohesion, separation) velocities: the pair term's attraction and repulsion parts."""
         gains = self.gains
         filled, offset, _ = self._neighbours(blocks)
         distance = np.linalg.norm(offset, axis=-1)
@@ -177,8 +189,9 @@ class FlockingBaseline:
         )
         count = np.maximum(filled.sum(axis=-1, keepdims=True), 1)
         attraction = gains.cohesion_gain_per_s * np.maximum(distance - self.desired_spacing_m, 0.0) / count
-        magnitude = np.where(filled, attraction - repulsion, 0.0)
-        return np.einsum("mk,mkd->md", magnitude, unit)
+        cohesion = np.einsum("mk,mkd->md", np.where(filled, attraction, 0.0), unit)
+        separation = np.einsum("mk,mkd->md", np.where(filled, -repulsion, 0.0), unit)
+        return cohesion, separation
 
     def _alignment(self, blocks: dict[str, np.ndarray]) -> np.ndarray:
         filled, _, relative = self._neighbours(blocks)
@@ -198,6 +211,31 @@ class FlockingBaseline:
         count = np.maximum(close.sum(axis=-1, keepdims=True), 1)
         push = -(strength / count) @ self._ray_directions
         return self._planar(push)
+
+    def _yield(self, blocks: dict[str, np.ndarray], velocity: np.ndarray) -> np.ndarray:
+        """velocity slowed for a neighbour ahead (within 45 degrees of its direction, closer than yield_m)."""
+        yield_m = self.gains.yield_m
+        if yield_m <= self.too_close_m:
+            return velocity
+        filled, offset, _ = self._neighbours(blocks)
+        speed = np.linalg.norm(velocity[:, :2], axis=1, keepdims=True)
+        direction = velocity[:, :2] / np.maximum(speed, 1e-9)
+        along = np.einsum("mkd,md->mk", offset[..., :2], direction)
+        lateral = np.linalg.norm(offset[..., :2] - along[..., None] * direction[:, None, :], axis=-1)
+        distance = np.linalg.norm(offset, axis=-1)
+        ahead = filled & (along > 0) & (lateral < along) & (distance < yield_m)
+        room = np.clip((distance - self.too_close_m) / (yield_m - self.too_close_m), 0.0, 1.0)
+        factor = np.where(ahead, room, 1.0).min(axis=1, initial=1.0)
+        return velocity * factor[:, None]
+
+    def _slide(self, blocks: dict[str, np.ndarray], velocity: np.ndarray) -> np.ndarray:
+        """velocity less its components towards close rays, each weighted by the ray's closeness."""
+        margin = self.gains.obstacle_margin_m
+        ranges = blocks["rays"] * self.obs_spec.ray_range_m
+        closeness = self.gains.obstacle_slide * np.clip(1.0 - ranges / margin, 0.0, 1.0)  # (M, R)
+        into = np.maximum(velocity[:, :2] @ self._ray_directions.T, 0.0)  # (M, R)
+        horizontal = velocity[:, :2] - (closeness * into) @ self._ray_directions
+        return np.concatenate([horizontal, velocity[:, 2:]], axis=1)
 
     def _boundary(self, blocks: dict[str, np.ndarray]) -> np.ndarray:
         gains = self.gains

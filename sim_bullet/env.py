@@ -172,7 +172,7 @@ class SwarmEnvCore:
         if sc.leader.enabled:
             velocity, altitude = self._fly_leaders(frame, velocity, altitude)
         self._fail_leaders()
-        result = sim.step(velocity, altitude_sp=altitude)
+        result = self.last_result = sim.step(velocity, altitude_sp=altitude)
         self.tick += 1
         alive = sim.active.reshape(G, N)
         pos = sim.state.pos.reshape(G, N, 3)

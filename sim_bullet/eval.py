@@ -19,8 +19,10 @@ import numpy as np
 from flightstack.config import ConfigError
 
 from .baseline import FlockingBaseline
-from .env import SwarmEnvCore
+from .env import LEADER, SwarmEnvCore
+from .render import render_gif, render_trajectories_png
 from .scenario import Scenario, load_scenario
+from .sim import FlightRecorder
 
 Policy = Callable[[np.ndarray], np.ndarray]
 EVAL_SEED = 1_000_003  # far from the small seeds training uses
@@ -56,8 +58,11 @@ def run_episodes(
     seed: int = EVAL_SEED,
     batch: int = 16,
     progress=None,
+    records: list | None = None,
 ) -> list[dict]:
-    """Metrics of `episodes` episodes, run `batch` at a time as parallel areas."""
+    """Metrics of `episodes` episodes, run `batch` at a time as parallel areas.
+
+    records: if given, the FlightRecord of the first batch (area g is episode g) is appended to it."""
     progress = progress or sys.stderr
     results: list[dict] = []
     started = time.perf_counter()
@@ -66,13 +71,22 @@ def run_episodes(
         areas = min(batch, episodes - len(results))
         core = SwarmEnvCore(scenario, seed=batch_seed, auto_reset=False, areas=areas)
         policy = policy_factory(core)
+        recorder = None
+        if records is not None and not results:
+            recorder = FlightRecorder(core.sim, leader=core.role.reshape(-1) == LEADER)
         found: dict[int, dict] = {}
         obs = core.observe()
+        if recorder is not None:
+            recorder.sample()
         while len(found) < areas:
             obs, _, _, _, info = core.step(policy(obs))
+            if recorder is not None:
+                recorder.sample(core.last_result)
             for g, metrics in info.episode_metrics.items():
                 found.setdefault(g, metrics)
         core.close()
+        if recorder is not None:
+            records.append(recorder.record())
         results += [found[g] for g in range(areas)]
         batch_seed += 1
         rate = len(results) / (time.perf_counter() - started)
@@ -153,7 +167,10 @@ def evaluate(
     out_dir: Path | None = None,
 ) -> dict:
     scenario = load_scenario(scenario_name, **(overrides or {}))
-    per_episode = run_episodes(scenario, policy_factory(policy), episodes, seed=seed)
+    records: list = []
+    per_episode = run_episodes(
+        scenario, policy_factory(policy), episodes, seed=seed, records=records if out_dir is not None else None
+    )
     report = {
         "scenario": scenario.name,
         "policy": policy,
@@ -166,4 +183,7 @@ def evaluate(
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "eval.json").write_text(json.dumps(report, indent=2))
         (out_dir / "eval.md").write_text(markdown_table(report["metrics"], HEADLINE) + "\n")
+        # the first episode (area 0 of the first batch), as people would rather look at it
+        render_trajectories_png(records[0], out_dir / "episode0_trajectories.png", area=0)
+        render_gif(records[0], out_dir / "episode0.gif", area=0)
     return report

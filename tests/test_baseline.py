@@ -271,3 +271,43 @@ def test_with_altitude_a_neighbour_right_above_pushes_down() -> None:
     np.testing.assert_allclose(baseline(obs), [[0.0, 0.0, -0.8], [0.0, 0.0, 0.8]], atol=1e-5)
     with pytest.raises(ValueError, match="dims"):
         FlockingBaseline.from_zones(spec, ActionSpec(dims=2), ZONES)
+
+
+def test_pulls_towards_a_close_wall_are_cut_in_proportion_to_closeness() -> None:
+    # Leader 3 m east (pull 0.8 * (2 - 0.6) = 1.12 m/s east), its waypoint at the leader (no feed-forward).
+    leader = dict(leader=1, waypoint=(3.0, 0.0, 1.0))
+    rays = np.full((2, SPEC.rays), np.inf)
+    rays[0, 0] = 0.15  # a wall ahead, half the 0.3 m margin: half the pull stays, the push is 0.4 m/s back
+    obs, _ = observe([[0.0, 0.0], [3.0, 0.0]], rays_m=rays, **leader)
+    np.testing.assert_allclose(BASELINE(obs)[0], [1.12 * 0.5 - 0.4, 0.0], atol=1e-5)
+    without = FlockingBaseline.from_zones(SPEC, ACTION, ZONES, FlockingGains(**{**vars(GAINS), "obstacle_slide": 0.0}))
+    np.testing.assert_allclose(without(obs)[0], [1.12 - 0.4, 0.0], atol=1e-5)
+    # a wall beside the drone leaves the pull along it alone and only pushes sideways
+    rays[0] = np.inf
+    rays[0, 2] = 0.15  # left
+    pull_and_push = np.array([1.12, -0.4])
+    np.testing.assert_allclose(BASELINE(observe([[0.0, 0.0], [3.0, 0.0]], rays_m=rays, **leader)[0])[0],
+                               0.8 * pull_and_push / np.linalg.norm(pull_and_push), atol=1e-5)  # fmt: skip
+
+
+def test_separation_is_not_cut_by_a_wall() -> None:
+    # A neighbour 0.3 m behind pushes 0.4 * (0.3 / 0.15 - 1) = 0.4 m/s ahead, where a wall 0.15 m away pushes
+    # 0.4 m/s back: the two balance; cutting the separation as a pull would drive the drone backwards.
+    rays = np.full((2, SPEC.rays), np.inf)
+    rays[0, 0] = 0.15
+    obs, _ = observe([[0.0, 0.0], [-0.3, 0.0]], rays_m=rays)
+    np.testing.assert_allclose(BASELINE(obs)[0], [0.0, 0.0], atol=1e-5)
+
+
+def test_a_drone_slows_down_for_a_neighbour_ahead_and_not_for_one_beside() -> None:
+    # Leader 3 m east pulls 1.12 m/s; a neighbour 0.3 m ahead leaves room (0.3 - 0.15) / (0.5 - 0.15) of it,
+    # and its separation pushes 0.4 m/s back.
+    leader = dict(leader=2, waypoint=(3.0, 0.0, 1.0))
+    obs, _ = observe([[0.0, 0.0], [0.3, 0.0], [3.0, 0.0]], **leader)
+    np.testing.assert_allclose(BASELINE(obs)[0], [1.12 * 0.15 / 0.35 - 0.4, 0.0], atol=1e-5)
+    no_yield = FlockingBaseline.from_zones(SPEC, ACTION, ZONES, FlockingGains(**{**vars(GAINS), "yield_m": 0.0}))
+    np.testing.assert_allclose(no_yield(obs)[0], [1.12 - 0.4, 0.0], atol=1e-5)
+    # 60 degrees off the direction of travel: beside, not ahead; only its separation acts
+    beside = 0.3 * np.array([np.cos(np.pi / 3), np.sin(np.pi / 3)])
+    obs, _ = observe([[0.0, 0.0], beside, [3.0, 0.0]], **leader)
+    np.testing.assert_allclose(BASELINE(obs)[0], no_yield(obs)[0], atol=1e-6)
