@@ -131,6 +131,13 @@ def test_eval_cli_writes_json_and_markdown(tmp_path: Path, capsys: pytest.Captur
     assert table.startswith("| metric | mean | 95 % interval | episodes |")
     assert "| formation_success |" in table and "| reward.total |" in table
     assert "| formation_success |" in printed
+    # the first episode as pictures: a trajectory plot and an animated GIF of its whole length
+    from PIL import Image
+
+    with Image.open(out / "episode0.gif") as gif:
+        assert gif.n_frames > 1
+    with Image.open(out / "episode0_trajectories.png") as png:
+        assert png.size[0] > 200 and png.size[1] > 200
 
 
 def test_evaluate_rejects_an_unknown_policy() -> None:
