@@ -214,13 +214,24 @@ class Sensors:
 
 @dataclass(frozen=True)
 class Battery:
-    """LiPo pack; the voltages are per cell."""
+    """LiPo pack; the voltages are per cell.
+
+    The drain model (sim_bullet.sitl.battery) draws `hover_current` when the rotors carry the weight, scaled
+    with thrust^1.5 as rotor power is (momentum theory), plus `electronics_current` whenever powered; the
+    open-circuit voltage runs through empty, critical, warning and full, the terminal voltage is that minus
+    current times `internal_resistance`; `nominal_voltage` converts charge to energy.
+    """
 
     cells: int = _param("cells", "1", 1, 14, integer=True)
     capacity_mah: float = _positive("capacity", "mAh", 1e5)
     full_voltage_v: float = _positive("full_voltage", "V", 5.0)
+    nominal_voltage_v: float = _positive("nominal_voltage", "V", 5.0)
     warning_voltage_v: float = _positive("warning_voltage", "V", 5.0)
     critical_voltage_v: float = _positive("critical_voltage", "V", 5.0)
+    empty_voltage_v: float = _positive("empty_voltage", "V", 5.0)
+    hover_current_a: float = _positive("hover_current", "A", 500.0)
+    electronics_current_a: float = _nonnegative("electronics_current", "A", 50.0)
+    internal_resistance_ohm: float = _nonnegative("internal_resistance", "ohm", 1.0)
 
 
 _GRAVITY = _Param("gravity", "m/s^2", 9.7, 9.9)
@@ -411,6 +422,14 @@ def _check_consistency(profile: VehicleProfile) -> None:
             battery.full_voltage_v > battery.warning_voltage_v > battery.critical_voltage_v,
             "per-cell voltages must satisfy full > warning > critical, got "
             f"{battery.full_voltage_v:g}, {battery.warning_voltage_v:g}, {battery.critical_voltage_v:g}",
+        ),
+        (
+            "battery.nominal_voltage",
+            battery.full_voltage_v > battery.nominal_voltage_v > battery.empty_voltage_v
+            and battery.critical_voltage_v > battery.empty_voltage_v,
+            "per-cell voltages must satisfy full > nominal > empty and critical > empty, got "
+            f"full {battery.full_voltage_v:g}, nominal {battery.nominal_voltage_v:g}, "
+            f"critical {battery.critical_voltage_v:g}, empty {battery.empty_voltage_v:g}",
         ),
     ]
     for key, holds, message in checks:

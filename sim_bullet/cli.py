@@ -142,6 +142,69 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_px4_sim(args: argparse.Namespace) -> int:
+    from .sitl.px4_sim import GeoReference, serve_px4
+
+    def listening(ports: list[int]) -> None:
+        if not args.json:
+            mode = "free-running" if args.realtime else "lockstep"
+            print(f"px4-sim: {len(ports)} vehicle(s) waiting for PX4 on TCP {args.host}:{ports[0]}..{ports[-1]}, "
+                  f"{mode}; Ctrl-C stops", flush=True)  # fmt: skip
+
+    summary = serve_px4(
+        args.scenario,
+        drones=args.vehicles,
+        port_base=args.px4_port,
+        host=args.host,
+        lockstep=not args.realtime,
+        real_time_factor=args.speed,
+        geo=GeoReference(lat_deg=args.home[0], lon_deg=args.home[1], alt_m=args.home[2]),
+        seed=args.seed,
+        max_wall_s=args.duration,  # in lockstep world time stands still until PX4 answers
+        on_listening=listening,
+        **_overrides(args.set),
+    )
+    print(json.dumps(summary, indent=2) if args.json else f"served {summary}")
+    return 0
+
+
+def _cmd_sitl(args: argparse.Namespace) -> int:
+    from .sitl import GeoOrigin, SitlConfig, run_sitl
+
+    if args.px4_sim:
+        return _cmd_px4_sim(args)
+
+    config = SitlConfig(
+        vehicles=args.vehicles,
+        scenario=args.scenario,
+        lockstep=args.lockstep,
+        speed=args.speed,
+        host=args.host,
+        offboard_port_base=args.offboard_port,
+        gcs_port=None if args.gcs_port <= 0 else args.gcs_port,
+        origin=GeoOrigin(args.home[0], args.home[1], args.home[2]),
+        params=_overrides(args.param),
+        seed=args.seed,
+        scenario_overrides=_overrides(args.set),
+    )
+    if not args.json:
+        gcs = f", GCS link to {config.gcs_port}" if config.gcs_port else ""
+        print(
+            f"sitl: {config.vehicles} vehicle(s), sysid 1..{config.vehicles}, offboard links to "
+            f"{config.host}:{config.offboard_port_base}..{config.offboard_port_base + config.vehicles - 1}{gcs}, "
+            f"{'lockstep x' + format(config.speed, 'g') if config.lockstep else 'realtime'}; Ctrl-C stops",
+            flush=True,
+        )
+    summary = run_sitl(config, duration_s=args.duration)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"served {summary['sim_time_s']} s of simulated time ({summary['ticks']} ticks)")
+        for v in summary["vehicles"]:
+            print(f"sysid {v['sysid']}: {v['mode']}, armed {v['armed']}, at {v['position_m']} m")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sim-bullet", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -201,6 +264,40 @@ def build_parser() -> argparse.ArgumentParser:
     card.add_argument("--out", required=True, help="directory to ship into, e.g. policies/NAME")
     card.add_argument("--episodes", type=int, default=100)
     card.set_defaults(func=_cmd_card)
+
+    sitl = sub.add_parser("sitl", help="PX4-style SITL vehicles speaking MAVLink 2, for MAVSDK and ground stations")
+    sitl.add_argument("--vehicles", type=int, default=1, help="vehicle i has sysid i+1")
+    sitl.add_argument("--scenario", default="formation", help="shipped scenario name or YAML path (arena, spawn)")
+    clock = sitl.add_mutually_exclusive_group()
+    clock.add_argument("--realtime", action="store_true", help="step the world at wall-clock rate (default)")
+    clock.add_argument(
+        "--lockstep", action="store_true", help="step the world only when told (here: at --speed x wall clock)"
+    )
+    sitl.add_argument("--speed", type=float, default=1.0, help="lockstep: simulated seconds per wall second")
+    sitl.add_argument("--host", default="127.0.0.1", help="address the vehicles send to")
+    sitl.add_argument("--offboard-port", type=int, default=14540, help="vehicle i sends its offboard link here + i")
+    sitl.add_argument("--gcs-port", type=int, default=14550, help="every vehicle's GCS link (0: none)")
+    sitl.add_argument(
+        "--home",
+        type=float,
+        nargs=3,
+        default=(47.397742, 8.545594, 488.0),
+        metavar=("LAT", "LON", "ALT"),
+        help="where the arena origin lies (degrees, degrees, m AMSL)",
+    )
+    sitl.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="PX4 parameter default")
+    sitl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
+    sitl.add_argument("--seed", type=int, help="override the scenario's seed")
+    sitl.add_argument("--duration", type=float, help="serve this many seconds, then exit (default: until Ctrl-C)")
+    sitl.add_argument(
+        "--px4-sim",
+        action="store_true",
+        help="instead of MAVLink vehicles, serve PX4's external-simulator interface (HIL_SENSOR/HIL_GPS in, "
+        "HIL_ACTUATOR_CONTROLS out) on TCP --px4-port + i for a real PX4 SITL binary",
+    )
+    sitl.add_argument("--px4-port", type=int, default=4560, help="--px4-sim: vehicle i listens on this + i")
+    sitl.add_argument("--json", action="store_true", help="print the final summary as JSON")
+    sitl.set_defaults(func=_cmd_sitl)
 
     scenarios = sub.add_parser("scenarios", help="list the shipped scenarios")
     scenarios.set_defaults(func=_cmd_scenarios)

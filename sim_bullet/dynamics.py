@@ -23,6 +23,8 @@ Controller, run every physics step: velocity PID (plus altitude hold) -> acceler
 tilt and thrust limits (horizontal authority sacrificed first, conditional integration as anti-windup) ->
 attitude (geometric SO(3) error, yaw with its own gain) -> body-rate PID -> torque -> a saturation-aware
 mixer that keeps roll/pitch before collective thrust and drops yaw first.
+Direct rotor commands (`DynamicsModel.rpm_command`) bypass the controller per drone, for an external
+autopilot (PX4 through its simulator interface) that runs its own controllers and sends motor commands.
 """
 
 from __future__ import annotations
@@ -161,6 +163,10 @@ class DynamicsModel:
         self.ground_hit = np.zeros(count, dtype=np.bool_)
         self.specific_force = np.zeros((count, 3))
         self.thrust_n = np.zeros(count)
+        # (D, 4) rpm, Bitcraze motor order: a drone whose row is finite flies these rotor speed commands
+        # (through the motor lag and limits) instead of its controller's; NaN rows, the default, keep the
+        # controller. Setpoints passed to `step` are ignored for the direct drones.
+        self.rpm_command = np.full((count, 4), np.nan)
 
     def hover_state(
         self, positions: np.ndarray, yaw: np.ndarray | None = None, drones: np.ndarray | None = None
@@ -199,7 +205,7 @@ class DynamicsModel:
             np.ascontiguousarray(velocity_sp, dtype=np.float64), np.ascontiguousarray(yaw_rate_sp, dtype=np.float64),
             np.ascontiguousarray(altitude_sp, dtype=np.float64), np.ascontiguousarray(motors_on, dtype=np.bool_),
             np.ascontiguousarray(active, dtype=np.bool_), self.group_start, self.group_end,
-            self.ground_hit, self.specific_force, self.thrust_n,
+            self.ground_hit, self.specific_force, self.thrust_n, self.rpm_command,
         )  # fmt: skip
 
 
@@ -383,6 +389,7 @@ def _step_kernel(
     ground_hit,
     spec_force,
     thrust_out,
+    rpm_direct,
 ):
     count = pos.shape[0]
     rot = np.empty((count, 3, 3))
@@ -405,8 +412,11 @@ def _step_kernel(
                 continue
             p = params[i]
             R = rot[i]
-            if motors_on[i]:
+            if motors_on[i] and math.isnan(rpm_direct[i, 0]):
                 _controller(i, p, dt, alloc_inv, R, body, memory, setpoint, rpm_cmd, scratch)
+            elif motors_on[i]:
+                for k in range(4):
+                    rpm_cmd[k] = rpm_direct[i, k]
             else:
                 rpm_cmd[:] = 0.0
             lag = p[MOTOR_LAG]

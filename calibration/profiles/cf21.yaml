@@ -325,7 +325,11 @@ battery:
   full_voltage:
     value: 4.2
     unit: "V"
-    source: "LiPo full-charge voltage per cell"
+    source: "LiPo full-charge voltage per cell; Bitcraze Crazyflie 2.1 datasheet (1S LiPo, charged to 4.2 V)"
+  nominal_voltage:
+    value: 3.7
+    unit: "V"
+    source: "Bitcraze Crazyflie 2.1 datasheet: 250 mAh LiPo, 3.7 V nominal"
   warning_voltage:
     value: 3.8
     unit: "V"
@@ -334,3 +338,21 @@ battery:
     value: 3.7
     unit: "V"
     source: "Crazyswarm2 defaults (per cell)"
+  empty_voltage:
+    value: 3.0
+    unit: "V"
+    source: "LiPo discharge cut-off per cell (manufacturers' 3.0 V minimum); the end of the simulated curve"
+  hover_current:
+    value: 2.1
+    unit: "A"
+    source: >-
+      derived: Bitcraze Crazyflie 2.1 datasheet gives 7 min flight time on the 250 mAh battery;
+      0.25 Ah / (7/60 h) = 2.1 A average in hover
+  electronics_current:
+    value: 0.05
+    unit: "A"
+    source: "assumption: MCUs and radio with motors off, order of magnitude of the nRF51 + STM32F4 draw"
+  internal_resistance:
+    value: 0.1
+    unit: "ohm"
+    source: "assumption: small 1S LiPo cell order of magnitude (gives ~0.2 V sag in hover)"

@@ -1,0 +1,363 @@
+"""N SITL vehicles in one simulated world, served on one thread.
+
+`SitlServer` owns a `SwarmSim` (one area, N drones resting on the floor at the scenario's spawn points,
+ground contact never a crash) and N `SitlVehicle`s. One loop does everything, so nothing is shared between
+threads: it reads every waiting datagram, steps the world, and sends the telemetry that is due.
+
+Clocks. Telemetry streams and heartbeats always run on the wall clock (MAVSDK drops a vehicle after 3 s of
+silence). The vehicles' own timers (offboard loss, land detection, auto-disarm, battery, time_boot_ms) run
+on the simulated clock, as PX4's do in lockstep.
+- realtime: the world steps one policy tick whenever a tick of wall time has passed;
+- lockstep: the world steps only when told: `step_world(ticks)` from any thread (an external driver, e.g. a
+  fleet runner with a simulated clock), or, from the CLI, a driver that advances it at `speed` times the
+  wall clock. While the world waits, the vehicles keep talking, and no simulated time passes, so no
+  offboard-loss failsafe fires while a paused driver thinks.
+
+Frames: the local NED frame of every vehicle is the shared world frame (the arena's, as with motion capture
+or Lighthouse), not a per-vehicle EKF origin; GLOBAL_POSITION_INT places that frame at `GeoOrigin`.
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..scenario import Scenario, load_scenario, with_overrides
+from ..sim import SwarmSim, yaw_of
+from .battery import BatteryModel
+from .frames import GeoOrigin
+from .params import ParamStore, default_params
+from .px4_modes import Commander, VehicleState
+from .vehicle import Link, SitlVehicle
+
+
+@dataclass
+class SitlConfig:
+    """Everything `sim-bullet sitl` takes; the defaults are PX4 SITL's ports."""
+
+    vehicles: int = 1
+    scenario: str | Path | Scenario = "formation"
+    lockstep: bool = False
+    speed: float = 1.0  # lockstep driver of run_sitl: simulated seconds per wall second
+    host: str = "127.0.0.1"  # where the vehicles send to
+    offboard_port_base: int = 14540  # vehicle i sends its offboard/API link to base + i ...
+    offboard_ports: tuple[int, ...] | None = None  # ... or to these ports, one per vehicle
+    gcs_port: int | None = 14550  # every vehicle's GCS link; None: no GCS link
+    bind_host: str = "127.0.0.1"  # the vehicles' own sockets (ephemeral ports)
+    origin: GeoOrigin = field(default_factory=GeoOrigin)
+    params: dict[str, float] = field(default_factory=dict)  # PX4 parameter overrides for every vehicle
+    seed: int | None = None
+    scenario_overrides: dict = field(default_factory=dict)
+
+
+class SitlServer:
+    def __init__(self, config: SitlConfig) -> None:
+        self.config = config
+        if config.vehicles < 1:
+            raise ValueError(f"need at least one vehicle, got {config.vehicles}")
+        if config.offboard_ports is not None and len(config.offboard_ports) != config.vehicles:
+            raise ValueError(f"offboard_ports names {len(config.offboard_ports)} ports for {config.vehicles} vehicles")
+        overrides = {**config.scenario_overrides, "swarm.drones": config.vehicles, "areas": 1}
+        if isinstance(config.scenario, Scenario):
+            scenario = with_overrides(config.scenario, **overrides)
+        else:
+            scenario = load_scenario(config.scenario, **overrides)
+        crash_on = [kind for kind in scenario.physics.crash_on if kind != "ground"]
+        self.scenario = scenario = with_overrides(scenario, **{"physics.crash_on": crash_on})
+        self.sim = SwarmSim(scenario, seed=config.seed)
+        self.tick_s = self.sim.tick_s
+        self.rest_z = self.sim.profile.airframe.rest_height_m
+        self._place_on_ground()
+        self.battery = BatteryModel(self.sim.profile, self.sim.count)
+        self.sim_time_s = 0.0
+        self.ticks = 0
+        self._lock = threading.Lock()
+        self._pending_ticks = 0
+        self._ticks_done = threading.Condition(self._lock)
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+        self.vehicles: list[SitlVehicle] = []
+        try:
+            for i in range(config.vehicles):
+                self.vehicles.append(self._make_vehicle(i))
+        except OSError:
+            self.close()
+            raise
+        self._refresh_views()
+
+    # -- construction ------------------------------------------------------------------------------
+    def _place_on_ground(self) -> None:
+        """Spawn points of the scenario, but resting on the floor with the motors stopped."""
+        s = self.sim.state
+        s.pos[:, 2] = self.rest_z
+        s.vel[:] = 0.0
+        s.omega[:] = 0.0
+        s.rpm[:] = 0.0
+        self.sim.motors_on[:] = False
+        self.sim.sensors_frame = self.sim.sense()
+
+    def _make_vehicle(self, i: int) -> SitlVehicle:
+        c = self.config
+        sysid = i + 1
+        params = ParamStore(default_params(self.sim.profile, sysid), c.params)
+        yaw = float(yaw_of(self.sim.state.quat[i : i + 1])[0])
+        commander = Commander(params, self.sim.state.pos[i].copy(), yaw, self.sim.profile.controller.max_rate_yaw_rad_s)
+        offboard_port = c.offboard_ports[i] if c.offboard_ports is not None else c.offboard_port_base + i
+        links = [Link("offboard", sysid, (c.bind_host, 0), (c.host, offboard_port))]
+        if c.gcs_port is not None:
+            links.append(Link("gcs", sysid, (c.bind_host, 0), (c.host, c.gcs_port)))
+        return SitlVehicle(
+            i,
+            commander,
+            params,
+            c.origin,
+            links,
+            self.sim.sensors.ray_max_range_m,
+            self.sim.profile.sensors.range_down.max_range_m,
+        )
+
+    # -- the loop ----------------------------------------------------------------------------------
+    def tick(self) -> None:
+        """Advance the world by one policy tick with every vehicle's commander in the loop."""
+        sim = self.sim
+        count = sim.count
+        velocity = np.zeros((count, 3))
+        yaw_rate = np.zeros(count)
+        now = self.sim_time_s
+        for i, vehicle in enumerate(self.vehicles):
+            commander = vehicle.commander
+            before = (commander.mode, commander.armed)
+            guidance = commander.update(now, self._vehicle_state(i))
+            if (commander.mode, commander.armed) != before:  # failsafe, takeoff done, auto-disarm
+                vehicle.announce_state()
+            velocity[i] = guidance.velocity_m_s
+            yaw_rate[i] = guidance.yaw_rate_rad_s
+            sim.motors_on[i] = guidance.motors_on
+            if commander.reset_controller:
+                commander.reset_controller = False
+                for name in ("vel_integral", "rate_integral"):
+                    getattr(sim.control, name)[i] = 0.0
+                sim.control.prev_vel[i] = sim.state.vel[i]
+                sim.control.prev_omega[i] = sim.state.omega[i]
+                sim.control.yaw_setpoint[i] = yaw_of(sim.state.quat[i : i + 1])[0]
+        sim.step(velocity, yaw_rate)
+        self.battery.step(self.tick_s, sim.dynamics.thrust_n, sim.motors_on & sim.active)
+        self.sim_time_s += self.tick_s
+        self.ticks += 1
+        self._refresh_views()
+
+    def _vehicle_state(self, i: int) -> VehicleState:
+        s = self.sim.state
+        q = s.quat[i]
+        tilt_cos = 1 - 2 * (q[0] * q[0] + q[1] * q[1])
+        return VehicleState(
+            position_m=s.pos[i].copy(),
+            velocity_m_s=s.vel[i].copy(),
+            yaw_rad=float(yaw_of(s.quat[i : i + 1])[0]),
+            tilt_rad=math.acos(max(-1.0, min(1.0, tilt_cos))),
+            height_m=float(s.pos[i, 2] - self.rest_z),
+            alive=bool(self.sim.active[i]),
+            battery_critical=bool(self.battery.critical[i]),
+        )
+
+    def _refresh_views(self) -> None:
+        s = self.sim.state
+        frame = self.sim.sensors_frame
+        b = self.battery
+        voltage, cell, low, critical = b.voltage_v, b.cell_voltage_v, b.low, b.critical
+        remaining_s, consumed_mah, consumed_j = b.time_remaining_s(), b.consumed_mah, b.consumed_energy_j
+        for i, vehicle in enumerate(self.vehicles):
+            v = vehicle.view
+            v.position_m = s.pos[i].copy()
+            v.velocity_m_s = s.vel[i].copy()
+            v.quat_xyzw = s.quat[i].copy()
+            v.omega_flu = s.omega[i].copy()
+            v.accel_flu = frame.accel_m_s2[i].copy()
+            v.gyro_flu = frame.gyro_rad_s[i].copy()
+            v.range_down_m = float(frame.range_down_m[i])
+            v.rays_m = frame.rays_m[i].copy()
+            v.alive = bool(self.sim.active[i])
+            v.battery_voltage_v = float(voltage[i])
+            v.battery_cell_v = float(cell[i])
+            v.battery_current_a = float(b.current_a[i])
+            v.battery_consumed_mah = float(consumed_mah[i])
+            v.battery_consumed_j = float(consumed_j[i])
+            v.battery_remaining = float(b.soc[i])
+            v.battery_low = bool(low[i])
+            v.battery_critical = bool(critical[i])
+            v.battery_time_s = float(remaining_s[i])
+            v.sim_time_s = self.sim_time_s
+            vehicle.commander.now_s = self.sim_time_s
+
+    def serve(self, stop: threading.Event | None = None, duration_s: float | None = None) -> None:
+        """Run the loop on this thread until `stop` is set or `duration_s` of wall time has passed."""
+        stop = stop or self._stop
+        start = time.monotonic()
+        next_tick = start
+        sockets = [link.sock for v in self.vehicles for link in v.links] + [self._wake_r]
+        while not stop.is_set():
+            now = time.monotonic()
+            if duration_s is not None and now - start >= duration_s:
+                break
+            for vehicle in self.vehicles:
+                vehicle.poll()
+            if self.config.lockstep:
+                self._run_pending_ticks()
+            else:
+                if now - next_tick > 0.5:  # fell far behind (a debugger, a stalled machine): do not race
+                    next_tick = now
+                while next_tick <= now:
+                    self.tick()
+                    next_tick += self.tick_s
+            now = time.monotonic()
+            for vehicle in self.vehicles:
+                vehicle.send_due(now)
+            wait = 0.01 if self.config.lockstep else max(0.0, min(0.01, next_tick - time.monotonic()))
+            readable, _, _ = select.select(sockets, [], [], wait)
+            if self._wake_r in readable:
+                try:
+                    while self._wake_r.recv(4096):
+                        pass
+                except BlockingIOError:
+                    pass
+
+    def _run_pending_ticks(self) -> None:
+        with self._lock:
+            pending, self._pending_ticks = self._pending_ticks, 0
+        for _ in range(pending):
+            self.tick()
+        if pending:
+            with self._lock:
+                self._ticks_done.notify_all()
+
+    def step_world(self, ticks: int = 1, wait: bool = True, timeout_s: float = 10.0) -> None:
+        """Lockstep: ask the serving thread to advance the world by `ticks` policy ticks."""
+        if not self.config.lockstep:
+            raise RuntimeError("step_world is for lockstep servers; a realtime server steps itself")
+        with self._lock:
+            target = self.ticks + self._pending_ticks + ticks
+            self._pending_ticks += ticks
+        try:
+            self._wake_w.send(b"x")
+        except OSError:
+            pass
+        if wait:
+            deadline = time.monotonic() + timeout_s
+            with self._lock:
+                while self.ticks < target:
+                    left = deadline - time.monotonic()
+                    if left <= 0 or not self._ticks_done.wait(left):
+                        raise TimeoutError(f"world did not advance {ticks} ticks within {timeout_s} s")
+
+    # -- background thread -------------------------------------------------------------------------
+    def start(self) -> SitlServer:
+        """Serve on a background thread (tests, in-process use)."""
+        if self._thread is not None:
+            raise RuntimeError("already started")
+        self._stop.clear()
+
+        def run() -> None:
+            try:
+                self.serve(self._stop)
+            except BaseException as exc:  # surfaced by stop()
+                self._error = exc
+
+        self._thread = threading.Thread(target=run, name="sitl-server", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise RuntimeError("SITL server loop failed") from error
+
+    def close(self) -> None:
+        try:
+            self.stop()
+        finally:
+            for vehicle in self.vehicles:
+                vehicle.close()
+            self._wake_r.close()
+            self._wake_w.close()
+            self.sim.close()
+
+    def __enter__(self) -> SitlServer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- reporting ---------------------------------------------------------------------------------
+    def summary(self) -> dict:
+        return {
+            "vehicles": [
+                {
+                    "sysid": v.sysid,
+                    "mode": v.commander.mode.name,
+                    "armed": v.commander.armed,
+                    "landed": v.commander.landed,
+                    "position_m": [round(float(x), 3) for x in v.view.position_m],
+                    "battery_remaining": round(v.view.battery_remaining, 4),
+                    "failsafe": v.commander.failsafe,
+                    "setpoints_received": v.setpoints_received,
+                    "commands": {str(k): n for k, n in sorted(v.commands_seen.items())},
+                    "links": {
+                        link.name: {"port": link.port, "remote": list(link.remote), **vars(link.stats)}
+                        for link in v.links
+                    },
+                }
+                for v in self.vehicles
+            ],
+            "sim_time_s": round(self.sim_time_s, 3),
+            "ticks": self.ticks,
+        }
+
+
+def run_sitl(config: SitlConfig, duration_s: float | None = None) -> dict:
+    """Serve until interrupted or for `duration_s` wall seconds (the headless short form); return a summary.
+
+    In lockstep, a driver thread advances the world at `config.speed` simulated seconds per wall second."""
+    with SitlServer(config) as server:
+        stop = threading.Event()
+        driver = None
+        if config.lockstep:
+
+            def drive() -> None:
+                period = server.tick_s / max(config.speed, 1e-6)
+                next_time = time.monotonic()
+                while not stop.is_set():
+                    try:
+                        server.step_world(1, wait=True, timeout_s=1.0)
+                    except TimeoutError:  # the serving loop has ended
+                        return
+                    next_time += period
+                    stop.wait(max(0.0, next_time - time.monotonic()))
+
+            driver = threading.Thread(target=drive, name="sitl-lockstep-driver", daemon=True)
+            driver.start()
+        try:
+            server.serve(stop, duration_s)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            stop.set()
+            if driver is not None:
+                driver.join(timeout=5.0)
+        return server.summary()
+
+
+__all__ = ["SitlConfig", "SitlServer", "run_sitl"]
