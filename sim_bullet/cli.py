@@ -195,7 +195,7 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
             f"{'lockstep x' + format(config.speed, 'g') if config.lockstep else 'realtime'}; Ctrl-C stops",
             flush=True,
         )
-    summary = run_sitl(config, duration_s=args.duration)
+    summary = run_sitl(config, duration_s=args.duration, out_dir=args.out)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -289,6 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
     sitl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
     sitl.add_argument("--seed", type=int, help="override the scenario's seed")
     sitl.add_argument("--duration", type=float, help="serve this many seconds, then exit (default: until Ctrl-C)")
+    sitl.add_argument("--out", help="on exit, write the ground truth here: flight.npz, metrics.json, PNG, GIF")
     sitl.add_argument(
         "--px4-sim",
         action="store_true",

@@ -59,6 +59,7 @@ class TrainConfig:
     curriculum: str | None = "default"
     scenario: str | None = None  # instead of a curriculum: one scenario
     phases: tuple[str, ...] = ()  # a subset of the curriculum's phases, in its order
+    mixed: bool = False  # train every phase's scenario at once (areas of each) instead of one after another
     areas: int = 8
     total_steps: int = 20_000_000
     max_wall_s: float = 3600.0
@@ -131,6 +132,7 @@ def load_train_config(path: str | Path, **overrides) -> TrainConfig:
         curriculum=curriculum,
         scenario=scenario,
         phases=tuple(phases),
+        mixed=top.boolean("mixed", False),
         areas=top.number("areas", 8, lo=1, hi=512, integer=True),
         total_steps=top.number("total_steps", 20_000_000, lo=1, integer=True),
         max_wall_s=top.number("max_wall_s", 3600.0, lo=1),
@@ -171,12 +173,17 @@ def config_hash(config: TrainConfig) -> str:
 
 
 def phase_env(config: TrainConfig, phases: list[Phase], index: int):
-    """The phase's SwarmVecEnv (seeded per phase) and its reward normaliser wrapped around it."""
+    """The phase's SwarmVecEnv (seeded per phase; mixed: every phase's, side by side) and its reward
+    normaliser wrapped around it."""
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from .vec_env import SwarmVecEnv
+    from .vec_env import MixedVecEnv, SwarmVecEnv
 
-    env = SwarmVecEnv(phases[index].scenario, seed=config.seed + 1000 * index, areas=config.areas)
+    if config.mixed:
+        parts = [SwarmVecEnv(p.scenario, seed=config.seed + 1000 * i, areas=config.areas) for i, p in enumerate(phases)]
+        env = MixedVecEnv(parts)
+    else:
+        env = SwarmVecEnv(phases[index].scenario, seed=config.seed + 1000 * index, areas=config.areas)
     return env, VecNormalize(env, norm_obs=False, norm_reward=config.normalize_reward, gamma=config.ppo.gamma)
 
 
@@ -292,7 +299,7 @@ def _make_callback_class():
             finished = self.env.finished_episode_metrics[-64:]
             line = {
                 "steps": steps, "wall_s": round(wall, 1), "steps_per_s": round(rate),
-                "phase": self.phases[self.state["phase"]].name,
+                "phase": "mixed" if self.config.mixed else self.phases[self.state["phase"]].name,
             }  # fmt: skip
             for name in ("formation_success", "intra_swarm_collisions", "followers_in_good_region_fraction"):
                 values = [m[name] for m in finished if m.get(name) is not None]
@@ -310,8 +317,7 @@ def _make_callback_class():
             with (self.run_dir / "progress.jsonl").open("a") as out:
                 out.write(json.dumps(line) + "\n")
 
-        def _evaluate_and_maybe_promote(self, steps: int) -> bool:
-            phase = self.phases[self.state["phase"]]
+        def _evaluate(self, phase: Phase, steps: int, tag: str) -> dict[str, float]:
             model = self.model
 
             def factory(core):
@@ -323,7 +329,29 @@ def _make_callback_class():
             for name in ("formation_success", "intra_swarm_collisions", "followers_in_good_region_fraction",
                          "alley_passage_fraction", "mission_completed", "drones_lost_fraction"):  # fmt: skip
                 if name in means:
-                    self.logger.record(f"eval/{name}", means[name])
+                    self.logger.record(f"{tag}/{name}", means[name])
+            return means
+
+        def _evaluate_mixed(self, steps: int) -> None:
+            """Every scenario of the mixture; the best checkpoint is the best summed score."""
+            per_scenario = {p.name: self._evaluate(p, steps, f"eval/{p.name}") for p in self.phases}
+            with (self.run_dir / "evals.jsonl").open("a") as out:
+                entry = {"steps": steps, "wall_s": round(self.state["wall_s"], 1), "phase": "mixed"}
+                out.write(json.dumps({**entry, "metrics": per_scenario}) + "\n")
+            score = sum(_score(means) for means in per_scenario.values())
+            best = self.state.setdefault("best", {})
+            if score > best.get("mixed", {}).get("score", -np.inf):
+                formation = np.mean([m.get("formation_success", 0.0) for m in per_scenario.values()])
+                metrics = {"formation_success": float(formation), "per_scenario": per_scenario}
+                best["mixed"] = {"score": score, "steps": steps, "metrics": metrics}
+                self.model.save(self.run_dir / "checkpoints" / "best-mixed.zip")
+
+        def _evaluate_and_maybe_promote(self, steps: int) -> bool:
+            if self.config.mixed:
+                self._evaluate_mixed(steps)
+                return False
+            phase = self.phases[self.state["phase"]]
+            means = self._evaluate(phase, steps, "eval")
             with (self.run_dir / "evals.jsonl").open("a") as out:
                 out.write(
                     json.dumps(

@@ -20,6 +20,13 @@ from .env import SwarmEnvCore
 from .scenario import Scenario
 
 
+def slot_indices(num_envs: int, indices) -> list[int]:
+    """SB3's `indices` argument (None, one index or several) as a list of slot indices."""
+    if indices is None:
+        return list(range(num_envs))
+    return [indices] if isinstance(indices, int) else list(indices)
+
+
 class SwarmVecEnv(VecEnv):
     def __init__(self, scenario: Scenario | str | Path, seed: int | None = None, **overrides) -> None:
         self.core = SwarmEnvCore(scenario, seed=seed, auto_reset=True, **overrides)
@@ -90,6 +97,79 @@ class SwarmVecEnv(VecEnv):
         return [False for _ in self._indices(indices)]
 
     def _indices(self, indices) -> list[int]:
-        if indices is None:
-            return list(range(self.num_envs))
-        return [indices] if isinstance(indices, int) else list(indices)
+        return slot_indices(self.num_envs, indices)
+
+
+class MixedVecEnv(VecEnv):
+    """Several SwarmVecEnvs (one scenario each, the same observation and action spaces) as one VecEnv.
+
+    Training on the mixture keeps every scenario in every rollout, so what one scenario teaches (obstacles,
+    a leader, an alley) is not forgotten while another is learned, as it is when a curriculum trains one
+    scenario at a time. Slots are the parts' slots in order."""
+
+    def __init__(self, parts: list[SwarmVecEnv]) -> None:
+        if not parts:
+            raise ValueError("MixedVecEnv needs at least one environment")
+        first = parts[0]
+        for part in parts[1:]:
+            if part.core.obs_spec.spec_id != first.core.obs_spec.spec_id:
+                raise ValueError(
+                    f"scenario {part.core.scenario.name} builds observation spec {part.core.obs_spec.spec_id}, "
+                    f"{first.core.scenario.name} builds {first.core.obs_spec.spec_id}: they cannot share a policy"
+                )
+            if part.action_space != first.action_space:
+                raise ValueError(f"scenario {part.core.scenario.name} has another action space")
+        self.parts = parts
+        self.core = first.core  # the spec holder for callers that read core.obs_spec
+        self._bounds = np.cumsum([0] + [p.num_envs for p in parts])
+        super().__init__(int(self._bounds[-1]), first.observation_space, first.action_space)
+        self.last_reward_components: dict[str, np.ndarray] = {}
+        self.finished_episode_metrics: list[dict] = []
+
+    def _split(self, values: np.ndarray) -> list[np.ndarray]:
+        return [values[a:b] for a, b in zip(self._bounds[:-1], self._bounds[1:], strict=True)]
+
+    def reset(self) -> np.ndarray:
+        return np.concatenate([part.reset() for part in self.parts])
+
+    def step_async(self, actions: np.ndarray) -> None:
+        for part, chunk in zip(self.parts, self._split(np.asarray(actions)), strict=True):
+            part.step_async(chunk)
+
+    def step_wait(self):
+        results = [part.step_wait() for part in self.parts]
+        obs = np.concatenate([r[0] for r in results])
+        rewards = np.concatenate([r[1] for r in results])
+        dones = np.concatenate([r[2] for r in results])
+        infos = [info for r in results for info in r[3]]
+        names = self.parts[0].last_reward_components.keys()
+        self.last_reward_components = {
+            name: np.concatenate([part.last_reward_components[name] for part in self.parts]) for name in names
+        }
+        for part in self.parts:
+            self.finished_episode_metrics.extend(part.finished_episode_metrics)
+            part.finished_episode_metrics.clear()
+        return obs, rewards, dones, infos
+
+    def close(self) -> None:
+        for part in self.parts:
+            part.close()
+
+    def seed(self, seed: int | None = None):
+        return [None] * self.num_envs
+
+    def get_attr(self, attr_name, indices=None):
+        return [getattr(self.core, attr_name) for _ in self._indices(indices)]
+
+    def set_attr(self, attr_name, value, indices=None) -> None:
+        for part in self.parts:
+            setattr(part.core, attr_name, value)
+
+    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+        return [getattr(self.core, method_name)(*method_args, **method_kwargs) for _ in self._indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False for _ in self._indices(indices)]
+
+    def _indices(self, indices) -> list[int]:
+        return slot_indices(self.num_envs, indices)

@@ -19,6 +19,8 @@ or Lighthouse), not a per-vehicle EKF origin; GLOBAL_POSITION_INT places that fr
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 import select
 import socket
@@ -30,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..scenario import Scenario, load_scenario, with_overrides
-from ..sim import SwarmSim, yaw_of
+from ..sim import FlightRecorder, SwarmSim, yaw_of
 from .battery import BatteryModel
 from .frames import GeoOrigin
 from .params import ParamStore, default_params
@@ -55,6 +57,7 @@ class SitlConfig:
     params: dict[str, float] = field(default_factory=dict)  # PX4 parameter overrides for every vehicle
     seed: int | None = None
     scenario_overrides: dict = field(default_factory=dict)
+    record: bool = False  # keep the ground-truth flight for `write_record` (plots, GIF, metrics)
 
 
 class SitlServer:
@@ -94,6 +97,9 @@ class SitlServer:
             self.close()
             raise
         self._refresh_views()
+        self.recorder = FlightRecorder(self.sim) if config.record else None
+        if self.recorder is not None:
+            self.recorder.sample()
 
     # -- construction ------------------------------------------------------------------------------
     def _place_on_ground(self) -> None:
@@ -150,7 +156,9 @@ class SitlServer:
                 sim.control.prev_vel[i] = sim.state.vel[i]
                 sim.control.prev_omega[i] = sim.state.omega[i]
                 sim.control.yaw_setpoint[i] = yaw_of(sim.state.quat[i : i + 1])[0]
-        sim.step(velocity, yaw_rate)
+        result = sim.step(velocity, yaw_rate)
+        if self.recorder is not None:
+            self.recorder.sample(result)
         self.battery.step(self.tick_s, sim.dynamics.thrust_n, sim.motors_on & sim.active)
         self.sim_time_s += self.tick_s
         self.ticks += 1
@@ -302,6 +310,27 @@ class SitlServer:
         self.close()
 
     # -- reporting ---------------------------------------------------------------------------------
+    def write_record(self, out_dir: str | Path, gif: bool = True) -> dict:
+        """The recorded ground truth as flight.npz, metrics.json, a trajectory PNG and a GIF; returns the
+        metrics (collisions by kind, alley passage, spacing; the vehicles' final modes)."""
+        from ..fly import flight_metrics
+        from ..render import render_gif, render_trajectories_png
+
+        if self.recorder is None:
+            raise RuntimeError("this server records nothing: SitlConfig(record=True)")
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        record = self.recorder.record()
+        record.save_npz(out / "flight.npz")
+        metrics = flight_metrics(record, self.scenario, np.zeros(1))
+        metrics.pop("waypoints_finished_fraction")  # the onboard loops fly the mission, not the simulator
+        metrics["vehicles"] = self.summary()["vehicles"]
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        render_trajectories_png(record, out / "trajectories.png")
+        if gif:
+            render_gif(record, out / "flight.gif")
+        return metrics
+
     def summary(self) -> dict:
         return {
             "vehicles": [
@@ -327,10 +356,17 @@ class SitlServer:
         }
 
 
-def run_sitl(config: SitlConfig, duration_s: float | None = None) -> dict:
-    """Serve until interrupted or for `duration_s` wall seconds (the headless short form); return a summary.
+def run_sitl(config: SitlConfig, duration_s: float | None = None, out_dir: str | Path | None = None) -> dict:
+    """Serve until interrupted (SIGINT or SIGTERM) or for `duration_s` wall seconds (the headless short form);
+    return a summary, and with `out_dir` write the recorded flight there (`SitlServer.write_record`).
 
     In lockstep, a driver thread advances the world at `config.speed` simulated seconds per wall second."""
+    import signal
+
+    if out_dir is not None and not config.record:
+        config = dataclasses.replace(config, record=True)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, signal.default_int_handler)  # a launcher's terminate() ends it cleanly
     with SitlServer(config) as server:
         stop = threading.Event()
         driver = None
@@ -357,7 +393,10 @@ def run_sitl(config: SitlConfig, duration_s: float | None = None) -> dict:
             stop.set()
             if driver is not None:
                 driver.join(timeout=5.0)
-        return server.summary()
+        summary = server.summary()
+        if out_dir is not None:
+            summary["flight"] = server.write_record(out_dir)
+        return summary
 
 
 __all__ = ["SitlConfig", "SitlServer", "run_sitl"]
