@@ -323,3 +323,19 @@ def test_the_config_hash_ignores_the_file_but_not_the_settings(tmp_path: Path) -
     moved = load_train_config(write_yaml(tmp_path / "b.yaml", data))
     changed = load_train_config(write_yaml(tmp_path / "c.yaml", {**data, "seed": 4}))
     assert config_hash(first) == config_hash(moved) != config_hash(changed)
+
+
+def test_a_mixed_run_trains_and_evaluates_every_scenario_at_once(tmp_path: Path) -> None:
+    data = tiny_config(tmp_path, curriculum="default", scenario=None, phases=["formation", "waypoints"], mixed=True,
+                       areas=1, total_steps=600, eval={"every_steps": 300, "episodes": 1})  # fmt: skip
+    run = train(load_train_config(write_yaml(tmp_path / "train.yaml", data)), tmp_path / "run", progress=io.StringIO())
+    evals = read_lines(run / "evals.jsonl")
+    assert evals and all(e["phase"] == "mixed" for e in evals)
+    assert set(evals[0]["metrics"]) == {"formation", "waypoints"}
+    assert "mission_completed" in evals[0]["metrics"]["waypoints"]
+    state = json.loads((run / "checkpoints" / "state.json").read_text())
+    assert state["phase"] == 0 and not state["promotions"]
+    assert set(state["best"]["mixed"]["metrics"]["per_scenario"]) == {"formation", "waypoints"}
+    assert (run / "checkpoints" / "best-mixed.zip").exists()
+    progress = read_lines(run / "progress.jsonl")
+    assert progress[-1]["phase"] == "mixed"

@@ -140,3 +140,39 @@ def test_ppo_learns_on_the_vec_env() -> None:
     action, _ = model.predict(env.reset(), deterministic=True)
     assert action.shape == (6, 2)
     env.close()
+
+
+def test_a_mixed_env_steps_every_scenario_side_by_side() -> None:
+    from sim_bullet.vec_env import MixedVecEnv
+
+    formation = SwarmVecEnv("formation", seed=1, episode_s=0.5, **SMALL)
+    waypoints = SwarmVecEnv("waypoints", seed=2, episode_s=1.0, areas=1, **{"swarm.drones": 3})
+    mixed = MixedVecEnv([formation, waypoints])
+    assert mixed.num_envs == 6 + 3
+    obs = mixed.reset()
+    assert obs.shape == (9, formation.observation_space.shape[0])
+    # the parts' own observations, in order: the first reset replays each part's constructor episode
+    alone = SwarmVecEnv("formation", seed=1, episode_s=0.5, **SMALL).reset()
+    np.testing.assert_array_equal(obs[:6], alone)
+    actions = np.zeros((9, 2), dtype=np.float32)
+    actions[6:] = 0.5  # only the waypoints slots move
+    for _ in range(round(1.0 * 48)):
+        mixed.step_async(actions)
+        obs, rewards, dones, infos = mixed.step_wait()
+    assert rewards.shape == (9,) and dones.shape == (9,) and len(infos) == 9
+    assert mixed.last_reward_components["total"].shape == (9,)
+    scenarios = {m["episode_s"] for m in mixed.finished_episode_metrics}
+    assert scenarios == {0.5, 1.0}  # both parts finished episodes and reported them through the mixture
+    assert not formation.finished_episode_metrics and not waypoints.finished_episode_metrics
+    mixed.close()
+
+
+def test_a_mixed_env_refuses_scenarios_with_different_observation_specs() -> None:
+    from sim_bullet.vec_env import MixedVecEnv
+
+    three = SwarmVecEnv("formation", seed=1, **SMALL)
+    four = SwarmVecEnv("formation", seed=1, areas=1, **{"swarm.drones": 4})  # one more neighbour slot
+    with pytest.raises(ValueError, match="cannot share a policy"):
+        MixedVecEnv([three, four])
+    three.close()
+    four.close()
