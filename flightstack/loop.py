@@ -1,0 +1,564 @@
+"""The onboard loop of one drone: a fixed-rate asyncio loop built from named parts.
+
+One tick, in this order: read the vehicle's telemetry; own-state estimator (predict with the accelerometer,
+fuse the pose fix and the downward range); neighbour tracks from the peer link's newest messages; the
+leader's pilot (`WaypointGuidance`) when this drone leads, else the observation (batch of one, the spec the
+policy was trained on) and the policy; validation of the policy's output; the safety monitor; the setpoint
+to the vehicle link; this drone's own `PeerState` to the swarm; one record to the flight log.
+
+Leadership is decided on each drone from its own peer view with flightstack's rule (`leadership.py`): the
+current leader is kept while it is heard; after `leader_timeout_s` of silence (its messages stop or its
+liveliness token goes) the drone elects the lowest index of the largest connected group of the drones it
+knows, the silent leader excluded. Every drone also follows the leader's progress through the mission's
+waypoints (the same list is given to every drone) from the leader's broadcast position, with the leader's
+own acceptance rule, so that a new leader inherits the remaining waypoints and followers know the leader's
+next waypoint (an observation input). Claims in the peer messages reconcile views that differ: a drone
+whose leader reports itself a follower while another drone claims to lead adopts the claimant, and of two
+claimants the higher index steps down.
+
+A NaN, out-of-range or failing policy output never reaches the vehicle: it sets `policy_ok` False for the
+safety monitor, which answers with a position hold. A vehicle that reports itself disarmed (landed,
+crashed, motors cut) ends the loop: it stops publishing and closes its links.
+
+Scheduling: tick k is due at start_s + k / rate_hz on the loop's clock (absolute deadlines, so no drift);
+each tick records its lateness (wake-up time minus deadline) and its compute time (wall clock), and a
+tick that falls a whole period behind skips to the next deadline in the future, counting the missed ones.
+The peer link must stamp arrivals with the loop's clock (`PeerLink(clock=clock.now)`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from .action import ActionSpec, action_to_velocity
+from .estimation import NeighbourTracks, OwnStateEstimator, PeerMessage
+from .flightlog import FlightLog
+from .guidance import GuidanceConfig, WaypointGuidance
+from .leadership import NO_LEADER, LeaderMonitor, elect_leader
+from .observation import ObservationInputs, ObservationSpec, build_observations
+from .peer import PeerLink, PeerMessageError, PeerState
+from .safety import Command, SafetyDecision, SafetyMonitor, SafetyState
+from .vehicle import HOVER, LAND, Clock, Setpoint, VehicleError, VehicleLink
+
+HEALTH_OF_STATE = {
+    SafetyState.NOMINAL: "ok",
+    SafetyState.HOLD: "degraded",
+    SafetyState.STOP_HOLD: "degraded",
+    SafetyState.HOVER: "degraded",
+    SafetyState.LAND: "failsafe",
+    SafetyState.LAND_NOW: "failsafe",
+}
+_EPS_S = 1e-9
+
+
+class Policy(Protocol):
+    """Observations (M, size) -> actions (M, dims) in [-1, 1]; `OnnxPolicy` and the flocking baseline are."""
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    """The leader's mission, the same for every drone of the swarm."""
+
+    waypoints_m: tuple[tuple[float, float, float], ...]
+    """World ENU waypoints the leader flies in order."""
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    leader_timeout_s: float = 0.5
+    """Silence after which the leader counts as failed."""
+    initial_leader: int = 0
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """What one drone is told before it flies."""
+
+    drone_id: int
+    swarm_size: int
+    """Drones of the swarm; their ids are 0 .. swarm_size - 1."""
+    rate_hz: float
+    obs_spec: ObservationSpec
+    action_spec: ActionSpec
+    geofence_m: tuple[float, float, float, float]
+    """(x_min, x_max, y_min, y_max) world ENU, the observation's boundary block."""
+    altitude_hold_m: float | None = None
+    """Planar policies fly at this altitude; None: the action's z commands the climb rate."""
+    mission: MissionConfig | None = None
+    """None: no leader, every drone flies the policy."""
+    peer_timeout_s: float = 0.5
+    """A peer whose newest message arrived longer ago than this is not counted as present."""
+    peer_sync_timeout_s: float = 0.0
+    """Lockstep only (> 0): a tick's own state goes out at the start of the next tick, and each tick waits
+    up to this much wall time for the previous tick's state of every live peer, so that every drone sees
+    exactly the previous tick's states and the flight does not depend on delivery timing. 0: publish at the
+    end of the tick and use whatever has arrived (real time, real vehicles)."""
+    takeoff_altitude_m: float | None = None
+    """Take off to this altitude before the first tick; None: the vehicle is already flying."""
+    action_tolerance: float = 1e-6
+    """Actions beyond [-1 - tolerance, 1 + tolerance] count as out of range."""
+    seed: int = 0
+    """Seeds the random neighbour-slot arrangement (together with the drone id)."""
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.drone_id < self.swarm_size:
+            raise ValueError(f"drone_id must lie in 0..{self.swarm_size - 1}, got {self.drone_id}")
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ValueError(f"rate_hz must be finite and > 0, got {self.rate_hz!r}")
+        if self.obs_spec.dims != self.action_spec.dims:
+            raise ValueError(f"observation dims {self.obs_spec.dims} differ from action dims {self.action_spec.dims}")
+        if self.mission is not None and not self.mission.waypoints_m:
+            raise ValueError("a mission needs at least one waypoint")
+
+
+@dataclass
+class LoopStats:
+    """Per-tick timing of one loop (seconds): lateness on the loop's clock, compute on the wall clock."""
+
+    drone_id: int
+    lateness_s: list[float] = field(default_factory=list)
+    compute_s: list[float] = field(default_factory=list)
+    missed_ticks: int = 0
+    sync_timeouts: int = 0
+    stop_reason: str = ""
+
+    @property
+    def ticks(self) -> int:
+        return len(self.compute_s)
+
+    def summary(self) -> dict:
+        """Tick count, missed ticks, the stop reason, and p50 / p99 / max of lateness and compute in ms."""
+
+        def percentiles(values: list[float]) -> dict[str, float | None]:
+            if not values:
+                return {"p50_ms": None, "p99_ms": None, "max_ms": None}
+            ms = np.asarray(values) * 1e3
+            return {
+                "p50_ms": float(np.percentile(ms, 50)),
+                "p99_ms": float(np.percentile(ms, 99)),
+                "max_ms": float(ms.max()),
+            }
+
+        return {
+            "drone_id": self.drone_id,
+            "ticks": self.ticks,
+            "missed_ticks": self.missed_ticks,
+            "sync_timeouts": self.sync_timeouts,
+            "stop_reason": self.stop_reason,
+            "lateness": percentiles(self.lateness_s),
+            "compute": percentiles(self.compute_s),
+        }
+
+    @classmethod
+    def merged(cls, stats: list[LoopStats]) -> LoopStats:
+        """All loops' ticks together (drone_id -1)."""
+        out = cls(-1)
+        for s in stats:
+            out.lateness_s += s.lateness_s
+            out.compute_s += s.compute_s
+            out.missed_ticks += s.missed_ticks
+            out.sync_timeouts += s.sync_timeouts
+        return out
+
+
+class DroneLoop:
+    """One drone's loop, composed of its parts (see the module docstring)."""
+
+    def __init__(
+        self,
+        config: LoopConfig,
+        *,
+        vehicle: VehicleLink,
+        peers: PeerLink,
+        policy: Policy,
+        safety: SafetyMonitor,
+        clock: Clock,
+        estimator: OwnStateEstimator | None = None,
+        tracks: NeighbourTracks | None = None,
+        log: FlightLog | None = None,
+    ) -> None:
+        self.config = config
+        self.vehicle = vehicle
+        self.peers = peers
+        self.policy = policy
+        self.safety = safety
+        self.clock = clock
+        self.estimator = estimator if estimator is not None else OwnStateEstimator()
+        self.tracks = tracks if tracks is not None else NeighbourTracks()
+        self.log = log
+        self.drone_id = config.drone_id
+        self.period_s = 1.0 / config.rate_hz
+        self.stats = LoopStats(config.drone_id)
+        self.rng = np.random.default_rng([config.seed, config.drone_id])
+        n = config.swarm_size
+        self._ray_angles = 2.0 * np.pi * np.arange(config.obs_spec.rays) / max(config.obs_spec.rays, 1)
+        self._sensed_counts = np.zeros((1, n, 3), dtype=np.int64)
+        self._geofence = np.array([config.geofence_m], dtype=float)
+        self._last_seq: dict[int, int] = {}
+        self._last_fix_stamp_s = -math.inf
+        self._last_now_s: float | None = None
+        self._estimator_started = False
+        self._seq = 0
+        self._pending: PeerState | None = None
+        self._tick = 0
+        self._stop_reason: str | None = None
+        self.running = False
+        mission = config.mission
+        self.leader_id = NO_LEADER
+        self._guidance: WaypointGuidance | None = None
+        self._monitor: LeaderMonitor | None = None
+        if mission is not None:
+            self.leader_id = mission.initial_leader
+            self._guidance = WaypointGuidance(np.array([mission.waypoints_m], dtype=float), mission.guidance)
+            self._monitor = LeaderMonitor(mission.leader_timeout_s)
+            self._monitor.observe(np.ones(1, dtype=bool), 0.0)
+
+    # -- what others read --------------------------------------------------------------------------
+    @property
+    def is_leader(self) -> bool:
+        return self.leader_id == self.drone_id
+
+    @property
+    def waypoints_reached(self) -> int:
+        if self._guidance is None:
+            return 0
+        return int(min(self._guidance.index[0], self._guidance.waypoints_m.shape[1]))
+
+    @property
+    def mission_finished(self) -> bool:
+        return bool(self._guidance is not None and self._guidance.finished[0])
+
+    def stop(self, reason: str = "stopped") -> None:
+        """Ask the loop to end after the current tick (the first reason given is kept)."""
+        if self._stop_reason is None:
+            self._stop_reason = reason
+
+    # -- running -----------------------------------------------------------------------------------
+    async def run(self, *, start_s: float | None = None, duration_s: float | None = None) -> LoopStats:
+        """Connect, (take off,) tick until `stop()`, the vehicle goes down or duration_s has passed since
+        start_s (default: now); then close the vehicle and peer links. Returns the timing statistics."""
+        clock, period = self.clock, self.period_s
+        self.running = True
+        try:
+            await self.vehicle.connect()
+            await self.vehicle.arm()
+            if self.config.takeoff_altitude_m is not None:
+                await self.vehicle.takeoff(self.config.takeoff_altitude_m)
+            start = clock.now() if start_s is None else start_s
+            end = math.inf if duration_s is None else start + duration_s
+            k = 0
+            while self._stop_reason is None:
+                deadline = start + k * period
+                await clock.sleep_until(deadline)
+                if self._stop_reason is not None:
+                    break
+                if deadline >= end - _EPS_S:
+                    self.stop("duration reached")
+                    break
+                woke = clock.now()
+                behind = int((woke - deadline) // period)
+                if behind >= 1:  # whole periods lost: skip to the newest due deadline
+                    self.stats.missed_ticks += behind
+                    k += behind
+                    deadline = start + k * period
+                await self.tick(deadline, woke - deadline)
+                k += 1
+        except VehicleError as exc:
+            self.stop(f"vehicle error: {exc}")
+        finally:
+            self.running = False
+            self.stats.stop_reason = self._stop_reason or "cancelled"
+            if self.log is not None:
+                self.log.write({"event": "stop", "t_s": clock.now(), "reason": self.stats.stop_reason})
+                self.log.flush()
+            await self.vehicle.close()
+            self.peers.close()
+        return self.stats
+
+    async def tick(self, deadline_s: float, lateness_s: float = 0.0) -> None:
+        """One tick at the loop's clock time (see the module docstring for the order of the parts)."""
+        cfg = self.config
+        if self._pending is not None:  # lockstep: the last tick's state, computed while still flying
+            self.peers.publish(self._pending)
+            self._pending = None
+        telemetry = self.vehicle.telemetry()
+        if not telemetry.armed:
+            self.stop("vehicle down: disarmed")
+            return
+        if cfg.peer_sync_timeout_s > 0:
+            await self._sync_peers(deadline_s)
+        started = time.perf_counter()
+        now = self.clock.now()
+        dt = self._estimate(telemetry, now)
+        positions, velocities, present, heard, claims = self._neighbours(now)
+        self._lead(now, dt, positions, present, heard, claims)
+        position, velocity = self.estimator.position, self.estimator.velocity
+        yaw = float(telemetry.yaw_rad)
+        rays = self._rays(telemetry)
+        obs = action = None
+        policy_error = ""
+        candidate = None
+        policy_ok = True
+        if not np.isfinite(position).all():
+            pass  # nothing position-based can be flown; the monitor hovers on the estimator's cause
+        elif self.is_leader:
+            neighbours = np.where(present[:, None], positions, np.nan)
+            neighbours = np.delete(neighbours, self.drone_id, axis=0)
+            dirs = np.stack([np.cos(self._ray_angles + yaw), np.sin(self._ray_angles + yaw), 0 * self._ray_angles], 1)
+            command, altitude = self._guidance.command(position[None], neighbours[None], rays[None], dirs[None])
+            candidate = Setpoint.velocity(command[0], altitude_m=float(altitude[0]))
+        else:
+            self._advance_mission(positions, present)
+            obs = self._observe(positions, velocities, present, yaw, rays)
+            try:
+                action = np.asarray(self.policy(obs[None]), dtype=float)
+            except Exception as exc:  # a failing policy is a safety cause, never a crash of the loop
+                policy_error = repr(exc)
+            policy_ok = action is not None and self._action_ok(action)
+            if policy_ok:
+                velocity_sp = action_to_velocity(cfg.action_spec, action[0], yaw)
+                candidate = Setpoint.velocity(velocity_sp, altitude_m=cfg.altitude_hold_m)
+        decision = self.safety.step(
+            now,
+            estimator_diverged=self.estimator.diverged(),
+            pose_age_s=self.estimator.pose_age_s(now),
+            peers_heard=int(present.sum()) - 1,
+            peers_expected=cfg.swarm_size - 1,
+            position=position,
+            policy_ok=policy_ok,
+            estop=self.peers.estop_requested,
+        )
+        setpoint = self._command(decision, candidate)
+        try:
+            await self.vehicle.send(setpoint)
+        except VehicleError as exc:
+            self.stop(f"vehicle refused the setpoint: {exc}")
+            return
+        self._publish(now, position, velocity, decision)
+        compute_s = time.perf_counter() - started
+        self.stats.lateness_s.append(lateness_s)
+        self.stats.compute_s.append(compute_s)
+        if self.log is not None:
+            self.log.write(
+                {
+                    "tick": self._tick,
+                    "t_s": now,
+                    "deadline_s": deadline_s,
+                    "lateness_s": lateness_s,
+                    "compute_s": compute_s,
+                    "position_m": position,
+                    "velocity_m_s": velocity,
+                    "yaw_rad": yaw,
+                    "pose_age_s": self.estimator.pose_age_s(now),
+                    "role": "leader" if self.is_leader else "follower",
+                    "leader": self.leader_id,
+                    "waypoint_index": self.waypoints_reached,
+                    "peers": [int(i) for i in np.flatnonzero(present) if i != self.drone_id],
+                    "observation": obs,
+                    "action": action,
+                    "policy_error": policy_error,
+                    "setpoint": {
+                        "kind": setpoint.kind.value,
+                        "velocity_m_s": setpoint.velocity_m_s,
+                        "altitude_m": setpoint.altitude_m,
+                        "position_m": setpoint.position_m,
+                    },
+                    "safety": {
+                        "state": decision.state.value,
+                        "command": decision.command.value,
+                        "reason": decision.reason,
+                        "causes": [c.value for c in decision.causes],
+                    },
+                }
+            )
+        self._tick += 1
+
+    # -- parts of a tick ---------------------------------------------------------------------------
+    async def _sync_peers(self, now: float) -> None:
+        """Lockstep: wait (bounded, wall time) for the previous tick's state of every live peer that is
+        still publishing (its newest state is not older than the tick before)."""
+        if self._tick == 0:
+            return
+        deadline = time.monotonic() + self.config.peer_sync_timeout_s
+        previous = now - self.period_s - _EPS_S
+        while True:
+            latest = self.peers.peers()
+            waiting = [
+                i
+                for i in self.peers.alive_peers()
+                if i not in latest or previous - self.period_s <= latest[i][0].stamp_s < previous
+            ]
+            if not waiting:
+                return
+            if time.monotonic() > deadline:
+                self.stats.sync_timeouts += 1
+                return
+            await asyncio.sleep(0.0002)
+
+    def _estimate(self, telemetry, now: float) -> float:
+        """Own state to now from the telemetry; returns the time since the last tick."""
+        estimator = self.estimator
+        dt = 0.0 if self._last_now_s is None else max(now - self._last_now_s, 0.0)
+        self._last_now_s = now
+        fix = telemetry.position_m
+        if not self._estimator_started:
+            if fix is None or not np.isfinite(fix).all():
+                return dt  # no fix yet: the pose age stays infinite and the monitor hovers
+            estimator.reset(fix)
+            self._estimator_started = True
+        else:
+            estimator.predict(dt, telemetry.accel_world_m_s2)
+        if telemetry.position_m is not None and telemetry.position_stamp_s > self._last_fix_stamp_s:
+            estimator.update_pose(telemetry.position_m, telemetry.position_stamp_s, now)
+            self._last_fix_stamp_s = telemetry.position_stamp_s
+        if telemetry.range_down_m is not None:
+            estimator.update_range_down(telemetry.range_down_m, telemetry.tilt_cos)
+        return dt
+
+    def _neighbours(self, now: float):
+        """Positions and velocities (N, 3) of the swarm as this drone knows it (own estimate in its own
+        row), present (N,) bool, heard (N,) bool (a new message this tick) and the ids that claim to lead."""
+        n = self.config.swarm_size
+        fresh = self.peers.fresh_peers(self.config.peer_timeout_s, now)
+        alive = self.peers.alive_peers()
+        heard = np.zeros(n, dtype=bool)
+        claims: list[int] = []
+        messages = []
+        for i, state in fresh.items():
+            if not 0 <= i < n or i not in alive or self._last_seq.get(i) == state.seq:
+                continue
+            self._last_seq[i] = state.seq
+            heard[i] = True
+            if state.role == "leader":
+                claims.append(i)
+            messages.append(PeerMessage(i, state.stamp_s, state.seq, state.position_m, state.velocity_m_s))
+        self.tracks.update_many(messages, now)
+        prediction = self.tracks.predict_all(now)
+        positions = np.zeros((n, 3))
+        velocities = np.zeros((n, 3))
+        present = np.zeros(n, dtype=bool)
+        for row, i in enumerate(prediction.ids):
+            if i in fresh and i in alive:
+                positions[i], velocities[i], present[i] = prediction.positions[row], prediction.velocities[row], True
+        positions[self.drone_id] = self.estimator.position
+        velocities[self.drone_id] = self.estimator.velocity
+        present[self.drone_id] = True
+        return positions, velocities, present, heard, sorted(claims)
+
+    def _lead(self, now: float, dt: float, positions, present, heard, claims: list[int]) -> None:
+        """Keep, reconcile or elect the leader from this drone's peer view (module docstring)."""
+        if self._monitor is None:
+            return
+        me, leader = self.drone_id, self.leader_id
+        if leader == me:
+            if claims and claims[0] < me:
+                self._set_leader(claims[0], now, "a lower id claims to lead")
+            return
+        if claims and leader not in claims and (leader < 0 or heard[leader]):
+            self._set_leader(claims[0], now, "claims to lead")
+            return
+        lost = leader < 0 or bool(self._monitor.observe(np.array([heard[leader]]), dt)[0])
+        if not lost:
+            return
+        voters = present.copy()
+        if leader >= 0:
+            voters[leader] = False
+        distance = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=-1)
+        adjacency = voters[:, None] & voters[None, :] & (distance <= self.config.obs_spec.sense_m)
+        new = int(elect_leader(adjacency[None], voters[None], np.array([NO_LEADER]))[0])
+        self._set_leader(new, now, f"leader {leader} silent for {self._monitor.timeout_s} s")
+
+    def _set_leader(self, new: int, now: float, why: str) -> None:
+        if new != self.leader_id and self.log is not None:
+            self.log.write({"event": "leader", "t_s": now, "leader": new, "previous": self.leader_id, "why": why})
+        self.leader_id = new
+        self._monitor.reset(np.ones(1, dtype=bool))
+
+    def _advance_mission(self, positions: np.ndarray, present: np.ndarray) -> None:
+        """Follow the leader's progress along the waypoints from its broadcast position (its own rule)."""
+        leader = self.leader_id
+        if self._guidance is not None and leader >= 0 and present[leader]:
+            self._guidance.command(positions[leader][None], np.full((1, 1, 3), np.nan))
+
+    def _rays(self, telemetry) -> np.ndarray:
+        rays = self.config.obs_spec.rays
+        if telemetry.rays_m is None:
+            return np.full(rays, np.inf)
+        values = np.asarray(telemetry.rays_m, dtype=float)
+        if values.shape != (rays,):
+            raise VehicleError(f"drone {self.drone_id}: {values.shape} rays, the observation expects ({rays},)")
+        return np.where(np.isnan(values), np.inf, values)
+
+    def _observe(self, positions, velocities, present, yaw: float, rays: np.ndarray) -> np.ndarray:
+        """This drone's observation (spec.size,) from its view of the swarm (one group, its own row)."""
+        cfg, me, n = self.config, self.drone_id, self.config.swarm_size
+        distance = np.linalg.norm(positions - positions[me], axis=1)
+        sensed = int(np.count_nonzero(present & (distance <= cfg.obs_spec.sense_m))) - 1
+        counts = self._sensed_counts
+        counts[0, me] = [counts[0, me, 1], sensed, max(counts[0, me, 2], sensed)]
+        yaws = np.zeros((1, n))
+        yaws[0, me] = yaw
+        all_rays = np.zeros((1, n, cfg.obs_spec.rays))
+        all_rays[0, me] = rays
+        role = np.zeros((1, n), dtype=np.int64)
+        if self.leader_id >= 0:
+            role[0, self.leader_id] = 1
+        inputs = ObservationInputs(
+            pos_m=positions[None],
+            vel_m_s=velocities[None],
+            yaw_rad=yaws,
+            alive=present[None],
+            rays_m=all_rays,
+            geofence_m=self._geofence,
+            sensed_counts=counts,
+            leader=np.array([self.leader_id]),
+            leader_waypoint_m=self._guidance.targets() if self._guidance is not None else np.zeros((1, 3)),
+            role=role,
+        )
+        return build_observations(cfg.obs_spec, inputs, self.rng)[0, me]
+
+    def _action_ok(self, action: np.ndarray) -> bool:
+        dims = self.config.action_spec.dims
+        limit = 1.0 + self.config.action_tolerance
+        return action.shape == (1, dims) and bool(np.isfinite(action).all()) and bool(np.abs(action).max() <= limit)
+
+    @staticmethod
+    def _command(decision: SafetyDecision, candidate: Setpoint | None) -> Setpoint:
+        """The setpoint the safety decision asks for; the candidate (policy or guidance) when nominal."""
+        command = decision.command
+        if command is Command.NONE and candidate is not None:
+            return candidate
+        if command is Command.LAND:
+            return LAND
+        if command in (Command.HOLD_POSITION, Command.STOP) and decision.hold_position_m is not None:
+            return Setpoint.hold(decision.hold_position_m)
+        return HOVER
+
+    def _publish(self, now: float, position, velocity, decision: SafetyDecision) -> None:
+        if not self._estimator_started:
+            return  # no position of its own yet: nothing worth telling the swarm
+        try:
+            state = PeerState(
+                self.drone_id,
+                max(now, 0.0),
+                self._seq,
+                tuple(position),
+                tuple(velocity),
+                "leader" if self.is_leader else "follower",
+                HEALTH_OF_STATE[decision.state],
+            )
+        except PeerMessageError:
+            return  # a diverged estimate is not broadcast; peers see this drone go stale
+        self._seq += 1
+        if self.config.peer_sync_timeout_s > 0:
+            self._pending = state
+        else:
+            self.peers.publish(state)
+
+
+__all__ = ["HEALTH_OF_STATE", "DroneLoop", "LoopConfig", "LoopStats", "MissionConfig", "Policy"]

@@ -1,0 +1,385 @@
+"""The onboard loop on its own: fake vehicle, fake peer link, a hand-driven clock.
+
+Every safety trigger is driven through the loop and must reach the vehicle as the expected command; the
+policy's bad outputs never reach it. Leadership, scheduling on absolute deadlines, the end of a flight
+when the vehicle goes down, and the flight log are checked here too; the loop flying a simulated swarm over
+real Zenoh is in test_closed_loop.py.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from flightstack.action import ActionSpec, action_to_velocity
+from flightstack.flightlog import FlightLog, read_log
+from flightstack.guidance import GuidanceConfig
+from flightstack.loop import DroneLoop, LoopConfig, LoopStats, MissionConfig
+from flightstack.peer import PeerState
+from flightstack.safety import Geofence, SafetyConfig, SafetyMonitor
+from flightstack.vehicle import HOVER, LAND, Setpoint, SetpointKind, Telemetry, VehicleError
+
+RATE_HZ = 50.0
+PERIOD_S = 1.0 / RATE_HZ
+RAYS = 4
+FENCE = (-4.0, 4.0, -4.0, 4.0)
+ALTITUDE_M = 1.0
+
+
+class ManualClock:
+    """The loop's clock, moved by hand; sleep_until jumps to the deadline plus a chosen overshoot."""
+
+    def __init__(self, t_s: float = 0.0) -> None:
+        self.t_s = t_s
+        self.overshoot_s: list[float] = []
+
+    def now(self) -> float:
+        return self.t_s
+
+    async def sleep_until(self, t_s: float) -> None:
+        late = self.overshoot_s.pop(0) if self.overshoot_s else 0.0
+        self.t_s = max(self.t_s, t_s + late)
+        await asyncio.sleep(0)
+
+
+class FakeVehicle:
+    def __init__(self, clock: ManualClock, position=(0.0, 0.0, ALTITUDE_M)) -> None:
+        self.drone_id = 0
+        self.clock = clock
+        self.position = np.array(position, dtype=float)
+        self.fix_frozen_at: float | None = None  # pose fixes stop arriving after this stamp
+        self.has_fix = True
+        self.armed = True
+        self.sent: list[Setpoint] = []
+        self.closed = False
+
+    async def connect(self, timeout_s: float = 10.0) -> None: ...
+
+    async def arm(self) -> None: ...
+
+    async def takeoff(self, altitude_m: float, timeout_s: float = 20.0) -> None: ...
+
+    async def send(self, setpoint: Setpoint) -> None:
+        if not self.armed:
+            raise VehicleError("down")
+        self.sent.append(setpoint)
+
+    def telemetry(self) -> Telemetry:
+        now = self.clock.now()
+        stamp = now - 0.01 if self.fix_frozen_at is None else self.fix_frozen_at
+        return Telemetry(
+            stamp_s=now,
+            position_m=self.position.copy() if self.has_fix else None,
+            position_stamp_s=stamp if self.has_fix else -np.inf,
+            accel_world_m_s2=np.zeros(3),
+            range_down_m=float(self.position[2]),
+            rays_m=np.full(RAYS, 2.0),
+            armed=self.armed,
+            in_air=self.armed,
+        )
+
+    async def land(self, timeout_s: float = 30.0) -> None: ...
+
+    async def close(self) -> None:
+        self.closed = True
+
+
+class FakePeers:
+    """The PeerLink surface the loop uses; `hear` delivers a state at the clock's time."""
+
+    def __init__(self, clock: ManualClock) -> None:
+        self.clock = clock
+        self.states: dict[int, tuple[PeerState, float]] = {}
+        self.alive: set[int] = set()
+        self.published: list[PeerState] = []
+        self.estop_requested = False
+        self.closed = False
+        self._seq: dict[int, int] = {}
+
+    def hear(self, drone_id: int, position, role: str = "follower") -> None:
+        seq = self._seq.get(drone_id, 0)
+        self._seq[drone_id] = seq + 1
+        state = PeerState(drone_id, self.clock.now(), seq, tuple(position), (0.0, 0.0, 0.0), role)
+        self.states[drone_id] = (state, self.clock.now())
+        self.alive.add(drone_id)
+
+    def peers(self) -> dict[int, tuple[PeerState, float]]:
+        return dict(self.states)
+
+    def fresh_peers(self, max_age_s: float, now_s: float | None = None) -> dict[int, PeerState]:
+        now = self.clock.now() if now_s is None else now_s
+        return {i: s for i, (s, t) in self.states.items() if now - t <= max_age_s}
+
+    def alive_peers(self) -> frozenset[int]:
+        return frozenset(self.alive)
+
+    def publish(self, state: PeerState) -> None:
+        self.published.append(state)
+
+    def close(self) -> bool:
+        self.closed = True
+        return True
+
+
+class ConstantPolicy:
+    def __init__(self, action) -> None:
+        self.action = action
+        self.calls = 0
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        if isinstance(self.action, Exception):
+            raise self.action
+        return np.array([self.action], dtype=np.float32).reshape(1, -1)
+
+
+def make_config(drone_id: int = 1, swarm_size: int = 3, mission: MissionConfig | None = None) -> LoopConfig:
+    from flightstack.observation import ObservationSpec
+
+    return LoopConfig(
+        drone_id=drone_id,
+        swarm_size=swarm_size,
+        rate_hz=RATE_HZ,
+        obs_spec=ObservationSpec(neighbour_slots=swarm_size - 1, rays=RAYS),
+        action_spec=ActionSpec(2, 1.0, 0.5),
+        geofence_m=FENCE,
+        altitude_hold_m=ALTITUDE_M,
+        mission=mission,
+    )
+
+
+def make_loop(config: LoopConfig | None = None, action=(0.5, 0.0), log: FlightLog | None = None, position=None):
+    clock = ManualClock()
+    vehicle = FakeVehicle(clock, position or (0.0, 0.0, ALTITUDE_M))
+    peers = FakePeers(clock)
+    safety = SafetyMonitor(SafetyConfig(geofence=Geofence(*FENCE, z_max=2.5)))
+    loop = DroneLoop(
+        config or make_config(),
+        vehicle=vehicle,
+        peers=peers,
+        policy=ConstantPolicy(action),
+        safety=safety,
+        clock=clock,
+        log=log,
+    )
+    return loop, clock, vehicle, peers
+
+
+async def fly_ticks(loop: DroneLoop, clock: ManualClock, ticks: int, neighbours: dict | None = None) -> None:
+    """`ticks` ticks one period apart; before each, every neighbour {id: position} is heard."""
+    for _ in range(ticks):
+        for i, position in (neighbours or {}).items():
+            loop.peers.hear(i, position)
+        await loop.tick(clock.now())
+        clock.t_s += PERIOD_S
+
+
+NEIGHBOURS = {0: (0.5, 0.0, ALTITUDE_M), 2: (0.0, 0.5, ALTITUDE_M)}
+
+
+def test_a_nominal_tick_sends_the_policys_velocity_and_publishes_the_estimate():
+    loop, clock, vehicle, peers = make_loop(action=(0.5, 0.0))
+    asyncio.run(fly_ticks(loop, clock, 3, NEIGHBOURS))
+    expected = action_to_velocity(loop.config.action_spec, np.array([0.5, 0.0]), 0.0)
+    last = vehicle.sent[-1]
+    assert last.kind is SetpointKind.VELOCITY
+    np.testing.assert_allclose(last.velocity_m_s, expected)
+    assert last.altitude_m == ALTITUDE_M
+    state = peers.published[-1]
+    assert (state.drone_id, state.role, state.health, state.seq) == (1, "follower", "ok", 2)
+    np.testing.assert_allclose(state.position_m, vehicle.position, atol=0.05)
+    assert loop.policy.calls == 3
+
+
+@pytest.mark.parametrize(
+    "action",
+    [(np.nan, 0.0), (1.5, 0.0), (0.2, -3.0), ((0.1, 0.1, 0.1),), RuntimeError("policy crashed")],
+    ids=["nan", "above-range", "below-range", "wrong-shape", "raises"],
+)
+def test_a_bad_policy_output_triggers_the_monitor_and_never_reaches_the_vehicle(action):
+    loop, clock, vehicle, _ = make_loop(action=action)
+    asyncio.run(fly_ticks(loop, clock, 2, NEIGHBOURS))
+    for setpoint in vehicle.sent:
+        assert setpoint.kind is SetpointKind.POSITION
+        np.testing.assert_allclose(setpoint.position_m, vehicle.position, atol=0.05)
+    assert loop.safety.state.value == "hold"
+
+
+def test_estop_lands_now():
+    loop, clock, vehicle, peers = make_loop()
+    asyncio.run(fly_ticks(loop, clock, 2, NEIGHBOURS))
+    peers.estop_requested = True
+    asyncio.run(fly_ticks(loop, clock, 1, NEIGHBOURS))
+    assert vehicle.sent[-1] == LAND
+    assert peers.published[-1].health == "failsafe"
+
+
+def test_a_lost_pose_hovers_then_lands():
+    loop, clock, vehicle, _ = make_loop()
+    asyncio.run(fly_ticks(loop, clock, 5, NEIGHBOURS))
+    vehicle.fix_frozen_at = clock.now() - 0.01
+    timeout = loop.safety.config.pose_timeout_s
+    asyncio.run(fly_ticks(loop, clock, round(timeout / PERIOD_S) - 2, NEIGHBOURS))
+    assert vehicle.sent[-1].kind is SetpointKind.VELOCITY
+    asyncio.run(fly_ticks(loop, clock, 3, NEIGHBOURS))
+    assert vehicle.sent[-1] == HOVER
+    asyncio.run(fly_ticks(loop, clock, round(loop.safety.config.hover_before_land_s / PERIOD_S) + 1, NEIGHBOURS))
+    assert vehicle.sent[-1] == LAND
+
+
+def test_without_a_first_pose_fix_the_drone_hovers_and_stays_silent():
+    loop, clock, vehicle, peers = make_loop()
+    vehicle.has_fix = False
+    asyncio.run(fly_ticks(loop, clock, 3, NEIGHBOURS))
+    assert vehicle.sent == [HOVER] * 3 and peers.published == [] and loop.policy.calls == 3
+    vehicle.has_fix = True
+    asyncio.run(fly_ticks(loop, clock, 1, NEIGHBOURS))
+    assert vehicle.sent[-1].kind is SetpointKind.VELOCITY and len(peers.published) == 1
+
+
+def test_a_diverged_estimator_hovers():
+    loop, clock, vehicle, _ = make_loop()
+    loop.estimator.diverged = lambda: True
+    asyncio.run(fly_ticks(loop, clock, 1, NEIGHBOURS))
+    assert vehicle.sent[-1] == HOVER
+
+
+def test_the_geofence_stops_and_holds_inside_the_fence():
+    loop, clock, vehicle, _ = make_loop(position=(3.95, 0.0, ALTITUDE_M))
+    asyncio.run(fly_ticks(loop, clock, 3, {0: (3.5, 0.0, ALTITUDE_M), 2: (3.5, 0.4, ALTITUDE_M)}))
+    setpoint = vehicle.sent[-1]
+    assert setpoint.kind is SetpointKind.POSITION
+    margin = loop.safety.config.geofence_margin_m
+    assert setpoint.position_m[0] == pytest.approx(FENCE[1] - margin)
+
+
+def test_silent_peers_hold_position_after_the_timeout():
+    loop, clock, vehicle, _ = make_loop()
+    timeout = loop.safety.config.peers_lost_timeout_s
+    asyncio.run(fly_ticks(loop, clock, round(timeout / PERIOD_S) - 1))
+    assert vehicle.sent[-1].kind is SetpointKind.VELOCITY
+    asyncio.run(fly_ticks(loop, clock, 2))
+    assert vehicle.sent[-1].kind is SetpointKind.POSITION
+
+
+MISSION = MissionConfig(
+    waypoints_m=((2.0, 0.0, ALTITUDE_M), (2.0, 2.0, ALTITUDE_M)),
+    guidance=GuidanceConfig(speed_m_s=0.3, accept_radius_m=0.3),
+    leader_timeout_s=0.5,
+)
+
+
+def test_the_leader_flies_its_waypoints_instead_of_the_policy():
+    loop, clock, vehicle, peers = make_loop(make_config(drone_id=0, mission=MISSION))
+    asyncio.run(fly_ticks(loop, clock, 2, {1: (-0.5, 0.0, ALTITUDE_M), 2: (0.0, -0.5, ALTITUDE_M)}))
+    assert loop.policy.calls == 0
+    setpoint = vehicle.sent[-1]
+    assert setpoint.kind is SetpointKind.VELOCITY
+    assert setpoint.velocity_m_s[0] == pytest.approx(0.3, abs=0.05)  # towards (2, 0) at the mission speed
+    assert peers.published[-1].role == "leader"
+
+
+def test_a_silent_leader_is_replaced_by_the_election_and_its_successor_inherits_the_waypoints():
+    config = make_config(drone_id=1, mission=MISSION)
+    loop, clock, vehicle, peers = make_loop(config, position=(2.0, 0.5, ALTITUDE_M))
+    leader_at_first_waypoint = {0: (2.0, 0.0, ALTITUDE_M), 2: (1.4, 0.5, ALTITUDE_M)}
+    asyncio.run(fly_ticks(loop, clock, 5, leader_at_first_waypoint))
+    peers.states[0] = (peers.states[0][0], clock.now())  # fresh for now, but no new message
+    assert loop.leader_id == 0 and loop.waypoints_reached == 1
+    silent = round(MISSION.leader_timeout_s / PERIOD_S)
+    asyncio.run(fly_ticks(loop, clock, silent - 1, {2: (1.4, 0.5, ALTITUDE_M)}))
+    assert loop.leader_id == 0
+    asyncio.run(fly_ticks(loop, clock, 2, {2: (1.4, 0.5, ALTITUDE_M)}))
+    assert loop.leader_id == 1 and loop.is_leader  # lowest id of the connected drones left
+    assert loop.waypoints_reached == 1
+    setpoint = vehicle.sent[-1]
+    assert setpoint.velocity_m_s[1] == pytest.approx(0.3, abs=0.05)  # on to the second waypoint (2, 2)
+    assert peers.published[-1].role == "leader"
+
+
+def test_a_follower_adopts_a_claimant_when_its_leader_says_it_follows():
+    loop, clock, _, peers = make_loop(make_config(drone_id=2, mission=MISSION))
+    loop.leader_id = 1  # this drone's election went another way than the swarm's
+    peers.hear(0, (0.5, 0.0, ALTITUDE_M), role="leader")
+    peers.hear(1, (0.0, 0.5, ALTITUDE_M), role="follower")
+    asyncio.run(loop.tick(clock.now()))
+    assert loop.leader_id == 0
+
+
+def test_of_two_claimants_the_higher_id_steps_down():
+    loop, clock, _, peers = make_loop(make_config(drone_id=1, mission=replace(MISSION, initial_leader=1)))
+    peers.hear(0, (0.5, 0.0, ALTITUDE_M), role="leader")
+    asyncio.run(loop.tick(clock.now()))
+    assert loop.leader_id == 0 and not loop.is_leader
+
+
+def test_ticks_run_on_absolute_deadlines_and_record_lateness_and_missed_ticks():
+    loop, clock, _, peers = make_loop()
+    for i, position in NEIGHBOURS.items():
+        peers.hear(i, position)
+    clock.overshoot_s = [0.0, 0.001, 0.0005, 2.5 * PERIOD_S, 0.0, 0.0002]
+    stats = asyncio.run(loop.run(start_s=0.0, duration_s=10 * PERIOD_S))
+    assert isinstance(stats, LoopStats)
+    assert stats.missed_ticks == 2
+    assert stats.ticks == 10 - 2
+    assert stats.lateness_s[:3] == pytest.approx([0.0, 0.001, 0.0005])
+    assert stats.lateness_s[3] == pytest.approx(0.5 * PERIOD_S)  # 2.5 periods late: two ticks skipped
+    assert stats.lateness_s[5] == pytest.approx(0.0002)
+    summary = stats.summary()
+    assert summary["lateness"]["max_ms"] == pytest.approx(0.5 * PERIOD_S * 1e3)
+    assert summary["stop_reason"] == "duration reached"
+    assert all(c > 0 for c in stats.compute_s)
+
+
+def test_a_vehicle_that_goes_down_ends_the_loop_and_closes_its_links():
+    loop, _, vehicle, peers = make_loop()
+
+    async def fly() -> LoopStats:
+        task = asyncio.create_task(loop.run(start_s=0.0))
+        while len(vehicle.sent) < 5:
+            await asyncio.sleep(0)
+        vehicle.armed = False
+        published_before.append(len(peers.published))
+        return await asyncio.wait_for(task, 1.0)
+
+    published_before: list[int] = []
+    stats = asyncio.run(fly())
+    assert stats.stop_reason == "vehicle down: disarmed"
+    assert vehicle.closed and peers.closed
+    assert len(peers.published) == published_before[0]  # silent from the moment it is down
+
+
+def test_every_tick_is_in_the_flight_log(tmp_path):
+    path = tmp_path / "drone_1.jsonl"
+    with FlightLog(path, {"drone_id": 1}) as log:
+        loop, clock, _, _ = make_loop(log=log, action=(0.3, 0.1))
+        asyncio.run(fly_ticks(loop, clock, 4, NEIGHBOURS))
+        loop.policy.action = (np.nan, 0.0)
+        asyncio.run(fly_ticks(loop, clock, 1, NEIGHBOURS))
+    contents = read_log(path)
+    ticks = contents.ticks()
+    assert [r["tick"] for r in ticks] == [0, 1, 2, 3, 4]
+    first = ticks[1]
+    size = loop.config.obs_spec.size
+    assert len(first["observation"]) == size and first["action"] == [pytest.approx([0.3, 0.1])]
+    assert first["setpoint"]["kind"] == "velocity" and first["safety"]["state"] == "nominal"
+    assert first["peers"] == [0, 2] and len(first["position_m"]) == 3
+    assert {"lateness_s", "compute_s", "deadline_s", "pose_age_s", "role", "leader"} <= set(first)
+    bad = ticks[-1]
+    assert np.isnan(bad["action"][0][0]) and bad["safety"]["causes"] == ["policy"]
+    assert bad["setpoint"]["kind"] == "position"
+
+
+def test_the_loop_imports_no_simulator():
+    probe = (
+        "import sys, flightstack.loop, flightstack.flightlog, flightstack.cli; "
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('sim_bullet', 'torch', 'pybullet')); "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
