@@ -2,7 +2,7 @@
 
 Episodes run side by side as training areas of one world (each area one episode, its own seed stream), so
 N episodes cost about N / areas episode lengths. A policy is any callable from observations (M, size) to
-actions (M, dims); `baseline` is the classical flocking controller of `baseline.py`.
+actions (M, dims); `baseline` is the classical flocking controller of `flightstack/baseline.py`.
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from flightstack.baseline import FlockingBaseline
 from flightstack.config import ConfigError
 
-from .baseline import FlockingBaseline
 from .env import LEADER, SwarmEnvCore
 from .render import render_gif, render_trajectories_png
 from .scenario import Scenario, load_scenario

@@ -2,7 +2,7 @@
 
 PPO from a random network spends most of its budget rediscovering what the flocking baseline already
 does (gather, keep the spacing, follow the leader); the report's 15 hours are largely that. The baseline
-reads exactly the policy's observation and answers in its action space (`baseline.py`), so it can label
+reads exactly the policy's observation and answers in its action space (`flightstack/baseline.py`), so it can label
 any observation the student meets, which is what DAgger needs (Ross, Gordon and Bagnell, 2011): round 0
 flies the teacher, each later round flies a mixture that hands more and more ticks to the student,
 every follower's observation is labelled with the teacher's action, and the student is fitted to the

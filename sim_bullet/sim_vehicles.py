@@ -370,7 +370,7 @@ def free_ports(count: int) -> list[int]:
 def make_policy(policy: str, world: SimWorld) -> Policy:
     """'baseline' (the classical flocking controller) or a path to an exported .onnx policy."""
     if policy == "baseline":
-        from .baseline import FlockingBaseline
+        from flightstack.baseline import FlockingBaseline
 
         return FlockingBaseline.from_zones(world.core.obs_spec, world.core.action_spec, world.core.radii)
     if policy.endswith(".onnx"):

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from flightstack.action import ActionSpec, action_to_velocity
+from flightstack.baseline import FlockingBaseline, FlockingGains
 from flightstack.observation import ObservationInputs, ObservationSpec, build_observations, decode
 from flightstack.zones import ZoneRadii
-from sim_bullet.baseline import FlockingBaseline, FlockingGains
 
 ZONES = ZoneRadii(too_close_m=0.15, good_inner_m=0.3, good_outer_m=0.6, sense_m=2.0)
 SPEC = ObservationSpec(neighbour_slots=3, rays=8, slot_policy="random-slots", sense_m=ZONES.sense_m)

@@ -4,7 +4,8 @@ Reynolds' three rules in Olfati-Saber's pairwise form, plus potential-field repu
 the geofence and an attraction to the leader. It reads exactly what a learned policy reads (one observation
 vector per drone, decoded by `flightstack.observation.decode`) and answers in the policy's action space, so
 it runs through the same environment, action mapping and metrics, and a table row "baseline" differs from
-a row "PPO" only in the function from observation to action.
+a row "PPO" only in the function from observation to action. It needs nothing but numpy and flightstack,
+so a drone's onboard loop flies it exactly as the environment does (the default policy until one ships).
 
 Per drone, in its heading frame (every vector of the observation is in that frame), the velocity setpoint is
 the sum of
@@ -33,9 +34,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flightstack.action import ActionSpec
-from flightstack.observation import ObservationSpec, decode
-from flightstack.zones import ZoneRadii
+from .action import ActionSpec
+from .observation import ObservationSpec, decode
+from .zones import ZoneRadii
 
 # Distances in a 1/d term are floored at this fraction of the term's own range, so a contact gives a
 # large but finite push (which the speed limit then caps).
