@@ -1,13 +1,16 @@
-"""`flightstack`: the drone-side command line. This release: inspect and validate vehicle profiles."""
+"""`flightstack`: the drone-side command line: inspect and validate vehicle profiles (`profile`), fly a
+scenario through the onboard loops (`fly`)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+from pathlib import Path
 
 from . import __version__
-from .config import run_cli
+from .config import ConfigError, run_cli
 from .profile import DEFAULT_PROFILE, load_profile
 
 
@@ -45,6 +48,66 @@ def _cmd_profile(args: argparse.Namespace) -> int:
     return 0
 
 
+def _seconds(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
+    return value
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import run_bench, table
+    from .policy_runtime import PolicyFileError
+
+    try:
+        result = run_bench(policy=args.policy, quick=args.quick, duration_s=args.duration, profile=args.profile)
+    except PolicyFileError as exc:
+        print(f"flightstack: policy refused: {exc}", file=sys.stderr)
+        return 2
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=2))
+    print(json.dumps(result, indent=2) if args.json else table(result))
+    return 0
+
+
+def _cmd_fly(args: argparse.Namespace) -> int:
+    if args.backend != "sim":
+        raise ConfigError("--backend", args.backend, "only 'sim' flies in this release")
+    import asyncio
+
+    # The simulator backend lives in sim_bullet; flightstack imports it only here, when asked to fly it.
+    from sim_bullet.cli import _overrides
+    from sim_bullet.sim_vehicles import LOCKSTEP, REALTIME, fly_swarm
+
+    overrides = _overrides(args.set)
+    if args.drones is not None:
+        overrides["swarm.drones"] = args.drones
+    if args.duration_s is not None:
+        overrides["episode_s"] = args.duration_s
+    report = asyncio.run(
+        fly_swarm(
+            args.scenario,
+            seed=args.seed,
+            mode=REALTIME if args.realtime else LOCKSTEP,
+            policy=args.policy,
+            out_dir=Path(args.out) if args.out else None,
+            overrides=overrides,
+        )
+    )
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        metrics, timing = report["metrics"], report["timing"]
+        print(
+            f"{report['scenario']} ({report['mode']}, {report['drones']} drones, {report['policy']}): "
+            f"formation {metrics['formation_success']}, lost {metrics['drones_lost']}, "
+            f"waypoints {metrics['waypoints_reached']}/{metrics['waypoints_total']}, "
+            f"lateness p99 {timing['lateness']['p99_ms']:.2f} ms, compute p99 {timing['compute']['p99_ms']:.2f} ms, "
+            f"wall {report['wall_s']} s"
+        )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flightstack", description=__doc__)
     parser.add_argument("--version", action="version", version=f"flightstack {__version__}")
@@ -53,6 +116,32 @@ def build_parser() -> argparse.ArgumentParser:
     profile.add_argument("profile", nargs="?", default=DEFAULT_PROFILE, help="profile name or YAML path")
     profile.add_argument("--json", action="store_true", help="print every parameter in SI units as JSON")
     profile.set_defaults(func=_cmd_profile)
+    fly = sub.add_parser("fly", help="fly a scenario: one onboard loop and Zenoh session per drone")
+    fly.add_argument("--scenario", default="waypoints", help="shipped scenario name or YAML path")
+    fly.add_argument("--backend", default="sim", help="vehicle backend: 'sim' (in-process simulator)")
+    timing = fly.add_mutually_exclusive_group()
+    timing.add_argument("--lockstep", action="store_true", help="simulated time, deterministic (the default)")
+    timing.add_argument("--realtime", action="store_true", help="the world and the loops on the wall clock")
+    fly.add_argument("--drones", type=int, help="swarm size (default: the scenario's)")
+    fly.add_argument("--policy", default="baseline", help="'baseline' (classical flocking) or an exported .onnx")
+    fly.add_argument("--seed", type=int, help="episode seed (default: the scenario's)")
+    fly.add_argument("--duration-s", type=float, help="episode length (default: the scenario's)")
+    fly.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
+    fly.add_argument("--out", help="run directory: drone_<i>.jsonl flight logs and metrics.json")
+    fly.add_argument("--json", action="store_true", help="print the whole report as JSON")
+    fly.set_defaults(func=_cmd_fly)
+    bench = sub.add_parser(
+        "bench",
+        help="per-tick compute with 5 and 15 neighbours, neighbour-state age over Zenoh at 6 and 16 drones, "
+        "loop jitter at 50 Hz",
+    )
+    bench.add_argument("--policy", help="exported ONNX policy (default: the shipped policies/swarm-ppo-v0)")
+    bench.add_argument("--profile", default=DEFAULT_PROFILE, help="vehicle profile for the simulated sensor noise")
+    bench.add_argument("--quick", action="store_true", help="1 s per measurement instead of 10 s")
+    bench.add_argument("--duration", type=_seconds, help="seconds per measurement (overrides --quick)")
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument("--out", help="also write the JSON to this file")
+    bench.set_defaults(func=_cmd_bench)
     return parser
 
 

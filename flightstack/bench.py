@@ -1,0 +1,926 @@
+"""`flightstack bench`: what one drone's control tick costs, how old its neighbours' states are when it uses
+them, and how punctually fixed-rate loops wake, at 50 Hz (issue 5, item 8).
+
+Every measurement uses the real onboard parts: the filterpy own-state filter and neighbour tracks, the
+observation builder, the ONNX policy on one onnxruntime thread, real Zenoh sessions.
+
+- **compute**: one drone's tick (estimators + observation + policy, with the action mapping), back to back
+  on a simulated 50 Hz clock, with 5 and 15 neighbours. Inputs are simulated and noisy, from the vehicle
+  profile: accelerometer, pose fixes at the profile's rate with its latency (jittered) and dropout, the
+  downward range, and one peer message per neighbour per tick with a transport delay and losses.
+  Generating the inputs is not timed. A policy with fewer slots than neighbours observes the nearest.
+- **scheduler floor**: six empty loops on the same scheduler, how punctually this machine wakes a process
+  at all; the jitter below cannot be better than this.
+- **swarm**: N drones in one process, each with its own `PeerLink` (loopback peer mode, explicit endpoints
+  on free ports chosen at run time, full mesh), each in its own 50 Hz loop with absolute deadlines. Per
+  tick: the wake-up lateness against the deadline (the jitter; a loop woken a whole period late skips to
+  the newest due deadline and counts the skipped ones, as `DroneLoop` does, so a stall shows as one late
+  tick plus missed deadlines), and for every neighbour the age of its newest state when the tick uses it:
+  use time minus publish time, both `time.monotonic()` of this one process. "Full" ticks are the
+  project's `flightstack.loop.DroneLoop` (estimators, tracks, observation, policy, safety, publish) on a
+  bench vehicle with simulated noisy telemetry; the ages are taken where the loop reads its fresh
+  neighbours. "Link" ticks (`link_drone`) only publish the true state and read the neighbours' newest
+  states: all the age depends on, and light enough for 16 drones in one interpreter, which 16 full ticks
+  plus 240 Zenoh callbacks per tick period are not.
+  Two schedules: "independent" (ticks evenly spread over the period, as drones without a common clock
+  are; a state waits for its reader's next tick, on average half a period, so the age is bounded below by
+  the phase difference whatever the transport does) and "aligned" (link ticks only: every drone ticks on
+  one grid, publishes at the tick's start and uses its neighbours' states `ALIGNED_USE_OFFSET_S` later).
+
+Everything shares one interpreter and one GIL: the numbers include the other drones' ticks and every Zenoh
+callback of the process, a heavier load than any one drone carries, and whatever else the machine runs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import gc
+import math
+import os
+import platform
+import socket
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+
+from .action import action_to_velocity
+from .estimation import (
+    NeighbourConfig,
+    NeighbourTracks,
+    OwnStateConfig,
+    OwnStateEstimator,
+    PeerMessage,
+)
+from .observation import ObservationInputs, build_observations, count_neighbours, update_sensed_counts
+from .peer import PeerLink, PeerState, zenoh_config
+from .policy_runtime import OnnxPolicy
+from .profile import DEFAULT_PROFILE, VehicleProfile, load_profile
+from .vehicle import Setpoint, Telemetry, WallClock
+
+RATE_HZ = 50.0
+NEIGHBOUR_COUNTS = (5, 15)
+JITTER_DRONES = 6
+SCHEDULES = ("independent", "aligned")
+TICKS = ("full", "link")
+ALIGNED_USE_OFFSET_S = 0.005
+"""Aligned schedule: how long after the common tick start a drone uses its neighbours' states. Assumption:
+room for every drone's estimator and publish (well under 1 ms each) and the loopback transport."""
+DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "policies" / "swarm-ppo-v0" / "swarm-ppo-v0.onnx"
+QUICK_SECONDS = 1.0
+FULL_SECONDS = 10.0
+WARMUP_S = 0.5  # swarm runs: ticks before this are not recorded (routes, tracks and caches settle)
+COMPUTE_WARMUP_TICKS = 50
+LINK_WAIT_S = 10.0
+SWARM = "bench"
+
+# Simulated inputs. Assumptions, not profile values: the profile has no peer-link or ray figures.
+PEER_DELAY_S = (0.3e-3, 3.0e-3)  # transport delay of a simulated peer message, uniform
+PEER_LOSS = 0.02  # share of simulated peer messages lost
+PEER_VELOCITY_SIGMA_M_S = 0.05  # error of a peer's broadcast velocity, NeighbourConfig's assumption
+POSE_LATENCY_JITTER = 0.5  # a fix's latency is the profile's times uniform(1 -/+ this)
+RAY_MISS = 0.3  # share of rays that see nothing (+inf)
+FORMATION_RADIUS_M = 0.8  # drones on a ring: every pair within the 2 m sensing radius
+GEOFENCE_M = (-5.0, 5.0, -5.0, 5.0)
+
+TARGETS_MS = {
+    "compute_p99_15_neighbours": 1.0,
+    "age_p99_16_drones": 10.0,
+    "jitter_p99_6_loops": 2.0,
+}
+
+
+def percentiles_ms(samples_s: Sequence[float]) -> dict[str, float | int | None]:
+    """count, p50, p99, max and mean of durations given in seconds, reported in milliseconds (None for no
+    samples, so that the JSON stays JSON)."""
+    values = np.asarray(samples_s, dtype=float) * 1e3
+    if values.size == 0:
+        return {"count": 0, "p50_ms": None, "p99_ms": None, "max_ms": None, "mean_ms": None}
+    p50, p99 = np.percentile(values, [50, 99])
+    return {
+        "count": int(values.size),
+        "p50_ms": round(float(p50), 4),
+        "p99_ms": round(float(p99), 4),
+        "max_ms": round(float(values.max()), 4),
+        "mean_ms": round(float(values.mean()), 4),
+    }
+
+
+class Formation:
+    """Ground truth of `count` drones on a ring of `FORMATION_RADIUS_M` that turns slowly while its centre
+    flies a 1.5 m circle at 0.3 m/s, with a small altitude wave; world ENU, analytic derivatives."""
+
+    def __init__(self, count: int) -> None:
+        self.count = count
+        self.slot_rad = 2.0 * np.pi * np.arange(count) / count
+        self.centre_radius_m, self.centre_rate = 1.5, 0.3 / 1.5
+        self.ring_rate = 0.25
+
+    def state(self, t: float | np.ndarray, index: int | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, velocity and acceleration (..., 3) of drone(s) `index` at time(s) t (broadcast)."""
+        t, index = np.broadcast_arrays(np.asarray(t, dtype=float), np.asarray(index))
+        big, w = self.centre_radius_m, self.centre_rate
+        r, v = FORMATION_RADIUS_M, self.ring_rate
+        centre, ring, z_phase = w * t, v * t + self.slot_rad[index], 0.5 * t + self.slot_rad[index]
+        cc, sc, cr, sr = np.cos(centre), np.sin(centre), np.cos(ring), np.sin(ring)
+        pos = np.stack([big * cc + r * cr, big * sc + r * sr, 1.0 + 0.1 * np.sin(z_phase)], axis=-1)
+        vel = np.stack([-big * w * sc - r * v * sr, big * w * cc + r * v * cr, 0.05 * np.cos(z_phase)], axis=-1)
+        acc = np.stack(
+            [-big * w * w * cc - r * v * v * cr, -big * w * w * sc - r * v * v * sr, -0.025 * np.sin(z_phase)], axis=-1
+        )
+        return pos, vel, acc
+
+
+@dataclass
+class TickTimes:
+    """Seconds spent in each part of one tick."""
+
+    own_state: float
+    tracks: float
+    observation: float
+    policy: float
+
+    @property
+    def estimators(self) -> float:
+        return self.own_state + self.tracks
+
+    @property
+    def total(self) -> float:
+        return self.own_state + self.tracks + self.observation + self.policy
+
+
+class OwnSensors:
+    """Noisy own-drone inputs from the formation's truth for drone `index`: the accelerometer (tick mean,
+    world frame, gravity removed), pose fixes at the profile's rate with latency and dropout, the downward
+    range and the yaw estimate."""
+
+    def __init__(self, formation: Formation, index: int, profile: VehicleProfile, rng: np.random.Generator) -> None:
+        self.formation, self.index, self.rng = formation, index, rng
+        self.sensors = profile.sensors
+        self._next_fix_s = -math.inf
+        self._pending: list[tuple[float, float, np.ndarray]] = []  # (arrival, stamp, position)
+
+    def accel(self, t: float, dt: float) -> np.ndarray:
+        sigma = self.sensors.imu.accel_noise_density / math.sqrt(max(dt, 1e-3))
+        return self.formation.state(t, self.index)[2] + self.rng.normal(0.0, sigma, 3)
+
+    def fixes(self, t: float) -> list[tuple[np.ndarray, float]]:
+        """Pose fixes (position, stamp) that have arrived by t, oldest first."""
+        pose = self.sensors.pose
+        period = 1.0 / pose.rate_hz
+        if self._next_fix_s == -math.inf:
+            self._next_fix_s = t
+        while self._next_fix_s <= t:
+            stamp = self._next_fix_s
+            self._next_fix_s += period
+            if self.rng.random() < pose.dropout_probability:
+                continue
+            latency = pose.latency_s * self.rng.uniform(1.0 - POSE_LATENCY_JITTER, 1.0 + POSE_LATENCY_JITTER)
+            truth = self.formation.state(stamp, self.index)[0]
+            self._pending.append((stamp + latency, stamp, truth + self.rng.normal(0.0, pose.sigma_position_m, 3)))
+        arrived = sorted((p for p in self._pending if p[0] <= t), key=lambda p: p[0])
+        self._pending = [p for p in self._pending if p[0] > t]
+        return [(position, stamp) for _, stamp, position in arrived]
+
+    def range_down(self, t: float) -> float:
+        return float(self.formation.state(t, self.index)[0][2] + self.rng.normal(0.0, self.sensors.range_down.sigma_m))
+
+    def yaw(self, t: float) -> float:
+        return 0.2 * t + float(self.rng.normal(0.0, self.sensors.pose.sigma_yaw_rad))
+
+    def rays(self, count: int) -> np.ndarray:
+        ranges = self.rng.uniform(0.3, self.sensors.rays.max_range_m, count)
+        return np.where(self.rng.random(count) < RAY_MISS, np.inf, ranges)
+
+
+class SimulatedPeers:
+    """Peer messages from the formation's other drones as a peer link would deliver them: each neighbour
+    broadcasts its (noisy) estimate once per tick at its own phase, each message arrives after a random
+    transport delay or is lost."""
+
+    def __init__(self, formation: Formation, ids: Sequence[int], profile: VehicleProfile, rng: np.random.Generator):
+        self.formation, self.ids, self.rng = formation, list(ids), rng
+        self.sigma_m = profile.sensors.pose.sigma_position_m
+        self.phase_s = rng.uniform(0.0, 1.0 / RATE_HZ, len(self.ids))
+        self._next_k = 0
+        self._pending: list[tuple[float, PeerMessage]] = []
+
+    def arrived(self, t: float) -> list[PeerMessage]:
+        """Messages that have arrived by t, in arrival order."""
+        period = 1.0 / RATE_HZ
+        ids = np.asarray(self.ids)
+        while self._next_k * period <= t:
+            stamps = self._next_k * period + self.phase_s - period
+            pos, vel, _ = self.formation.state(stamps, ids)
+            pos = pos + self.rng.normal(0.0, self.sigma_m, pos.shape)
+            vel = vel + self.rng.normal(0.0, PEER_VELOCITY_SIGMA_M_S, vel.shape)
+            arrivals = stamps + self.rng.uniform(*PEER_DELAY_S, len(ids))
+            for j in np.flatnonzero(self.rng.random(len(ids)) >= PEER_LOSS):
+                message = PeerMessage(int(ids[j]), float(stamps[j]), self._next_k, pos[j], vel[j])
+                self._pending.append((float(arrivals[j]), message))
+            self._next_k += 1
+        self._pending.sort(key=lambda p: p[0])
+        count = next((i for i, (arrival, _) in enumerate(self._pending) if arrival > t), len(self._pending))
+        ready, self._pending = self._pending[:count], self._pending[count:]
+        return [message for _, message in ready]
+
+
+class DroneTick:
+    """One drone's onboard parts composed as a drone composes them, and its tick: fuse own sensors, fuse
+    neighbour messages and predict the tracks to now, build the drone's own observation (a group of one
+    drone with its tracked neighbours), run the policy, map the action to a velocity setpoint."""
+
+    def __init__(self, policy_path: str | Path, profile: VehicleProfile, start: np.ndarray, seed: int) -> None:
+        self.policy = OnnxPolicy(policy_path)
+        self.spec = self.policy.obs_spec
+        self.own = OwnStateEstimator(OwnStateConfig.from_profile(profile), position=start)
+        self.tracks = NeighbourTracks(NeighbourConfig.from_profile(profile))
+        self.rng = np.random.default_rng(seed)
+        self.sensed_counts = np.zeros((1, 1, 3), dtype=np.int64)
+        self.setpoint = np.zeros(3)
+        self.policy_s = 0.0
+        self.neighbours_observed = 0
+
+    def estimate(
+        self, dt: float, accel: np.ndarray, fixes: list[tuple[np.ndarray, float]], range_m: float, now_s: float
+    ) -> None:
+        self.own.predict(dt, accel)
+        for position, stamp in fixes:
+            self.own.update_pose(position, stamp, now_s)
+        self.own.update_range_down(range_m, 1.0)
+
+    def decide(self, messages: list[PeerMessage], now_s: float, yaw: float, rays: np.ndarray) -> tuple[float, float]:
+        """Fuse `messages`, observe, act; (seconds in the tracks, seconds in the observation); the policy's
+        own time is `policy_s` afterwards."""
+        started = time.perf_counter()
+        self.tracks.update_many(messages, now_s)
+        prediction = self.tracks.predict_all(now_s)
+        tracked = time.perf_counter()
+        drones = 1 + len(prediction.ids)
+        pos = np.concatenate([self.own.position[None], prediction.positions])[None]
+        vel = np.concatenate([self.own.velocity[None], prediction.velocities])[None]
+        alive = np.ones((1, drones), dtype=bool)
+        current = count_neighbours(self.spec, pos, alive)[:, :1]
+        self.sensed_counts = update_sensed_counts(self.sensed_counts, current)
+        counts = np.zeros((1, drones, 3), dtype=np.int64)
+        counts[:, :1] = self.sensed_counts
+        yaws = np.zeros((1, drones))
+        yaws[0, 0] = yaw
+        all_rays = np.full((1, drones, self.spec.rays), np.inf)
+        all_rays[0, 0] = rays
+        inputs = ObservationInputs(
+            pos_m=pos,
+            vel_m_s=vel,
+            yaw_rad=yaws,
+            alive=alive,
+            rays_m=all_rays,
+            geofence_m=np.array([GEOFENCE_M]),
+            sensed_counts=counts,
+            leader=np.array([1 if drones > 1 else -1]),
+            leader_waypoint_m=np.array([[2.0, 1.0, 1.0]]),
+            role=np.zeros((1, drones), dtype=np.int64),
+        )
+        obs = build_observations(self.spec, inputs, self.rng)[0, :1]
+        observed = time.perf_counter()
+        action = self.policy(obs)
+        self.setpoint = action_to_velocity(self.policy.action_spec, action[0], yaw)
+        self.policy_s = time.perf_counter() - observed
+        self.neighbours_observed = int(min(current[0, 0], self.spec.neighbour_slots))
+        return tracked - started, observed - tracked
+
+
+# --------------------------------------------------------------------------------------------- compute
+
+
+def run_compute(
+    policy_path: str | Path, neighbours: int, seconds: float, profile: VehicleProfile, seed: int = 0
+) -> dict:
+    """Ticks back to back on a simulated 50 Hz clock for `seconds` of wall time. Per tick and part: wall
+    time (what the loop waits for); per tick also the thread's CPU time, which leaves out the time the
+    process was preempted, what the tick would take on a machine of its own."""
+    formation = Formation(neighbours + 1)
+    rng = np.random.default_rng(seed)
+    drone = DroneTick(policy_path, profile, formation.state(0.0, 0)[0], seed)
+    sensors = OwnSensors(formation, 0, profile, rng)
+    peers = SimulatedPeers(formation, range(1, neighbours + 1), profile, rng)
+    dt = 1.0 / RATE_HZ
+    times: list[TickTimes] = []
+    cpu: list[float] = []
+    observed: list[int] = []
+    tick = 0
+    wall_end = None
+    while True:
+        t = (tick + 1) * dt
+        accel, fixes, range_m = sensors.accel(t, dt), sensors.fixes(t), sensors.range_down(t)
+        messages, yaw, rays = peers.arrived(t), sensors.yaw(t), sensors.rays(drone.spec.rays)
+        cpu_started = time.thread_time()
+        started = time.perf_counter()
+        drone.estimate(dt, accel, fixes, range_m, t)
+        estimated = time.perf_counter()
+        tracks_s, observation_s = drone.decide(messages, t, yaw, rays)
+        cpu_s = time.thread_time() - cpu_started
+        tick += 1
+        if tick == COMPUTE_WARMUP_TICKS:
+            wall_end = time.perf_counter() + seconds
+        elif tick > COMPUTE_WARMUP_TICKS:
+            times.append(TickTimes(estimated - started, tracks_s, observation_s, drone.policy_s))
+            cpu.append(cpu_s)
+            observed.append(drone.neighbours_observed)
+            if time.perf_counter() >= wall_end:
+                break
+    return {
+        "neighbours": neighbours,
+        "policy_neighbour_slots": drone.spec.neighbour_slots,
+        "neighbours_observed_median": int(np.median(observed)),
+        "neighbours_tracked": len(drone.tracks),
+        "ticks": len(times),
+        "pose_fixes_fused": drone.own.counters.fixes_fused,
+        "peer_messages_fused": drone.tracks.counters.fused,
+        "tick": percentiles_ms([t.total for t in times]),
+        "tick_cpu": percentiles_ms(cpu),
+        "estimators": percentiles_ms([t.estimators for t in times]),
+        "own_state": percentiles_ms([t.own_state for t in times]),
+        "neighbour_tracks": percentiles_ms([t.tracks for t in times]),
+        "observation": percentiles_ms([t.observation for t in times]),
+        "policy": percentiles_ms([t.policy for t in times]),
+    }
+
+
+# ----------------------------------------------------------------------------------------------- swarm
+
+
+def free_ports(count: int) -> list[int]:
+    """`count` distinct loopback TCP ports free right now (all held open until all are chosen)."""
+    probes = []
+    try:
+        for _ in range(count):
+            probe = socket.socket()
+            probe.bind(("127.0.0.1", 0))
+            probes.append(probe)
+        return [probe.getsockname()[1] for probe in probes]
+    finally:
+        for probe in probes:
+            probe.close()
+
+
+def open_mesh(count: int) -> list[PeerLink]:
+    """`count` started PeerLinks, drone i listening on its own free port and connecting to every earlier
+    one (a full mesh, explicit endpoints, no multicast), returned once each sees every other alive."""
+    ports = free_ports(count)
+    endpoints = [f"tcp/127.0.0.1:{port}" for port in ports]
+    links: list[PeerLink] = []
+    try:
+        for i in range(count):
+            link = PeerLink(SWARM, i, zenoh_config([endpoints[i]], endpoints[:i], lease_ms=1000))
+            link.start()
+            links.append(link)
+        deadline = time.monotonic() + LINK_WAIT_S
+        while any(len(link.alive_peers()) < count - 1 for link in links):
+            if time.monotonic() > deadline:
+                seen = [len(link.alive_peers()) for link in links]
+                raise TimeoutError(f"Zenoh mesh of {count} not complete after {LINK_WAIT_S} s (peers seen {seen})")
+            time.sleep(0.01)
+    except BaseException:
+        close_mesh(links)
+        raise
+    return links
+
+
+def close_mesh(links: list[PeerLink]) -> None:
+    for link in reversed(links):
+        link.close()
+
+
+@dataclass
+class LoopRecord:
+    """What one drone's loop measured over the recorded window."""
+
+    lateness_s: list[float] = field(default_factory=list)
+    ages_s: list[float] = field(default_factory=list)
+    transport_s: list[float] = field(default_factory=list)
+    compute_s: list[float] = field(default_factory=list)
+    missed_deadlines: int = 0
+    reused_states: int = 0  # uses of a neighbour state an earlier tick had already used
+    last_used_seq: dict[int, int] = field(default_factory=dict)
+
+    def use(self, peer_id: int, seq: int, age_s: float, transport_s: float) -> bool:
+        """Record one use of a neighbour's newest state; True where no earlier tick had used it."""
+        fresh = self.last_used_seq.get(peer_id) != seq
+        self.last_used_seq[peer_id] = seq
+        self.ages_s.append(age_s)
+        if fresh:
+            self.transport_s.append(transport_s)
+        else:
+            self.reused_states += 1
+        return fresh
+
+
+async def _sleep_until(deadline_s: float) -> None:
+    """Sleep until time.monotonic() reaches deadline_s (asyncio's loop clock is time.monotonic)."""
+    # A tick already late still yields once, so that the other drones' loops run.
+    await asyncio.sleep(max(deadline_s - time.monotonic(), 0.0))
+
+
+async def _next_tick(base_s: float, k: int, period_s: float) -> tuple[int, float, float, int]:
+    """Sleep until tick k's deadline base_s + k period_s; (tick, its deadline, wake-up time, ticks skipped).
+    A wake-up a whole period or more late skips to the newest due deadline, as `DroneLoop` does, so one
+    stall makes one late tick (its lateness below a period) and a count of skipped ones, not a burst."""
+    deadline = base_s + k * period_s
+    await _sleep_until(deadline)
+    woke = time.monotonic()
+    skipped = int((woke - deadline) // period_s)
+    if skipped:
+        k += skipped
+        deadline = base_s + k * period_s
+    return k, deadline, woke, skipped
+
+
+async def link_drone(
+    index: int,
+    link: PeerLink,
+    formation: Formation,
+    phase_s: float,
+    use_offset_s: float,
+    start_s: float,
+    record_from_s: float,
+    stop_s: float,
+    timeout_s: float,
+) -> LoopRecord:
+    """A link-only loop: at each absolute deadline start + phase + k / rate, publish the drone's true
+    state stamped with the publish time, (aligned schedule: wait use_offset_s,) then use every neighbour's
+    newest state (read it from the link, as the tracks would be fed). No filters, observation or policy,
+    which do not change the age and would not fit 16 drones into one interpreter."""
+    record = LoopRecord()
+    period = 1.0 / RATE_HZ
+    seq = k = 0
+    while True:
+        k, deadline, woke, skipped = await _next_tick(start_s + phase_s, k, period)
+        if deadline > stop_s:
+            return record
+        recording = deadline >= record_from_s
+        position, velocity, _ = formation.state(woke - start_s, index)
+        link.publish(PeerState(index, time.monotonic(), seq, position, velocity))
+        seq += 1
+        published = time.monotonic()
+        if use_offset_s > 0.0:
+            await _sleep_until(deadline + use_offset_s)
+        use_s = time.monotonic()
+        for peer_id, (state, arrived_s) in link.peers().items():
+            if recording and use_s - state.stamp_s <= timeout_s:
+                record.use(peer_id, state.seq, use_s - state.stamp_s, arrived_s - state.stamp_s)
+        if recording:
+            record.lateness_s.append(woke - deadline)
+            record.compute_s.append(published - woke + time.monotonic() - use_s)
+            record.missed_deadlines += skipped
+        k += 1
+
+
+class RecordingPeers:
+    """A PeerLink as `DroneLoop` sees it, recording when each state was published (shared by every drone
+    of the process: `published`) and, each time the loop reads its fresh neighbours, how old each
+    neighbour's newest state is (use time minus publish time)."""
+
+    def __init__(self, link: PeerLink, published: dict[tuple[int, int], float], record_from_s: float) -> None:
+        self.link, self.published, self.record_from_s = link, published, record_from_s
+        self.record = LoopRecord()
+        self.recorded_ticks = 0  # the loop reads its fresh neighbours once per tick
+
+    def __getattr__(self, name: str):
+        return getattr(self.link, name)
+
+    def publish(self, state: PeerState) -> None:
+        self.published[state.drone_id, state.seq] = time.monotonic()
+        self.link.publish(state)
+
+    def fresh_peers(self, max_age_s: float, now_s: float | None = None) -> dict[int, PeerState]:
+        use_s = time.monotonic()
+        now = use_s if now_s is None else now_s
+        self.recorded_ticks += use_s >= self.record_from_s
+        fresh = {}
+        for peer_id, (state, arrived_s) in self.link.peers().items():
+            if now - arrived_s > max_age_s:
+                continue
+            fresh[peer_id] = state
+            sent_s = self.published.get((peer_id, state.seq))
+            if sent_s is not None and use_s >= self.record_from_s:
+                self.record.use(peer_id, state.seq, use_s - sent_s, arrived_s - sent_s)
+        return fresh
+
+
+class BenchVehicle:
+    """A `VehicleLink` whose telemetry is the formation's truth for drone `index` seen through
+    `OwnSensors` (accelerometer, the newest pose fix with its latency and dropout, downward range, yaw,
+    rays); setpoints are accepted and dropped, the formation flies its script."""
+
+    def __init__(self, index: int, formation: Formation, profile: VehicleProfile, start_s: float, rays: int) -> None:
+        self.drone_id = index
+        self.formation, self.start_s, self.rays = formation, start_s, rays
+        self.sensors = OwnSensors(formation, index, profile, np.random.default_rng(1000 + index))
+        self._fix = (formation.state(0.0, index)[0], start_s)
+        self._last_s = start_s
+        self.setpoints = 0
+
+    async def connect(self, timeout_s: float = 10.0) -> None:
+        return None
+
+    async def arm(self) -> None:
+        return None
+
+    async def takeoff(self, altitude_m: float, timeout_s: float = 20.0) -> None:
+        return None
+
+    async def send(self, setpoint: Setpoint) -> None:
+        self.setpoints += 1
+
+    async def land(self, timeout_s: float = 30.0) -> None:
+        return None
+
+    async def close(self) -> None:
+        return None
+
+    def telemetry(self) -> Telemetry:
+        now = time.monotonic()
+        t, dt = now - self.start_s, max(now - self._last_s, 1e-3)
+        self._last_s = now
+        fixes = self.sensors.fixes(t)
+        if fixes:
+            position, stamp = fixes[-1]
+            self._fix = (position, self.start_s + stamp)
+        return Telemetry(
+            stamp_s=now,
+            position_m=self._fix[0],
+            position_stamp_s=self._fix[1],
+            yaw_rad=self.sensors.yaw(t),
+            accel_world_m_s2=self.sensors.accel(t, dt),
+            range_down_m=self.sensors.range_down(t),
+            rays_m=self.sensors.rays(self.rays),
+            armed=True,
+            in_air=True,
+        )
+
+
+async def _drone_loops(
+    policy_path: Path,
+    links: list[PeerLink],
+    formation: Formation,
+    profile: VehicleProfile,
+    phases: list[float],
+    start_s: float,
+    record_from_s: float,
+    seconds: float,
+) -> list[LoopRecord]:
+    """`flightstack.loop.DroneLoop` per drone, each with its own policy, estimators, safety monitor, bench
+    vehicle and recording peer link, on the wall clock; the loops' own lateness and compute statistics."""
+    from .loop import DroneLoop, LoopConfig
+    from .safety import Geofence, SafetyConfig, SafetyMonitor
+
+    published: dict[tuple[int, int], float] = {}
+    loops, peers = [], []
+    for i, link in enumerate(links):
+        policy = OnnxPolicy(policy_path)
+        config = LoopConfig(
+            drone_id=i,
+            swarm_size=len(links),
+            rate_hz=RATE_HZ,
+            obs_spec=policy.obs_spec,
+            action_spec=policy.action_spec,
+            geofence_m=GEOFENCE_M,
+            altitude_hold_m=1.0,
+            seed=i,
+        )
+        fence = Geofence(*GEOFENCE_M, z_max=3.0)
+        peers.append(RecordingPeers(link, published, record_from_s))
+        loops.append(
+            DroneLoop(
+                config,
+                vehicle=BenchVehicle(i, formation, profile, start_s, policy.obs_spec.rays),
+                peers=peers[-1],
+                policy=policy,
+                safety=SafetyMonitor(SafetyConfig(geofence=fence)),
+                clock=WallClock(),
+                estimator=OwnStateEstimator(OwnStateConfig.from_profile(profile)),
+                tracks=NeighbourTracks(NeighbourConfig.from_profile(profile)),
+            )
+        )
+    stats = await asyncio.gather(
+        *(
+            loop.run(start_s=start_s + phase, duration_s=WARMUP_S + seconds)
+            for loop, phase in zip(loops, phases, strict=True)
+        )
+    )
+    records = []
+    for stat, peer in zip(stats, peers, strict=True):
+        record, recorded = peer.record, peer.recorded_ticks
+        record.lateness_s = stat.lateness_s[max(len(stat.lateness_s) - recorded, 0) :]
+        record.compute_s = stat.compute_s[max(len(stat.compute_s) - recorded, 0) :]
+        record.missed_deadlines = stat.missed_ticks  # DroneLoop counts its warm-up too
+        records.append(record)
+    return records
+
+
+def run_swarm(
+    policy_path: str | Path, drones: int, seconds: float, schedule: str, tick: str, profile: VehicleProfile
+) -> dict:
+    """`drones` drones with their own Zenoh PeerLink and 50 Hz loop in one asyncio event loop.
+
+    schedule: "independent" or "aligned" (module docstring). tick: "full", the project's `DroneLoop`
+    (independent schedule only: its tick uses its neighbours' states before it publishes its own), or
+    "link", this module's link-only loop (`link_drone`)."""
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+    if tick not in TICKS:
+        raise ValueError(f"tick must be one of {TICKS}, got {tick!r}")
+    if tick == "full" and schedule != "independent":
+        raise ValueError("full ticks (DroneLoop) run the independent schedule only")
+    formation = Formation(drones)
+    period = 1.0 / RATE_HZ
+    if schedule == "independent":
+        phases = [period * i / drones for i in range(drones)]
+        use_offset = 0.0
+    else:
+        phases, use_offset = [0.0] * drones, ALIGNED_USE_OFFSET_S
+    timeout_s = NeighbourConfig.from_profile(profile).timeout_s
+    links = open_mesh(drones)
+    try:
+        start = time.monotonic() + 0.05
+        record_from, stop = start + WARMUP_S, start + WARMUP_S + seconds
+
+        async def fly_all() -> list[LoopRecord]:
+            if tick == "full":
+                return await _drone_loops(
+                    Path(policy_path), links, formation, profile, phases, start, record_from, seconds
+                )
+            return await asyncio.gather(
+                *(
+                    link_drone(i, links[i], formation, phases[i], use_offset, start, record_from, stop, timeout_s)
+                    for i in range(drones)
+                )
+            )
+
+        records = asyncio.run(fly_all())
+        drops: dict[str, int] = {}
+        for link in links:
+            for reason, count in link.drops().items():
+                drops[reason] = drops.get(reason, 0) + count
+    finally:
+        close_mesh(links)
+    return {
+        "drones": drones,
+        "schedule": schedule,
+        "tick": tick,
+        "loop": "flightstack.loop.DroneLoop" if tick == "full" else "flightstack.bench.link_drone",
+        "use_offset_ms": use_offset * 1e3,
+        "rate_hz": RATE_HZ,
+        "seconds": seconds,
+        "ticks": sum(len(r.lateness_s) for r in records),
+        "missed_deadlines": sum(r.missed_deadlines for r in records),
+        "neighbour_state_uses": sum(len(r.ages_s) for r in records),
+        "reused_states": sum(r.reused_states for r in records),
+        "link_drops": drops,
+        "age": percentiles_ms([x for r in records for x in r.ages_s]),
+        "transport": percentiles_ms([x for r in records for x in r.transport_s]),
+        "jitter": percentiles_ms([x for r in records for x in r.lateness_s]),
+        "tick_compute": percentiles_ms([x for r in records for x in r.compute_s]),
+    }
+
+
+# ----------------------------------------------------------------------------------------------- bench
+
+
+def machine() -> dict:
+    """What ran the bench, and how busy the machine was when it started."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    def installed(name: str) -> str:
+        try:
+            return version(name)
+        except PackageNotFoundError:
+            return "not installed"
+
+    model = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "platform": platform.platform(),
+        "cpu": model,
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": installed("numpy"),
+        "onnxruntime": installed("onnxruntime"),
+        "filterpy": installed("filterpy"),
+        "zenoh": installed("eclipse-zenoh"),
+        "load_average_start": [round(x, 2) for x in os.getloadavg()],
+        "cpu_pressure_start": cpu_pressure(),
+    }
+
+
+def cpu_pressure() -> float | None:
+    """Linux PSI: share (%) of the last 10 s in which some runnable task waited for a CPU; None elsewhere."""
+    try:
+        line = Path("/proc/pressure/cpu").read_text().splitlines()[0]
+        return float(dict(item.split("=") for item in line.split()[1:])["avg10"])
+    except (OSError, IndexError, KeyError, ValueError):
+        return None
+
+
+def _target(name: str, what: str, measured: float, **extra) -> dict:
+    target = TARGETS_MS[name]
+    return {
+        "target": name,
+        "what": what,
+        "target_ms": target,
+        "measured_ms": measured,
+        "met": measured <= target,
+        **extra,
+    }
+
+
+def _targets(compute: list[dict], swarm: list[dict], floor: dict) -> list[dict]:
+    """One row per issue target and configuration it names, each comparing the measured p99 with it."""
+    rows = []
+    for c in compute:
+        if c["neighbours"] == 15:
+            extra = {"policy_neighbour_slots": c["policy_neighbour_slots"]}
+            if c["policy_neighbour_slots"] < 15:
+                extra["note"] = (
+                    f"the policy has {c['policy_neighbour_slots']} neighbour slots: 15 neighbours are tracked and "
+                    "the nearest fill the slots; pass --policy with a 15-slot export for the full case"
+                )
+            rows.append(
+                _target(
+                    "compute_p99_15_neighbours", "per-tick compute p99, 15 neighbours", c["tick"]["p99_ms"], **extra
+                )
+            )
+    for s in swarm:
+        if s["drones"] == 16 and s["tick"] == "link":
+            rows.append(
+                _target(
+                    "age_p99_16_drones",
+                    f"neighbour-state age p99, 16 drones, {s['schedule']} ticks",
+                    s["age"]["p99_ms"],
+                    schedule=s["schedule"],
+                )
+            )
+    for s in swarm:
+        if s["drones"] == JITTER_DRONES and s["tick"] == "full":
+            rows.append(
+                _target(
+                    "jitter_p99_6_loops",
+                    f"loop wake-up lateness p99, {JITTER_DRONES} loops with full ticks",
+                    s["jitter"]["p99_ms"],
+                    scheduler_floor_p99_ms=floor["lateness"]["p99_ms"],
+                )
+            )
+    return rows
+
+
+def run_floor(loops: int, seconds: float) -> dict:
+    """The same loops and scheduler with empty ticks: how punctually this machine wakes a process at all."""
+    period = 1.0 / RATE_HZ
+    lateness: list[float] = []
+    missed = 0
+
+    async def idle(phase_s: float, start_s: float, record_from_s: float, stop_s: float) -> None:
+        nonlocal missed
+        k = 0
+        while True:
+            k, deadline, woke, skipped = await _next_tick(start_s + phase_s, k, period)
+            if deadline > stop_s:
+                return
+            if deadline >= record_from_s:
+                lateness.append(woke - deadline)
+                missed += skipped
+            k += 1
+
+    async def run_all() -> None:
+        start = time.monotonic() + 0.05
+        await asyncio.gather(
+            *(idle(period * i / loops, start, start + WARMUP_S, start + WARMUP_S + seconds) for i in range(loops))
+        )
+
+    asyncio.run(run_all())
+    return {
+        "loops": loops,
+        "rate_hz": RATE_HZ,
+        "seconds": seconds,
+        "missed_deadlines": missed,
+        "lateness": percentiles_ms(lateness),
+    }
+
+
+# (drones, schedule, tick) of the swarm runs: the full tick where one process can carry it (6 drones), the
+# link tick for the age at both sizes (16 full ticks exceed one interpreter), both schedules at 16.
+SWARM_PLAN = (
+    (JITTER_DRONES, "independent", "full"),
+    (6, "independent", "link"),
+    (16, "independent", "link"),
+    (16, "aligned", "link"),
+)
+
+
+def run_bench(
+    policy: str | Path | None = None,
+    quick: bool = False,
+    duration_s: float | None = None,
+    profile: str | Path = DEFAULT_PROFILE,
+    progress: TextIO | None = None,
+) -> dict:
+    """Every measurement of the module docstring, `duration_s` each (QUICK_SECONDS with quick, else
+    FULL_SECONDS); progress lines go to `progress` (stderr)."""
+    progress = progress or sys.stderr
+    seconds = duration_s if duration_s is not None else (QUICK_SECONDS if quick else FULL_SECONDS)
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ValueError(f"duration must be > 0 s, got {seconds}")
+    policy_path = Path(policy) if policy is not None else DEFAULT_POLICY
+    OnnxPolicy(policy_path)  # refuse a foreign or unreadable policy before anything runs
+    vehicle = load_profile(profile)
+    info = machine()
+    steps = len(NEIGHBOUR_COUNTS) + 1 + len(SWARM_PLAN)
+    step = 0
+
+    def say(text: str) -> None:
+        print(f"[bench {step}/{steps}] {text}", file=progress, flush=True)
+
+    compute = []
+    for n in NEIGHBOUR_COUNTS:
+        step += 1
+        say(f"compute, {n} neighbours, {seconds:g} s ...")
+        row = run_compute(policy_path, n, seconds, vehicle, seed=step)
+        compute.append(row)
+        say(f"tick p50 {row['tick']['p50_ms']:.3f} ms, p99 {row['tick']['p99_ms']:.3f} ms ({row['ticks']} ticks)")
+    step += 1
+    say(f"scheduler floor, {JITTER_DRONES} empty loops, {seconds:g} s ...")
+    floor = run_floor(JITTER_DRONES, seconds)
+    say(f"lateness p50 {floor['lateness']['p50_ms']:.2f} ms, p99 {floor['lateness']['p99_ms']:.2f} ms")
+    swarm = []
+    for drones, schedule, tick in SWARM_PLAN:
+        step += 1
+        say(f"swarm, {drones} drones over Zenoh, {schedule} schedule, {tick} ticks, {seconds:g} s ...")
+        gc.collect()
+        row = run_swarm(policy_path, drones, seconds, schedule, tick, vehicle)
+        swarm.append(row)
+        say(
+            f"age p50 {row['age']['p50_ms']:.2f} ms, p99 {row['age']['p99_ms']:.2f} ms; "
+            f"jitter p99 {row['jitter']['p99_ms']:.2f} ms, {row['missed_deadlines']} deadlines missed"
+        )
+    info["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
+    info["cpu_pressure_end"] = cpu_pressure()
+    return {
+        "benchmark": "flightstack.tick",
+        "quick": quick,
+        "seconds_per_config": seconds,
+        "rate_hz": RATE_HZ,
+        "policy": str(policy_path),
+        "profile": vehicle.name,
+        "scheduler": "flightstack.bench absolute-deadline asyncio loops (not flightstack.loop)",
+        "machine": info,
+        "compute": compute,
+        "scheduler_floor": floor,
+        "swarm": swarm,
+        "targets": _targets(compute, swarm, floor),
+    }
+
+
+def table(result: dict) -> str:
+    """The result as a short human-readable table."""
+    lines = [
+        f"flightstack bench at {result['rate_hz']:g} Hz, {result['seconds_per_config']:g} s per config, "
+        f"policy {Path(result['policy']).name}, load average {result['machine']['load_average_start']}, "
+        f"CPU pressure {result['machine']['cpu_pressure_start']} %",
+        "compute per tick (ms)          p50      p99      max  cpu p50  cpu p99    ticks  slots",
+    ]
+    for c in result["compute"]:
+        t, cpu = c["tick"], c["tick_cpu"]
+        lines.append(
+            f"  {c['neighbours']:>2} neighbours           {t['p50_ms']:>8.3f} {t['p99_ms']:>8.3f} {t['max_ms']:>8.3f} "
+            f"{cpu['p50_ms']:>8.3f} {cpu['p99_ms']:>8.3f} {c['ticks']:>8} {c['policy_neighbour_slots']:>6}"
+        )
+    f = result["scheduler_floor"]["lateness"]
+    lines.append(
+        f"scheduler floor, empty loops: lateness p50 {f['p50_ms']:.2f} ms, p99 {f['p99_ms']:.2f} ms, "
+        f"{result['scheduler_floor']['missed_deadlines']} deadlines missed"
+    )
+    lines.append("swarm over Zenoh (ms)     age p50  age p99  jit p50  jit p99  missed")
+    for s in result["swarm"]:
+        a, j = s["age"], s["jitter"]
+        name = f"{s['drones']} {s['schedule']} {s['tick']}"
+        lines.append(
+            f"  {name:<22} {a['p50_ms']:>8.2f} {a['p99_ms']:>8.2f} {j['p50_ms']:>8.2f} {j['p99_ms']:>8.2f} "
+            f"{s['missed_deadlines']:>7}"
+        )
+    lines.append("targets")
+    for row in result["targets"]:
+        verdict = "met" if row["met"] else "NOT met"
+        lines.append(f"  {row['what']}: {row['measured_ms']:.3f} ms (<= {row['target_ms']:g} ms) {verdict}")
+        if "note" in row:
+            lines.append(f"    {row['note']}")
+    return "\n".join(lines)

@@ -1,0 +1,166 @@
+"""`flightstack bench --quick --json` run for real: the JSON's structure, its numbers' sanity, and that the
+targets block compares the right numbers.
+
+The shipped policy has 5 neighbour slots, so the 15-neighbour case is measured with a 15-slot policy built
+here: one tiny PPO rollout on a 16-drone formation scenario (the default 2 x 128 network, the shipped
+policy's shape), exported through `sim_bullet.export` into a temporary folder.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from flightstack import cli
+from flightstack.bench import JITTER_DRONES, TARGETS_MS, table
+
+
+@pytest.fixture(scope="module")
+def policy_15(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from sim_bullet.export import export
+    from sim_bullet.scenario import scenario_path
+    from sim_bullet.train import load_train_config, train
+
+    folder = tmp_path_factory.mktemp("bench-policy")
+    scenario = yaml.safe_load(scenario_path("formation").read_text())
+    scenario["swarm"]["drones"] = 16
+    scenario["episode_s"] = 2.0
+    (folder / "formation_16.yaml").write_text(yaml.safe_dump(scenario, sort_keys=False))
+    config = {
+        "name": "tiny-bench",
+        "curriculum": None,
+        "scenario": str(folder / "formation_16.yaml"),
+        "areas": 1,
+        "total_steps": 1,
+        "ppo": {"n_steps": 16, "batch_size": 16, "n_epochs": 1},
+        "policy": {"net_arch": [128, 128]},
+    }
+    (folder / "train.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    run = train(load_train_config(folder / "train.yaml"), folder / "run", progress=io.StringIO())
+    return Path(export(run / "final.zip", folder / "policy15.onnx", parity_observations=50)["onnx"])
+
+
+@pytest.fixture(scope="module")
+def result(policy_15: Path) -> dict[str, Any]:
+    printed, progress = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(printed), contextlib.redirect_stderr(progress):
+        code = cli.main(["bench", "--quick", "--json", "--policy", str(policy_15)])
+    assert code == 0
+    assert "[bench 1/" in progress.getvalue()  # progress goes to stderr, the JSON alone to stdout
+    return json.loads(printed.getvalue())
+
+
+def check_percentiles(stats: dict[str, Any], what: str) -> None:
+    assert stats["count"] > 0, what
+    values = [stats[k] for k in ("p50_ms", "p99_ms", "max_ms", "mean_ms")]
+    assert all(isinstance(v, float) and math.isfinite(v) for v in values), (what, stats)
+    assert 0 < stats["p50_ms"] <= stats["p99_ms"] <= stats["max_ms"], (what, stats)
+
+
+def test_header_and_machine(result, policy_15):
+    assert result["benchmark"] == "flightstack.tick"
+    assert result["quick"] is True and result["seconds_per_config"] > 0
+    assert result["rate_hz"] == 50.0
+    assert result["policy"] == str(policy_15)
+    machine = result["machine"]
+    assert machine["cpu_count"] >= 1 and machine["python"].startswith("3.")
+    assert machine["zenoh"][0].isdigit() and machine["onnxruntime"][0].isdigit()
+    assert len(machine["load_average_start"]) == 3 and len(machine["load_average_end"]) == 3
+
+
+def test_compute_rows(result):
+    rows = {row["neighbours"]: row for row in result["compute"]}
+    assert sorted(rows) == [5, 15]
+    for n, row in rows.items():
+        assert row["policy_neighbour_slots"] == 15
+        assert row["neighbours_tracked"] == n and row["neighbours_observed_median"] == n
+        assert row["ticks"] > 0 and row["tick"]["count"] == row["ticks"]
+        assert row["pose_fixes_fused"] > 0 and row["peer_messages_fused"] > 0
+        for part in ("tick", "tick_cpu", "estimators", "own_state", "neighbour_tracks", "observation", "policy"):
+            check_percentiles(row[part], f"{n} neighbours {part}")
+        # every tick's total is the sum of its parts, so the means add up (to the rounding)
+        parts = row["estimators"]["mean_ms"] + row["observation"]["mean_ms"] + row["policy"]["mean_ms"]
+        assert row["tick"]["mean_ms"] == pytest.approx(parts, abs=1e-3)
+    assert rows[15]["neighbour_tracks"]["mean_ms"] > 0
+
+
+def test_scheduler_floor(result):
+    floor = result["scheduler_floor"]
+    assert floor["loops"] == JITTER_DRONES
+    lateness = floor["lateness"]
+    assert lateness["count"] > 0 and 0 <= lateness["p50_ms"] <= lateness["p99_ms"] <= lateness["max_ms"]
+
+
+def test_swarm_rows(result):
+    rows = {(r["drones"], r["schedule"], r["tick"]): r for r in result["swarm"]}
+    assert set(rows) == {
+        (JITTER_DRONES, "independent", "full"),
+        (6, "independent", "link"),
+        (16, "independent", "link"),
+        (16, "aligned", "link"),
+    }
+    for key, row in rows.items():
+        drones = row["drones"]
+        assert row["ticks"] > 0 and row["jitter"]["count"] == row["ticks"], key
+        assert 0 < row["neighbour_state_uses"] == row["age"]["count"] <= row["ticks"] * (drones - 1), key
+        check_percentiles(row["age"], f"{key} age")
+        check_percentiles(row["transport"], f"{key} transport")
+        # a state is used after it arrived: no use is younger than its own transport
+        assert row["transport"]["max_ms"] <= row["age"]["max_ms"], key
+        assert row["transport"]["count"] + row["reused_states"] == row["age"]["count"], key
+        jitter = row["jitter"]
+        assert 0 <= jitter["p50_ms"] <= jitter["p99_ms"] <= jitter["max_ms"], key
+        check_percentiles(row["tick_compute"], f"{key} compute")
+    assert rows[(JITTER_DRONES, "independent", "full")]["loop"] == "flightstack.loop.DroneLoop"
+    assert rows[(16, "aligned", "link")]["use_offset_ms"] > 0
+
+
+def test_targets_compare_the_right_numbers(result):
+    compute = {row["neighbours"]: row for row in result["compute"]}
+    swarm = {(r["drones"], r["schedule"], r["tick"]): r for r in result["swarm"]}
+    expected = [
+        ("compute_p99_15_neighbours", compute[15]["tick"]["p99_ms"]),
+        ("age_p99_16_drones", swarm[(16, "independent", "link")]["age"]["p99_ms"]),
+        ("age_p99_16_drones", swarm[(16, "aligned", "link")]["age"]["p99_ms"]),
+        ("jitter_p99_6_loops", swarm[(JITTER_DRONES, "independent", "full")]["jitter"]["p99_ms"]),
+    ]
+    rows = result["targets"]
+    assert [(r["target"], r["measured_ms"]) for r in rows] == expected
+    for row in rows:
+        assert row["target_ms"] == TARGETS_MS[row["target"]]
+        assert row["met"] is (row["measured_ms"] <= row["target_ms"])
+    assert TARGETS_MS == {"compute_p99_15_neighbours": 1.0, "age_p99_16_drones": 10.0, "jitter_p99_6_loops": 2.0}
+    assert "note" not in rows[0]  # a 15-slot policy: the full 15-neighbour case
+    assert rows[3]["scheduler_floor_p99_ms"] == result["scheduler_floor"]["lateness"]["p99_ms"]
+
+
+def test_human_table(result):
+    text = table(result)
+    assert "15 neighbours" in text and "16 aligned link" in text
+    assert text.count(" met") + text.count("NOT met") >= len(result["targets"])
+
+
+def test_foreign_policy_is_refused(tmp_path, capsys):
+    bogus = tmp_path / "bogus.onnx"
+    bogus.write_bytes(b"not an onnx model")
+    assert cli.main(["bench", "--quick", "--policy", str(bogus)]) == 2
+    assert "policy refused" in capsys.readouterr().err
+
+
+def test_bench_imports_no_simulator():
+    probe = (
+        "import sys, flightstack.bench, flightstack.cli; "
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('sim_bullet', 'torch', 'pybullet')); "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
