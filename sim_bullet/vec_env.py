@@ -27,7 +27,23 @@ def slot_indices(num_envs: int, indices) -> list[int]:
     return [indices] if isinstance(indices, int) else list(indices)
 
 
-class SwarmVecEnv(VecEnv):
+class _CorePlumbing:
+    """SB3's per-slot attribute and method access, answered by the one core behind every slot."""
+
+    def get_attr(self, attr_name, indices=None):
+        return [getattr(self.core, attr_name) for _ in self._indices(indices)]
+
+    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+        return [getattr(self.core, method_name)(*method_args, **method_kwargs) for _ in self._indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False for _ in self._indices(indices)]
+
+    def _indices(self, indices) -> list[int]:
+        return slot_indices(self.num_envs, indices)
+
+
+class SwarmVecEnv(_CorePlumbing, VecEnv):
     def __init__(self, scenario: Scenario | str | Path, seed: int | None = None, **overrides) -> None:
         self.core = SwarmEnvCore(scenario, seed=seed, auto_reset=True, **overrides)
         size, dims = self.core.obs_spec.size, self.core.action_spec.dims
@@ -84,23 +100,11 @@ class SwarmVecEnv(VecEnv):
     def close(self) -> None:
         self.core.close()
 
-    def get_attr(self, attr_name, indices=None):
-        return [getattr(self.core, attr_name) for _ in self._indices(indices)]
-
     def set_attr(self, attr_name, value, indices=None) -> None:
         setattr(self.core, attr_name, value)
 
-    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
-        return [getattr(self.core, method_name)(*method_args, **method_kwargs) for _ in self._indices(indices)]
 
-    def env_is_wrapped(self, wrapper_class, indices=None):
-        return [False for _ in self._indices(indices)]
-
-    def _indices(self, indices) -> list[int]:
-        return slot_indices(self.num_envs, indices)
-
-
-class MixedVecEnv(VecEnv):
+class MixedVecEnv(_CorePlumbing, VecEnv):
     """Several SwarmVecEnvs (one scenario each, the same observation and action spaces) as one VecEnv.
 
     Training on the mixture keeps every scenario in every rollout, so what one scenario teaches (obstacles,
@@ -158,18 +162,6 @@ class MixedVecEnv(VecEnv):
     def seed(self, seed: int | None = None):
         return [None] * self.num_envs
 
-    def get_attr(self, attr_name, indices=None):
-        return [getattr(self.core, attr_name) for _ in self._indices(indices)]
-
     def set_attr(self, attr_name, value, indices=None) -> None:
         for part in self.parts:
             setattr(part.core, attr_name, value)
-
-    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
-        return [getattr(self.core, method_name)(*method_args, **method_kwargs) for _ in self._indices(indices)]
-
-    def env_is_wrapped(self, wrapper_class, indices=None):
-        return [False for _ in self._indices(indices)]
-
-    def _indices(self, indices) -> list[int]:
-        return slot_indices(self.num_envs, indices)

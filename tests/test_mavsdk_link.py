@@ -19,22 +19,12 @@ from flightstack.frames import wrap_pi
 from flightstack.mavsdk_link import MavsdkLink, missing_health, rays_from_obstacle_distance
 from flightstack.vehicle import HOVER, LAND, CommandDenied, Setpoint, VehicleError, VehicleTimeout
 from sim_bullet.sitl import SitlConfig, SitlServer
+from tests.support import free_udp_ports
 
 QUIET_ARENA = {"arena.obstacles": None, "sensors.noise": False}
 OFFBOARD, HOLD = 7.0, 3.0  # mavsdk FlightMode values, as Telemetry.extra["flight_mode"] carries them
 AUTO, LOITER, LAND_SUB = 4, 3, 6  # PX4 main mode and sub modes (REFERENCE.md section 3)
 TICK_S = 0.05
-
-
-def free_udp_ports(count: int) -> list[int]:
-    probes = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(count)]
-    try:
-        for probe in probes:
-            probe.bind(("127.0.0.1", 0))
-        return [probe.getsockname()[1] for probe in probes]
-    finally:
-        for probe in probes:
-            probe.close()
 
 
 class Operator:

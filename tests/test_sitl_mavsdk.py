@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import socket
 import threading
 import time
 
@@ -26,26 +25,9 @@ from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync  # noqa: E402
 
 from sim_bullet.sitl import SitlConfig, SitlServer  # noqa: E402
+from tests.support import free_udp_ports, wait_until  # noqa: E402
 
 NO_OBSTACLES = {"arena.obstacles": None}
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-async def wait_until(read, accept, timeout_s: float, what: str):
-    """Poll a telemetry getter until `accept(value)`; fail with the last value after timeout_s."""
-    deadline = time.monotonic() + timeout_s
-    value = None
-    while time.monotonic() < deadline:
-        value = await read()
-        if accept(value):
-            return value
-        await asyncio.sleep(0.05)
-    raise AssertionError(f"{what}: not reached within {timeout_s} s, last value {value}")
 
 
 async def _fly(port: int, timings: dict) -> dict:
@@ -149,7 +131,7 @@ async def _fly(port: int, timings: dict) -> dict:
 
 
 def test_mavsdk_flies_a_sitl_vehicle():
-    port = free_udp_port()
+    port = free_udp_ports(1)[0]
     timings: dict = {}
     t0 = time.monotonic()
     with SitlServer(SitlConfig(offboard_ports=(port,), gcs_port=None, scenario_overrides=NO_OBSTACLES)) as server:
@@ -202,7 +184,7 @@ async def _takeoff_and_land(port: int) -> tuple[float, float]:
 
 def test_lockstep_world_driven_faster_than_real_time():
     """An external driver steps a lockstep world at 3x; MAVSDK still sees wall-clock heartbeats and flies."""
-    port = free_udp_port()
+    port = free_udp_ports(1)[0]
     config = SitlConfig(lockstep=True, offboard_ports=(port,), gcs_port=None, scenario_overrides=NO_OBSTACLES)
     with SitlServer(config) as server:
         server.start()

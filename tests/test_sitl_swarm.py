@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import socket
 import time
 
 import pytest
@@ -19,28 +18,7 @@ from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
 from sim_bullet.sitl import SitlConfig, SitlServer
-
-
-def free_udp_ports(count: int) -> list[int]:
-    sockets = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(count)]
-    try:
-        for s in sockets:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in sockets]
-    finally:
-        for s in sockets:
-            s.close()
-
-
-async def wait_until(read, accept, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    value = None
-    while time.monotonic() < deadline:
-        value = await read()
-        if accept(value):
-            return value
-        await asyncio.sleep(0.05)
-    raise AssertionError(f"{what}: not reached within {timeout_s} s, last value {value}")
+from tests.support import free_udp_ports, wait_until
 
 
 async def _connect(port: int):
