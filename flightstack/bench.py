@@ -1,8 +1,9 @@
 """`flightstack bench`: what one drone's control tick costs, how old its neighbours' states are when it uses
 them, and how punctually fixed-rate loops wake, at 50 Hz (issue 5, item 8).
 
-Every measurement uses the real onboard parts: the filterpy own-state filter and neighbour tracks, the
-observation builder, the ONNX policy on one onnxruntime thread, real Zenoh sessions.
+Every measurement uses the real onboard parts: the own-state filter and neighbour tracks, the observation
+builder (`build_own_observation`, the drone's own row), the ONNX policy on one onnxruntime thread, real
+Zenoh sessions.
 
 - **compute**: one drone's tick (estimators + observation + policy, with the action mapping), back to back
   on a simulated 50 Hz clock, with 5 and 15 neighbours. Inputs are simulated and noisy, from the vehicle
@@ -11,24 +12,29 @@ observation builder, the ONNX policy on one onnxruntime thread, real Zenoh sessi
   Generating the inputs is not timed. A policy with fewer slots than neighbours observes the nearest.
 - **scheduler floor**: six empty loops on the same scheduler, how punctually this machine wakes a process
   at all; the jitter below cannot be better than this.
-- **swarm**: N drones in one process, each with its own `PeerLink` (loopback peer mode, explicit endpoints
-  on free ports chosen at run time, full mesh), each in its own 50 Hz loop with absolute deadlines. Per
-  tick: the wake-up lateness against the deadline (the jitter; a loop woken a whole period late skips to
-  the newest due deadline and counts the skipped ones, as `DroneLoop` does, so a stall shows as one late
-  tick plus missed deadlines), and for every neighbour the age of its newest state when the tick uses it:
-  use time minus publish time, both `time.monotonic()` of this one process. "Full" ticks are the
-  project's `flightstack.loop.DroneLoop` (estimators, tracks, observation, policy, safety, publish) on a
-  bench vehicle with simulated noisy telemetry; the ages are taken where the loop reads its fresh
-  neighbours. "Link" ticks (`link_drone`) only publish the true state and read the neighbours' newest
-  states: all the age depends on, and light enough for 16 drones in one interpreter, which 16 full ticks
-  plus 240 Zenoh callbacks per tick period are not.
+- **swarm**: N drones, each with its own `PeerLink` (loopback peer mode, explicit endpoints on free ports
+  chosen at run time, full mesh), each in its own 50 Hz loop with absolute deadlines, all in one process
+  or spread over spawned processes (`run_swarm_processes`; one per drone as on real drones, where each
+  process handles only its own drone's messages). Per tick: the wake-up lateness against the deadline (the
+  jitter; a loop woken a whole period late skips to the newest due deadline and counts the skipped ones,
+  as `DroneLoop` does, so a stall shows as one late tick plus missed deadlines), and for every neighbour
+  the age of its newest state when the tick uses it: use time minus publish time, both `time.monotonic()`,
+  one clock for every process of the machine. "Full" ticks are the project's `flightstack.loop.DroneLoop`
+  (estimators, tracks, observation, policy, safety, publish) on a bench vehicle with simulated noisy
+  telemetry; the ages are taken where the loop reads its fresh neighbours. "Link" ticks (`link_drone`)
+  only publish the true state and read the neighbours' newest states: all the age depends on besides the
+  CPU the ticks take, and light enough for 16 drones in one interpreter.
   Two schedules: "independent" (ticks evenly spread over the period, as drones without a common clock
   are; a state waits for its reader's next tick, on average half a period, so the age is bounded below by
-  the phase difference whatever the transport does) and "aligned" (link ticks only: every drone ticks on
-  one grid, publishes at the tick's start and uses its neighbours' states `ALIGNED_USE_OFFSET_S` later).
+  the phase difference whatever the transport does) and "aligned" (every drone ticks on one grid of the
+  shared clock, publishes at the tick's start and uses its neighbours' states `ALIGNED_USE_OFFSET_S`
+  later: `LoopConfig(tick_grid=True)` for DroneLoops). Each spawned process freezes its start-up objects
+  out of the garbage collector (`gc.freeze()`) and switches the collector off while its loops run.
 
-Everything shares one interpreter and one GIL: the numbers include the other drones' ticks and every Zenoh
-callback of the process, a heavier load than any one drone carries, and whatever else the machine runs.
+In one process, everything shares one interpreter and one GIL: the numbers include the other drones'
+ticks and every Zenoh callback of the process. Spread over processes, every drone still shares this
+machine's cores with the others and with whatever else runs: 16 drones on a machine with fewer cores
+than drones measure the machine as much as the design (see the load and CPU pressure in `machine`).
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ import gc
 import math
 import os
 import platform
+import queue
 import socket
 import sys
 import time
@@ -56,7 +63,7 @@ from .estimation import (
     OwnStateEstimator,
     PeerMessage,
 )
-from .observation import ObservationInputs, build_observations, count_neighbours, update_sensed_counts
+from .observation import ObservationInputs, build_own_observation, update_sensed_counts
 from .peer import PeerLink, PeerState, zenoh_config
 from .policy_runtime import OnnxPolicy
 from .profile import DEFAULT_PROFILE, VehicleProfile, load_profile
@@ -76,6 +83,8 @@ FULL_SECONDS = 10.0
 WARMUP_S = 0.5  # swarm runs: ticks before this are not recorded (routes, tracks and caches settle)
 COMPUTE_WARMUP_TICKS = 50
 LINK_WAIT_S = 10.0
+PROCESS_START_TIMEOUT_S = 60.0  # swarm processes: spawn, imports, links and mesh, on a loaded machine
+PROCESS_GO_MARGIN_S = 0.5  # from the parent's go to the common start: every process builds its loops
 SWARM = "bench"
 
 # Simulated inputs. Assumptions, not profile values: the profile has no peer-link or ray figures.
@@ -264,7 +273,9 @@ class DroneTick:
         pos = np.concatenate([self.own.position[None], prediction.positions])[None]
         vel = np.concatenate([self.own.velocity[None], prediction.velocities])[None]
         alive = np.ones((1, drones), dtype=bool)
-        current = count_neighbours(self.spec, pos, alive)[:, :1]
+        # As DroneLoop and the training env count: every neighbour within the sensing radius, in 3-D.
+        sensed = int(np.count_nonzero(np.linalg.norm(pos[0, 1:] - pos[0, 0], axis=1) <= self.spec.sense_m))
+        current = np.array([[sensed]])
         self.sensed_counts = update_sensed_counts(self.sensed_counts, current)
         counts = np.zeros((1, drones, 3), dtype=np.int64)
         counts[:, :1] = self.sensed_counts
@@ -284,7 +295,7 @@ class DroneTick:
             leader_waypoint_m=np.array([[2.0, 1.0, 1.0]]),
             role=np.zeros((1, drones), dtype=np.int64),
         )
-        obs = build_observations(self.spec, inputs, self.rng)[0, :1]
+        obs = build_own_observation(self.spec, inputs, 0, self.rng)[None]
         observed = time.perf_counter()
         action = self.policy(obs)
         self.setpoint = action_to_velocity(self.policy.action_spec, action[0], yaw)
@@ -480,13 +491,15 @@ async def link_drone(
 
 
 class RecordingPeers:
-    """A PeerLink as `DroneLoop` sees it, recording when each state was published (shared by every drone
-    of the process: `published`) and, each time the loop reads its fresh neighbours, how old each
-    neighbour's newest state is (use time minus publish time)."""
+    """A PeerLink as `DroneLoop` sees it, recording when each of this drone's states was published
+    (`published`, shared by the drones of one process) and, each time the loop reads its fresh neighbours,
+    which state of each neighbour it got (`uses`: peer id, seq, use time, arrival time). Ages are resolved
+    afterwards (`resolve_uses`), so that drones in other processes can be joined in by their publish times
+    (`time.monotonic()`, one clock for every process of the machine)."""
 
     def __init__(self, link: PeerLink, published: dict[tuple[int, int], float], record_from_s: float) -> None:
         self.link, self.published, self.record_from_s = link, published, record_from_s
-        self.record = LoopRecord()
+        self.uses: list[tuple[int, int, float, float]] = []
         self.recorded_ticks = 0  # the loop reads its fresh neighbours once per tick
 
     def __getattr__(self, name: str):
@@ -499,16 +512,27 @@ class RecordingPeers:
     def fresh_peers(self, max_age_s: float, now_s: float | None = None) -> dict[int, PeerState]:
         use_s = time.monotonic()
         now = use_s if now_s is None else now_s
-        self.recorded_ticks += use_s >= self.record_from_s
+        recording = use_s >= self.record_from_s
+        self.recorded_ticks += recording
         fresh = {}
         for peer_id, (state, arrived_s) in self.link.peers().items():
             if now - arrived_s > max_age_s:
                 continue
             fresh[peer_id] = state
-            sent_s = self.published.get((peer_id, state.seq))
-            if sent_s is not None and use_s >= self.record_from_s:
-                self.record.use(peer_id, state.seq, use_s - sent_s, arrived_s - sent_s)
+            if recording:
+                self.uses.append((peer_id, state.seq, use_s, arrived_s))
         return fresh
+
+
+def resolve_uses(uses: list[tuple[int, int, float, float]], published: dict[tuple[int, int], float]) -> LoopRecord:
+    """One reader's neighbour-state uses as ages (use minus publish time) and transport times (arrival minus
+    publish time); a use whose publish time is unknown (published before the bench recorded) is left out."""
+    record = LoopRecord()
+    for peer_id, seq, use_s, arrived_s in uses:
+        sent_s = published.get((peer_id, seq))
+        if sent_s is not None:
+            record.use(peer_id, seq, use_s - sent_s, arrived_s - sent_s)
+    return record
 
 
 class BenchVehicle:
@@ -563,117 +587,96 @@ class BenchVehicle:
         )
 
 
-async def _drone_loops(
-    policy_path: Path,
-    links: list[PeerLink],
+def _bench_drone_loop(
+    index: int,
+    count: int,
+    link: PeerLink,
+    policy: OnnxPolicy,
     formation: Formation,
     profile: VehicleProfile,
-    phases: list[float],
     start_s: float,
+    published: dict[tuple[int, int], float],
     record_from_s: float,
-    seconds: float,
-) -> list[LoopRecord]:
-    """`flightstack.loop.DroneLoop` per drone, each with its own policy, estimators, safety monitor, bench
-    vehicle and recording peer link, on the wall clock; the loops' own lateness and compute statistics."""
+    aligned: bool,
+):
+    """`flightstack.loop.DroneLoop` for drone `index` with its own policy, estimators, safety monitor, bench
+    vehicle and recording peer link, on the wall clock; aligned: on the clock's tick grid, neighbours read
+    `ALIGNED_USE_OFFSET_S` after the deadline. (loop, its RecordingPeers)."""
     from .loop import DroneLoop, LoopConfig
     from .safety import Geofence, SafetyConfig, SafetyMonitor
 
-    published: dict[tuple[int, int], float] = {}
-    loops, peers = [], []
-    for i, link in enumerate(links):
-        policy = OnnxPolicy(policy_path)
-        config = LoopConfig(
-            drone_id=i,
-            swarm_size=len(links),
-            rate_hz=RATE_HZ,
-            obs_spec=policy.obs_spec,
-            action_spec=policy.action_spec,
-            geofence_m=GEOFENCE_M,
-            altitude_hold_m=1.0,
-            seed=i,
-        )
-        fence = Geofence(*GEOFENCE_M, z_max=3.0)
-        peers.append(RecordingPeers(link, published, record_from_s))
-        loops.append(
-            DroneLoop(
-                config,
-                vehicle=BenchVehicle(i, formation, profile, start_s, policy.obs_spec.rays),
-                peers=peers[-1],
-                policy=policy,
-                safety=SafetyMonitor(SafetyConfig(geofence=fence)),
-                clock=WallClock(),
-                estimator=OwnStateEstimator(OwnStateConfig.from_profile(profile)),
-                tracks=NeighbourTracks(NeighbourConfig.from_profile(profile)),
-            )
-        )
-    stats = await asyncio.gather(
-        *(
-            loop.run(start_s=start_s + phase, duration_s=WARMUP_S + seconds)
-            for loop, phase in zip(loops, phases, strict=True)
-        )
+    config = LoopConfig(
+        drone_id=index,
+        swarm_size=count,
+        rate_hz=RATE_HZ,
+        obs_spec=policy.obs_spec,
+        action_spec=policy.action_spec,
+        geofence_m=GEOFENCE_M,
+        altitude_hold_m=1.0,
+        seed=index,
+        tick_grid=aligned,
+        read_offset_s=ALIGNED_USE_OFFSET_S,
     )
-    records = []
+    peers = RecordingPeers(link, published, record_from_s)
+    loop = DroneLoop(
+        config,
+        vehicle=BenchVehicle(index, formation, profile, start_s, policy.obs_spec.rays),
+        peers=peers,
+        policy=policy,
+        safety=SafetyMonitor(SafetyConfig(geofence=Geofence(*GEOFENCE_M, z_max=3.0))),
+        clock=WallClock(),
+        estimator=OwnStateEstimator(OwnStateConfig.from_profile(profile)),
+        tracks=NeighbourTracks(NeighbourConfig.from_profile(profile)),
+    )
+    return loop, peers
+
+
+async def _run_drone_loops(loops: list, peers: list[RecordingPeers], starts: list[float], seconds: float) -> list[dict]:
+    """Run the loops together; per loop its recorded lateness and compute (the ticks its peer link recorded,
+    the last ones), missed deadlines (warm-up included) and raw neighbour-state uses."""
+    stats = await asyncio.gather(
+        *(loop.run(start_s=start, duration_s=WARMUP_S + seconds) for loop, start in zip(loops, starts, strict=True))
+    )
+    out = []
     for stat, peer in zip(stats, peers, strict=True):
-        record, recorded = peer.record, peer.recorded_ticks
-        record.lateness_s = stat.lateness_s[max(len(stat.lateness_s) - recorded, 0) :]
-        record.compute_s = stat.compute_s[max(len(stat.compute_s) - recorded, 0) :]
-        record.missed_deadlines = stat.missed_ticks  # DroneLoop counts its warm-up too
+        recorded = peer.recorded_ticks
+        out.append(
+            {
+                "lateness_s": stat.lateness_s[max(len(stat.lateness_s) - recorded, 0) :],
+                "compute_s": stat.compute_s[max(len(stat.compute_s) - recorded, 0) :],
+                "missed_deadlines": stat.missed_ticks,
+                "uses": peer.uses,
+            }
+        )
+    return out
+
+
+def _records(loops: list[dict], published: dict[tuple[int, int], float]) -> list[LoopRecord]:
+    records = []
+    for loop in loops:
+        record = resolve_uses(loop["uses"], published)
+        record.lateness_s, record.compute_s = loop["lateness_s"], loop["compute_s"]
+        record.missed_deadlines = loop["missed_deadlines"]
         records.append(record)
     return records
 
 
-def run_swarm(
-    policy_path: str | Path, drones: int, seconds: float, schedule: str, tick: str, profile: VehicleProfile
-) -> dict:
-    """`drones` drones with their own Zenoh PeerLink and 50 Hz loop in one asyncio event loop.
+def _drops(links: list[PeerLink]) -> dict[str, int]:
+    drops: dict[str, int] = {}
+    for link in links:
+        for reason, count in link.drops().items():
+            drops[reason] = drops.get(reason, 0) + count
+    return drops
 
-    schedule: "independent" or "aligned" (module docstring). tick: "full", the project's `DroneLoop`
-    (independent schedule only: its tick uses its neighbours' states before it publishes its own), or
-    "link", this module's link-only loop (`link_drone`)."""
-    if schedule not in SCHEDULES:
-        raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
-    if tick not in TICKS:
-        raise ValueError(f"tick must be one of {TICKS}, got {tick!r}")
-    if tick == "full" and schedule != "independent":
-        raise ValueError("full ticks (DroneLoop) run the independent schedule only")
-    formation = Formation(drones)
-    period = 1.0 / RATE_HZ
-    if schedule == "independent":
-        phases = [period * i / drones for i in range(drones)]
-        use_offset = 0.0
-    else:
-        phases, use_offset = [0.0] * drones, ALIGNED_USE_OFFSET_S
-    timeout_s = NeighbourConfig.from_profile(profile).timeout_s
-    links = open_mesh(drones)
-    try:
-        start = time.monotonic() + 0.05
-        record_from, stop = start + WARMUP_S, start + WARMUP_S + seconds
 
-        async def fly_all() -> list[LoopRecord]:
-            if tick == "full":
-                return await _drone_loops(
-                    Path(policy_path), links, formation, profile, phases, start, record_from, seconds
-                )
-            return await asyncio.gather(
-                *(
-                    link_drone(i, links[i], formation, phases[i], use_offset, start, record_from, stop, timeout_s)
-                    for i in range(drones)
-                )
-            )
-
-        records = asyncio.run(fly_all())
-        drops: dict[str, int] = {}
-        for link in links:
-            for reason, count in link.drops().items():
-                drops[reason] = drops.get(reason, 0) + count
-    finally:
-        close_mesh(links)
+def _swarm_row(drones: int, schedule: str, tick: str, processes: int, seconds: float, records, drops) -> dict:
     return {
         "drones": drones,
         "schedule": schedule,
         "tick": tick,
+        "processes": processes,
         "loop": "flightstack.loop.DroneLoop" if tick == "full" else "flightstack.bench.link_drone",
-        "use_offset_ms": use_offset * 1e3,
+        "use_offset_ms": ALIGNED_USE_OFFSET_S * 1e3 if schedule == "aligned" else 0.0,
         "rate_hz": RATE_HZ,
         "seconds": seconds,
         "ticks": sum(len(r.lateness_s) for r in records),
@@ -686,6 +689,222 @@ def run_swarm(
         "jitter": percentiles_ms([x for r in records for x in r.lateness_s]),
         "tick_compute": percentiles_ms([x for r in records for x in r.compute_s]),
     }
+
+
+def run_swarm(
+    policy_path: str | Path,
+    drones: int,
+    seconds: float,
+    schedule: str,
+    tick: str,
+    profile: VehicleProfile,
+    processes: int = 1,
+) -> dict:
+    """`drones` drones with their own Zenoh PeerLink and 50 Hz loop, in one asyncio event loop (processes
+    1) or spread over `processes` processes (`run_swarm_processes`, full ticks only).
+
+    schedule: "independent" or "aligned" (module docstring). tick: "full", the project's `DroneLoop`
+    (aligned: `LoopConfig.tick_grid`), or "link", this module's link-only loop (`link_drone`)."""
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+    if tick not in TICKS:
+        raise ValueError(f"tick must be one of {TICKS}, got {tick!r}")
+    if processes > 1:
+        return run_swarm_processes(policy_path, drones, seconds, schedule, tick, profile, processes)
+    formation = Formation(drones)
+    period = 1.0 / RATE_HZ
+    aligned = schedule == "aligned"
+    phases = [0.0] * drones if aligned else [period * i / drones for i in range(drones)]
+    use_offset = ALIGNED_USE_OFFSET_S if aligned else 0.0
+    timeout_s = NeighbourConfig.from_profile(profile).timeout_s
+    links = open_mesh(drones)
+    try:
+        start = time.monotonic() + 0.05
+        record_from, stop = start + WARMUP_S, start + WARMUP_S + seconds
+
+        async def fly_all() -> list[LoopRecord]:
+            if tick == "link":
+                return await asyncio.gather(
+                    *(
+                        link_drone(i, links[i], formation, phases[i], use_offset, start, record_from, stop, timeout_s)
+                        for i in range(drones)
+                    )
+                )
+            published: dict[tuple[int, int], float] = {}
+            made = [
+                _bench_drone_loop(
+                    i, drones, link, OnnxPolicy(policy_path), formation, profile, start, published, record_from, aligned
+                )
+                for i, link in enumerate(links)
+            ]
+            loops = [loop for loop, _ in made]
+            peers = [peer for _, peer in made]
+            starts = [start + phase for phase in phases]
+            return _records(await _run_drone_loops(loops, peers, starts, seconds), published)
+
+        records = asyncio.run(fly_all())
+        drops = _drops(links)
+    finally:
+        close_mesh(links)
+    return _swarm_row(drones, schedule, tick, 1, seconds, records, drops)
+
+
+def _swarm_process(
+    group: int,
+    drone_ids: list[int],
+    count: int,
+    endpoints: list[str],
+    policy_path: str,
+    profile: VehicleProfile,
+    schedule: str,
+    tick: str,
+    seconds: float,
+    gc_off: bool,
+    turns: list,
+    go,
+    start_value,
+    messages,
+) -> None:
+    """One process of `run_swarm_processes`: its drones' PeerLinks (opened after the previous group's, so
+    that every endpoint it connects to already listens), then, once the parent says go, their loops (full:
+    DroneLoops, link: `link_drone`) in one event loop. Reports ("ready", group), then ("done", group,
+    result) or ("error", group, text)."""
+    links: list[PeerLink] = []
+    try:
+        policies = [OnnxPolicy(policy_path) for _ in drone_ids] if tick == "full" else []
+        if group and not turns[group - 1].wait(PROCESS_START_TIMEOUT_S):
+            raise TimeoutError(f"group {group - 1} did not open its links within {PROCESS_START_TIMEOUT_S} s")
+        for i in drone_ids:
+            links.append(PeerLink(SWARM, i, zenoh_config([endpoints[i]], endpoints[:i], lease_ms=1000)))
+            links[-1].start()
+        turns[group].set()
+        deadline = time.monotonic() + PROCESS_START_TIMEOUT_S
+        while any(len(link.alive_peers()) < count - 1 for link in links):
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"mesh of {count} incomplete: peers seen {[len(x.alive_peers()) for x in links]}")
+            time.sleep(0.01)
+        messages.put(("ready", group))
+        if not go.wait(PROCESS_START_TIMEOUT_S):
+            raise TimeoutError("no go from the parent")
+        start = start_value.value
+        record_from, stop = start + WARMUP_S, start + WARMUP_S + seconds
+        formation, published = Formation(count), {}
+        aligned = schedule == "aligned"
+        phases = [0.0 if aligned else i / (RATE_HZ * count) for i in drone_ids]
+        timeout_s = NeighbourConfig.from_profile(profile).timeout_s
+        offset = ALIGNED_USE_OFFSET_S if aligned else 0.0
+        made = [
+            _bench_drone_loop(i, count, link, policy, formation, profile, start, published, record_from, aligned)
+            for i, link, policy in zip(drone_ids, links, policies, strict=False)  # no policies: link ticks
+        ]
+
+        async def fly() -> dict:
+            if tick == "full":
+                loops, peers = [m for m, _ in made], [p for _, p in made]
+                starts = [start + phase for phase in phases]
+                return {"loops": await _run_drone_loops(loops, peers, starts, seconds), "published": published}
+            flights = (
+                link_drone(i, link, formation, phase, offset, start, record_from, stop, timeout_s)
+                for i, link, phase in zip(drone_ids, links, phases, strict=True)
+            )
+            return {"records": await asyncio.gather(*flights)}
+
+        gc.collect()
+        gc.freeze()  # the start-up objects are never collected again, so a collection has little to walk
+        if gc_off:
+            gc.disable()
+        try:
+            result = asyncio.run(fly())
+        finally:
+            gc.enable()
+        messages.put(("done", group, result | {"drops": _drops(links)}))
+    except BaseException as exc:
+        messages.put(("error", group, f"{type(exc).__name__}: {exc}"))
+    finally:
+        close_mesh(links)
+
+
+def run_swarm_processes(
+    policy_path: str | Path,
+    drones: int,
+    seconds: float,
+    schedule: str,
+    tick: str,
+    profile: VehicleProfile,
+    processes: int,
+    gc_off: bool = True,
+) -> dict:
+    """`drones` drones spread over `processes` spawned processes (one per drone when equal), each drone with
+    its own Zenoh session on loopback (full mesh, explicit endpoints) and its own loop (tick "full": a
+    DroneLoop, "link": `link_drone`), all ticking on the shared monotonic clock. Each process freezes the
+    start-up objects out of the garbage collector and, gc_off, switches the collector off while its loops
+    run (their allocations are short-lived and freed by reference counting). Ages join each use with its
+    publisher's publish time, whichever process it ran in."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    groups = [[int(i) for i in chunk] for chunk in np.array_split(np.arange(drones), processes) if len(chunk)]
+    endpoints = [f"tcp/127.0.0.1:{port}" for port in free_ports(drones)]
+    turns = [ctx.Event() for _ in groups]
+    go, start_value, messages = ctx.Event(), ctx.Value("d", 0.0), ctx.Queue()
+    workers = [
+        ctx.Process(
+            target=_swarm_process,
+            args=(g, ids, drones, endpoints, str(policy_path), profile, schedule, tick, seconds, gc_off)
+            + (turns, go, start_value, messages),
+            name=f"bench-swarm-{g}",
+            daemon=True,
+        )
+        for g, ids in enumerate(groups)
+    ]
+    for worker in workers:
+        worker.start()
+    try:
+
+        def receive(kind: str, timeout_s: float) -> dict[int, object]:
+            got: dict[int, object] = {}
+            deadline = time.monotonic() + timeout_s
+            while len(got) < len(groups):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"{len(groups) - len(got)} swarm processes not {kind} within {timeout_s} s")
+                try:
+                    message = messages.get(timeout=min(left, 1.0))
+                except queue.Empty:
+                    if any(not w.is_alive() and w.exitcode not in (0, None) for w in workers):
+                        raise RuntimeError("a swarm process died") from None
+                    continue
+                if message[0] == "error":
+                    raise RuntimeError(f"swarm process {message[1]}: {message[2]}")
+                got[message[1]] = message[2] if len(message) > 2 else None
+            return got
+
+        receive("ready", PROCESS_START_TIMEOUT_S * 2)
+        start_value.value = time.monotonic() + PROCESS_GO_MARGIN_S
+        go.set()
+        results = receive("done", PROCESS_GO_MARGIN_S + WARMUP_S + seconds + PROCESS_START_TIMEOUT_S)
+    finally:
+        go.set()
+        for worker in workers:
+            worker.join(timeout=10.0)
+        for worker in workers:
+            if worker.is_alive():
+                worker.terminate()
+                worker.join(timeout=5.0)
+    if tick == "full":
+        published: dict[tuple[int, int], float] = {}
+        for result in results.values():
+            published.update(result["published"])
+        records = _records([loop for g in sorted(results) for loop in results[g]["loops"]], published)
+    else:
+        records = [record for g in sorted(results) for record in results[g]["records"]]
+    drops: dict[str, int] = {}
+    for result in results.values():
+        for reason, count in result["drops"].items():
+            drops[reason] = drops.get(reason, 0) + count
+    row = _swarm_row(drones, schedule, tick, len(groups), seconds, records, drops)
+    row["gc"] = "frozen after start-up, " + ("disabled" if gc_off else "enabled") + " during the loops"
+    return row
 
 
 # ----------------------------------------------------------------------------------------------- bench
@@ -716,7 +935,6 @@ def machine() -> dict:
         "python": platform.python_version(),
         "numpy": installed("numpy"),
         "onnxruntime": installed("onnxruntime"),
-        "filterpy": installed("filterpy"),
         "zenoh": installed("eclipse-zenoh"),
         "load_average_start": [round(x, 2) for x in os.getloadavg()],
         "cpu_pressure_start": cpu_pressure(),
@@ -761,13 +979,15 @@ def _targets(compute: list[dict], swarm: list[dict], floor: dict) -> list[dict]:
                 )
             )
     for s in swarm:
-        if s["drones"] == 16 and s["tick"] == "link":
+        if s["drones"] == 16:
             rows.append(
                 _target(
                     "age_p99_16_drones",
-                    f"neighbour-state age p99, 16 drones, {s['schedule']} ticks",
+                    f"neighbour-state age p99, 16 drones, {s['schedule']} {s['tick']} ticks, {_placement(s)}",
                     s["age"]["p99_ms"],
                     schedule=s["schedule"],
+                    tick=s["tick"],
+                    processes=s["processes"],
                 )
             )
     for s in swarm:
@@ -775,12 +995,22 @@ def _targets(compute: list[dict], swarm: list[dict], floor: dict) -> list[dict]:
             rows.append(
                 _target(
                     "jitter_p99_6_loops",
-                    f"loop wake-up lateness p99, {JITTER_DRONES} loops with full ticks",
+                    f"loop wake-up lateness p99, {JITTER_DRONES} DroneLoops, {s['schedule']} ticks, {_placement(s)}",
                     s["jitter"]["p99_ms"],
+                    schedule=s["schedule"],
+                    processes=s["processes"],
                     scheduler_floor_p99_ms=floor["lateness"]["p99_ms"],
                 )
             )
     return rows
+
+
+def _placement(row: dict) -> str:
+    if row["processes"] == 1:
+        return "one process"
+    if row["processes"] == row["drones"]:
+        return "one process per drone"
+    return f"{row['processes']} processes"
 
 
 def run_floor(loops: int, seconds: float) -> dict:
@@ -817,13 +1047,16 @@ def run_floor(loops: int, seconds: float) -> dict:
     }
 
 
-# (drones, schedule, tick) of the swarm runs: the full tick where one process can carry it (6 drones), the
-# link tick for the age at both sizes (16 full ticks exceed one interpreter), both schedules at 16.
+# (drones, schedule, tick, processes) of the swarm runs: the DroneLoops in one process with independent
+# phases (as before aligned ticks) and aligned, one process per drone, as drones run; at 16 drones the link
+# tick in one process and one per drone, to tell the transport from the compute, and the DroneLoops.
 SWARM_PLAN = (
-    (JITTER_DRONES, "independent", "full"),
-    (6, "independent", "link"),
-    (16, "independent", "link"),
-    (16, "aligned", "link"),
+    (JITTER_DRONES, "independent", "full", 1),
+    (JITTER_DRONES, "aligned", "full", JITTER_DRONES),
+    (16, "independent", "link", 1),
+    (16, "aligned", "link", 1),
+    (16, "aligned", "link", 16),
+    (16, "aligned", "full", 16),
 )
 
 
@@ -862,11 +1095,11 @@ def run_bench(
     floor = run_floor(JITTER_DRONES, seconds)
     say(f"lateness p50 {floor['lateness']['p50_ms']:.2f} ms, p99 {floor['lateness']['p99_ms']:.2f} ms")
     swarm = []
-    for drones, schedule, tick in SWARM_PLAN:
+    for drones, schedule, tick, processes in SWARM_PLAN:
         step += 1
-        say(f"swarm, {drones} drones over Zenoh, {schedule} schedule, {tick} ticks, {seconds:g} s ...")
+        say(f"swarm, {drones} drones over Zenoh, {schedule} {tick} ticks, {processes} processes, {seconds:g} s ...")
         gc.collect()
-        row = run_swarm(policy_path, drones, seconds, schedule, tick, vehicle)
+        row = run_swarm(policy_path, drones, seconds, schedule, tick, vehicle, processes)
         swarm.append(row)
         say(
             f"age p50 {row['age']['p50_ms']:.2f} ms, p99 {row['age']['p99_ms']:.2f} ms; "
@@ -881,7 +1114,8 @@ def run_bench(
         "rate_hz": RATE_HZ,
         "policy": str(policy_path),
         "profile": vehicle.name,
-        "scheduler": "flightstack.bench absolute-deadline asyncio loops (not flightstack.loop)",
+        "scheduler": "absolute-deadline asyncio loops: flightstack.loop.DroneLoop (full ticks), flightstack.bench "
+        "(link ticks, scheduler floor)",
         "machine": info,
         "compute": compute,
         "scheduler_floor": floor,
@@ -909,13 +1143,13 @@ def table(result: dict) -> str:
         f"scheduler floor, empty loops: lateness p50 {f['p50_ms']:.2f} ms, p99 {f['p99_ms']:.2f} ms, "
         f"{result['scheduler_floor']['missed_deadlines']} deadlines missed"
     )
-    lines.append("swarm over Zenoh (ms)     age p50  age p99  jit p50  jit p99  missed")
+    lines.append("swarm over Zenoh (ms)           age p50  age p99  jit p50  jit p99  cmp p50  missed")
     for s in result["swarm"]:
-        a, j = s["age"], s["jitter"]
-        name = f"{s['drones']} {s['schedule']} {s['tick']}"
+        a, j, c = s["age"], s["jitter"], s["tick_compute"]
+        name = f"{s['drones']} {s['schedule']} {s['tick']} x{s['processes']}"
         lines.append(
-            f"  {name:<22} {a['p50_ms']:>8.2f} {a['p99_ms']:>8.2f} {j['p50_ms']:>8.2f} {j['p99_ms']:>8.2f} "
-            f"{s['missed_deadlines']:>7}"
+            f"  {name:<28} {a['p50_ms']:>8.2f} {a['p99_ms']:>8.2f} {j['p50_ms']:>8.2f} {j['p99_ms']:>8.2f} "
+            f"{c['p50_ms']:>8.2f} {s['missed_deadlines']:>7}"
         )
     lines.append("targets")
     for row in result["targets"]:

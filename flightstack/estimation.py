@@ -1,6 +1,6 @@
 """Onboard state estimation: the drone's own position and velocity, and a track of each neighbour.
 
-Both are filterpy Kalman filters over the state [position (3), velocity (3)], world ENU, SI units, with a
+Both are Kalman filters over the state [position (3), velocity (3)], world ENU, SI units, with a
 constant-velocity model driven by white acceleration noise of spectral density q (m^2/s^3, the square of a
 density in m/s^2/sqrt(Hz)); over an interval dt the process noise is the exact integral
 q [[dt^3/3, dt^2/2], [dt^2/2, dt]] per axis, so one step of 2 dt equals two steps of dt. (For the
@@ -18,9 +18,16 @@ time and re-runs every later step with the inputs and measurements it had used. 
 filter that would have seen every measurement on time, in time order, which a state-augmentation or
 extrapolated-measurement method only approximates (an extrapolated measurement shares process noise with
 the prediction, and the filter then counts that noise twice and claims too small a covariance). The cost is
-a few filter steps per late fix, bounded by the history window.
+a few filter steps per late fix, bounded by the history window. Predictions are lazy: `OwnStateEstimator.
+predict` only moves the filter's time, and the state is predicted when a measurement or a reader needs it,
+so a fix that arrives late but after every step already recorded (the common case: it was taken during the
+tick just predicted) is an ordinary forward step, with nothing to re-run.
 
-Neighbour tracks are fused one message at a time through filterpy's predict and update, or a tick's worth
+The filter steps are filterpy's `KalmanFilter.predict` and `update` equations, the same numpy operations in
+the same order (`_Gaussian`, checked against filterpy in the tests), without filterpy's per-call copies
+and bookkeeping, which cost more than the 6-state arithmetic itself.
+
+Neighbour tracks are fused one message at a time through those predict and update steps, or a tick's worth
 at once (`update_many`, `update_ranges`), where the common case is one batched numpy step over all tracks
 with the same equations; the result is the same.
 """
@@ -34,7 +41,6 @@ from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from flightstack.profile import VehicleProfile, load_profile
 
@@ -81,8 +87,31 @@ class _Input(NamedTuple):
     density: float
 
 
+class _Gaussian:
+    """A filter's state x (6, 1) and covariance P (6, 6), stepped with filterpy's `KalmanFilter.predict` and
+    `update` equations (its operations in its order, so the results agree to the bit) but none of its
+    per-call copies (x_prior, P_post, z, ...), which this project never reads. Each step replaces `x` and
+    `P` by new arrays rather than writing into them, as filterpy does, so checkpoints may hold references."""
+
+    __slots__ = ("P", "x")
+
+    def __init__(self, x: np.ndarray, P: np.ndarray) -> None:
+        self.x, self.P = x, P
+
+    def predict(self, F: np.ndarray, Q: np.ndarray, u: np.ndarray | None = None, B: np.ndarray | None = None) -> None:
+        self.x = np.dot(F, self.x) if u is None else np.dot(F, self.x) + np.dot(B, u)
+        self.P = np.dot(np.dot(F, self.P), F.T) + Q
+
+    def update(self, z: np.ndarray, R: np.ndarray, H: np.ndarray) -> None:
+        PHT = np.dot(self.P, H.T)
+        K = np.dot(PHT, np.linalg.inv(np.dot(H, PHT) + R))
+        self.x = self.x + np.dot(K, z - np.dot(H, self.x))
+        I_KH = _EYE6 - np.dot(K, H)
+        self.P = np.dot(np.dot(I_KH, self.P), I_KH.T) + np.dot(np.dot(K, R), K.T)
+
+
 class _Measurement(Protocol):
-    def __call__(self, kf: KalmanFilter) -> bool:
+    def __call__(self, kf: _Gaussian) -> bool:
         """Fuse into `kf` at its current time; False where the measurement was rejected."""
         ...
 
@@ -102,24 +131,31 @@ class _Checkpoint(NamedTuple):
 
 
 class _RefilteredKalman:
-    """A constant-velocity filterpy KalmanFilter with its recent history, so that a measurement older than
-    the filter's time is fused at its own time and the steps after it re-run (see the module docstring).
+    """A constant-velocity Kalman filter with its recent history, so that a measurement older than the
+    filter's time is fused at its own time and the steps after it re-run (see the module docstring).
 
-    filterpy replaces `x` and `P` by new arrays on every predict and update rather than writing into them,
-    so the checkpoints hold references, not copies.
+    `t` is the filter's time; the state in `kf` is predicted to it lazily, when read (`kf`) or when a
+    measurement needs it, so `_kf_t`, the time of the state actually held, may lie before `t`. No step is
+    ever recorded after `_kf_t`, and the input in effect since `_kf_t` is `_input`.
     """
 
     def __init__(self, x: np.ndarray, P: np.ndarray, t: float, input_: _Input) -> None:
-        self.kf = KalmanFilter(dim_x=_STATE, dim_z=3)
-        self.kf.x = np.asarray(x, dtype=float).reshape(_STATE, 1)
-        self.kf.P = np.asarray(P, dtype=float).reshape(_STATE, _STATE)
-        self.t = t
+        self._kf = _Gaussian(
+            np.asarray(x, dtype=float).reshape(_STATE, 1), np.asarray(P, dtype=float).reshape(_STATE, _STATE)
+        )
+        self.t = self._kf_t = t
         self._input = input_
         self._base_t = t
-        self._base = _Checkpoint(self.kf.x, self.kf.P, input_)
+        self._base = _Checkpoint(self._kf.x, self._kf.P, input_)
         self._times: list[float] = []
         self._events: list[_Event] = []
         self._after: list[_Checkpoint] = []
+
+    @property
+    def kf(self) -> _Gaussian:
+        """The state and covariance at the filter's time `t`."""
+        self._step_to(self.t)
+        return self._kf
 
     @property
     def earliest_s(self) -> float:
@@ -127,28 +163,36 @@ class _RefilteredKalman:
         return self._base_t
 
     def propagate(self, t_end: float) -> None:
-        """Predict forward to t_end with the input in effect (nothing if t_end is not later)."""
-        dt = t_end - self.t
+        """Move the filter's time forward to t_end, predicting with the input in effect (nothing if t_end is
+        not later); the prediction itself waits until the state is needed."""
+        if t_end > self.t:
+            self.t = t_end
+
+    def _step_to(self, t: float) -> None:
+        """Predict the held state from `_kf_t` to t with the input in effect (nothing if t is not later)."""
+        dt = t - self._kf_t
         if dt <= 0.0:
             return
         F = _EYE6 + dt * _DRIFT
         Q = process_noise(dt, self._input.density)
         if self._input.accel is None:
-            self.kf.predict(F=F, Q=Q)
+            self._kf.predict(F, Q)
         else:
-            B = (0.5 * dt * dt) * _B_POSITION + dt * _B_VELOCITY
-            self.kf.predict(u=self._input.accel, B=B, F=F, Q=Q)
-        self.t = t_end
+            self._kf.predict(F, Q, self._input.accel, (0.5 * dt * dt) * _B_POSITION + dt * _B_VELOCITY)
+        self._kf_t = t
 
     def set_input(self, input_: _Input) -> None:
         """From now on the model is driven by `input_`."""
+        self._step_to(self.t)
         self._record(_Event(self.t, input_, None))
 
     def measure(self, t: float, measurement: _Measurement) -> bool:
-        """Fuse `measurement` taken at time t: forward if t is not before the filter's time, else by
-        re-filtering from t; a t before `earliest_s` is fused at `earliest_s`."""
-        if t >= self.t:
-            self.propagate(t)
+        """Fuse `measurement` taken at time t: forward if no recorded step lies after t (a t before the
+        filter's time but after every step is an ordinary forward step), else by re-filtering from t; a t
+        before `earliest_s` is fused at `earliest_s`."""
+        if t >= self._kf_t:
+            self._step_to(t)
+            self.t = max(self.t, t)
             return self._record(_Event(t, None, measurement))
         return self._refilter(_Event(max(t, self._base_t), None, measurement))
 
@@ -164,38 +208,45 @@ class _RefilteredKalman:
     def adopt(self, t: float, x: np.ndarray, P: np.ndarray, measurement: _Measurement) -> None:
         """Take x (6, 1) and P as the result of fusing `measurement` at t, computed outside (batched).
         t must not be before the filter's time; re-filtering later re-runs `measurement` itself."""
-        self.kf.x, self.kf.P, self.t = x, P, t
+        self._kf.x, self._kf.P, self.t, self._kf_t = x, P, t, t
         self._times.append(t)
         self._events.append(_Event(t, None, measurement))
         self._after.append(_Checkpoint(x, P, self._input))
+
+    def rebase(self, t: float, x: np.ndarray, P: np.ndarray) -> None:
+        """Take x (6, 1) and P as the state at t, computed outside (batched), and forget the history: the
+        same as `adopt` followed by `forget_before(t)`, without building the step that would be dropped."""
+        self._kf.x, self._kf.P, self.t, self._kf_t = x, P, t, t
+        self._base_t, self._base = t, _Checkpoint(x, P, self._input)
+        self._times.clear()
+        self._events.clear()
+        self._after.clear()
 
     def _record(self, event: _Event) -> bool:
         if event.measurement is None:
             self._input = event.input
             accepted = True
         else:
-            accepted = event.measurement(self.kf)
+            accepted = event.measurement(self._kf)
         self._times.append(event.t)
         self._events.append(event)
-        self._after.append(_Checkpoint(self.kf.x, self.kf.P, self._input))
+        self._after.append(_Checkpoint(self._kf.x, self._kf.P, self._input))
         return accepted
 
     def _refilter(self, late: _Event) -> bool:
         start = bisect_right(self._times, late.t)
-        t_end = self.t
         later = self._events[start:]
         if start:
-            checkpoint, self.t = self._after[start - 1], self._times[start - 1]
+            checkpoint, self._kf_t = self._after[start - 1], self._times[start - 1]
         else:
-            checkpoint, self.t = self._base, self._base_t
+            checkpoint, self._kf_t = self._base, self._base_t
         del self._times[start:], self._events[start:], self._after[start:]
-        self.kf.x, self.kf.P, self._input = checkpoint
-        self.propagate(late.t)
+        self._kf.x, self._kf.P, self._input = checkpoint
+        self._step_to(late.t)
         accepted = self._record(late)
         for event in later:
-            self.propagate(event.t)
+            self._step_to(event.t)
             self._record(event)
-        self.propagate(t_end)
         return accepted
 
 
@@ -207,12 +258,12 @@ class _LinearFix:
     def __init__(self, z: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
         self.z, self.H, self.R = z, H, R
 
-    def __call__(self, kf: KalmanFilter) -> bool:
+    def __call__(self, kf: _Gaussian) -> bool:
         kf.update(self.z, R=self.R, H=self.H)
         return True
 
 
-def _scalar_update(kf: KalmanFilter, residual: float, H: np.ndarray, variance: float, gate_sigma: float) -> bool:
+def _scalar_update(kf: _Gaussian, residual: float, H: np.ndarray, variance: float, gate_sigma: float) -> bool:
     """Fuse one scalar measurement with row H (1, 6) and this residual (measured minus predicted), unless
     the residual is more than gate_sigma standard deviations of its prediction."""
     PHt = kf.P @ H.T
@@ -234,7 +285,7 @@ class _Altitude:
     def __init__(self, altitude_m: float, variance: float, gate_sigma: float) -> None:
         self.altitude_m, self.variance, self.gate_sigma = altitude_m, variance, gate_sigma
 
-    def __call__(self, kf: KalmanFilter) -> bool:
+    def __call__(self, kf: _Gaussian) -> bool:
         residual = self.altitude_m - float(kf.x[2, 0])
         return _scalar_update(kf, residual, _ALTITUDE_ROW, self.variance, self.gate_sigma)
 
@@ -255,7 +306,7 @@ class _RangeTo:
         self.range_m, self.origin, self.origin_covariance = range_m, origin, origin_covariance
         self.variance, self.gate_sigma = variance, gate_sigma
 
-    def __call__(self, kf: KalmanFilter) -> bool:
+    def __call__(self, kf: _Gaussian) -> bool:
         offset = kf.x[:3, 0] - self.origin
         predicted = float(np.linalg.norm(offset))
         if predicted < 1e-6:
@@ -533,7 +584,7 @@ class _Track:
 
 
 class NeighbourTracks:
-    """One constant-velocity filterpy KalmanFilter per neighbour id, fed by the peers' messages.
+    """One constant-velocity Kalman filter per neighbour id, fed by the peers' messages.
 
     A track's filter holds its estimate at the time of the newest information it fused (a message stamp or
     a range); `predict_all` and `snapshot` predict every track from there to now in one batched step
@@ -698,7 +749,7 @@ class NeighbourTracks:
         if z.shape != (_STATE,):
             raise ValueError(f"position and velocity must have shape (3,) each, got {z.shape[0]} values in all")
         stamp_s = message.stamp_s
-        if not (np.isfinite(z).all() and math.isfinite(stamp_s) and math.isfinite(now_s)):
+        if not (all(map(math.isfinite, z.tolist())) and math.isfinite(stamp_s) and math.isfinite(now_s)):
             self.counters.rejected += 1
             return None
         stamp_s = min(stamp_s, now_s)
@@ -733,7 +784,7 @@ class NeighbourTracks:
 
     def _fuse_messages(self, batch: list[tuple[_Track, np.ndarray, float, int]]) -> None:
         """Predict each track to its message's stamp and fuse the message, all at once (Joseph form, as
-        filterpy's update)."""
+        `_Gaussian.update`)."""
         tracks = [track for track, _, _, _ in batch]
         z = np.stack([z for _, z, _, _ in batch])
         stamps = np.array([stamp for _, _, stamp, _ in batch])
@@ -744,9 +795,10 @@ class NeighbourTracks:
         x = x + (gain @ (z - x)[:, :, None])[:, :, 0]
         I_K = _EYE6 - gain
         P = I_K @ P @ I_K.transpose(0, 2, 1) + gain @ R @ gain.transpose(0, 2, 1)
-        for i, (track, z_i, stamp, seq) in enumerate(batch):
-            track.filter.adopt(stamp, x[i, :, None], P[i], self._message_fix(z_i))
-            self._fused(track, stamp, seq)
+        for i, (track, _, stamp, seq) in enumerate(batch):
+            track.filter.rebase(stamp, x[i, :, None], P[i])  # later messages are newer: nothing is re-run
+            track.last_seq, track.last_stamp_s = seq, stamp
+        self.counters.fused += len(batch)
 
     def _range_usable(self, track: _Track, range_m: float, now_s: float) -> bool:
         return (
@@ -796,9 +848,10 @@ class NeighbourTracks:
     @staticmethod
     def _gather(tracks: list[_Track]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(M, 6) states, (M, 6, 6) covariances and (M,) times of these tracks' filters."""
-        x = np.stack([track.filter.kf.x[:, 0] for track in tracks])
-        P = np.stack([track.filter.kf.P for track in tracks])
-        return x, P, np.array([track.filter.t for track in tracks])
+        filters = [track.filter for track in tracks]
+        states = [f.kf for f in filters]
+        x = np.array([state.x for state in states])[:, :, 0]
+        return x, np.array([state.P for state in states]), np.array([f.t for f in filters])
 
     def _remove(self, peer_id: Hashable) -> None:
         del self._tracks[peer_id]

@@ -2,9 +2,10 @@
 
 One tick, in this order: read the vehicle's telemetry; own-state estimator (predict with the accelerometer,
 fuse the pose fix and the downward range); neighbour tracks from the peer link's newest messages; the
-leader's pilot (`WaypointGuidance`) when this drone leads, else the observation (batch of one, the spec the
-policy was trained on) and the policy; validation of the policy's output; the safety monitor; the setpoint
-to the vehicle link; this drone's own `PeerState` to the swarm; one record to the flight log.
+leader's pilot (`WaypointGuidance`) when this drone leads, else the observation (this drone's own row of the
+swarm as it knows it, `build_own_observation`, in the spec the policy was trained on) and the policy;
+validation of the policy's output; the safety monitor; the setpoint to the vehicle link; this drone's own
+`PeerState` to the swarm; one record to the flight log.
 
 Leadership is decided on each drone from its own peer view with flightstack's rule (`leadership.py`): the
 current leader is kept while it is heard; after `leader_timeout_s` of silence (its messages stop or its
@@ -21,9 +22,18 @@ safety monitor, which answers with a position hold. A vehicle that reports itsel
 crashed, motors cut) ends the loop: it stops publishing and closes its links.
 
 Scheduling: tick k is due at start_s + k / rate_hz on the loop's clock (absolute deadlines, so no drift);
-each tick records its lateness (wake-up time minus deadline) and its compute time (wall clock), and a
-tick that falls a whole period behind skips to the next deadline in the future, counting the missed ones.
-The peer link must stamp arrivals with the loop's clock (`PeerLink(clock=clock.now)`).
+each tick records its lateness (wake-up time minus deadline) and its compute time (wall clock, without the
+waits inside the tick), and a tick that falls a whole period behind skips to the next deadline in the
+future, counting the missed ones. The peer link must stamp arrivals with the loop's clock
+(`PeerLink(clock=clock.now)`).
+
+Aligned ticks (`LoopConfig.tick_grid`): tick deadlines lie on the grid k / rate_hz of the clock's own epoch,
+so every drone on a common clock (the same host's monotonic clock, or synchronised clocks) ticks at the
+same instants without a message between them. A tick then publishes first: right after the own-state
+estimator, the drone's state at the tick's time goes out (its role and health as the previous tick left
+them), and the neighbours are read `read_offset_s` after the deadline, by when the other drones' states of
+the same tick have arrived. A neighbour's state is then a few milliseconds old when used, instead of half a
+period on average (up to a whole one) with independent tick phases.
 """
 
 from __future__ import annotations
@@ -41,7 +51,7 @@ from .estimation import NeighbourTracks, OwnStateEstimator, PeerMessage
 from .flightlog import FlightLog
 from .guidance import GuidanceConfig, WaypointGuidance
 from .leadership import NO_LEADER, LeaderMonitor, elect_leader
-from .observation import ObservationInputs, ObservationSpec, build_observations
+from .observation import ObservationInputs, ObservationSpec, build_own_observation
 from .peer import PeerLink, PeerMessageError, PeerState
 from .safety import Command, SafetyDecision, SafetyMonitor, SafetyState
 from .vehicle import HOVER, LAND, Clock, Setpoint, VehicleError, VehicleLink
@@ -104,6 +114,13 @@ class LoopConfig:
     """Actions beyond [-1 - tolerance, 1 + tolerance] count as out of range."""
     seed: int = 0
     """Seeds the random neighbour-slot arrangement (together with the drone id)."""
+    tick_grid: bool = False
+    """Aligned ticks (module docstring): deadlines at k / rate_hz of the clock's epoch, own state published
+    at the start of the tick, neighbours read `read_offset_s` later. False: deadlines from the run's start,
+    own state published at the end of the tick. Not with lockstep (peer_sync_timeout_s > 0)."""
+    read_offset_s: float = 0.005
+    """tick_grid only: how long after the deadline the neighbours are read. Assumption: room for every
+    drone's wake-up and estimator (well under 1 ms each) and the loopback or radio transport."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.drone_id < self.swarm_size:
@@ -114,6 +131,10 @@ class LoopConfig:
             raise ValueError(f"observation dims {self.obs_spec.dims} differ from action dims {self.action_spec.dims}")
         if self.mission is not None and not self.mission.waypoints_m:
             raise ValueError("a mission needs at least one waypoint")
+        if not (math.isfinite(self.read_offset_s) and 0.0 <= self.read_offset_s < 1.0 / self.rate_hz):
+            raise ValueError(f"read_offset_s must lie in [0, {1.0 / self.rate_hz}) s, got {self.read_offset_s!r}")
+        if self.tick_grid and self.peer_sync_timeout_s > 0:
+            raise ValueError("tick_grid and lockstep (peer_sync_timeout_s > 0) exclude each other")
 
 
 @dataclass
@@ -251,9 +272,21 @@ class DroneLoop:
                 await self.vehicle.takeoff(self.config.takeoff_altitude_m)
             start = clock.now() if start_s is None else start_s
             end = math.inf if duration_s is None else start + duration_s
+            if self.config.tick_grid:  # grid points k / rate_hz: every process computes the same floats
+                rate = self.config.rate_hz
+                first = math.ceil(start * rate - 1e-6)
+
+                def deadline_of(k: int) -> float:
+                    return (first + k) / rate
+
+            else:
+
+                def deadline_of(k: int) -> float:
+                    return start + k * period
+
             k = 0
             while self._stop_reason is None:
-                deadline = start + k * period
+                deadline = deadline_of(k)
                 await clock.sleep_until(deadline)
                 if self._stop_reason is not None:
                     break
@@ -265,7 +298,7 @@ class DroneLoop:
                 if behind >= 1:  # whole periods lost: skip to the newest due deadline
                     self.stats.missed_ticks += behind
                     k += behind
-                    deadline = start + k * period
+                    deadline = deadline_of(k)
                 await self.tick(deadline, woke - deadline)
                 k += 1
         except VehicleError as exc:
@@ -295,6 +328,12 @@ class DroneLoop:
         started = time.perf_counter()
         now = self.clock.now()
         dt = self._estimate(telemetry, now)
+        waited_s = 0.0
+        if cfg.tick_grid:  # publish first, then give the other drones' states of this tick time to arrive
+            self._publish(now, self.estimator.position, self.estimator.velocity, self.safety.state)
+            waiting = time.perf_counter()
+            await self.clock.sleep_until(deadline_s + cfg.read_offset_s)
+            waited_s = time.perf_counter() - waiting
         positions, velocities, present, heard, claims = self._neighbours(now)
         self._lead(now, dt, positions, present, heard, claims)
         position, velocity = self.estimator.position, self.estimator.velocity
@@ -339,8 +378,9 @@ class DroneLoop:
         except VehicleError as exc:
             self.stop(f"vehicle refused the setpoint: {exc}")
             return
-        self._publish(now, position, velocity, decision)
-        compute_s = time.perf_counter() - started
+        if not cfg.tick_grid:
+            self._publish(now, position, velocity, decision.state)
+        compute_s = time.perf_counter() - started - waited_s
         self.stats.lateness_s.append(lateness_s)
         self.stats.compute_s.append(compute_s)
         if self.log is not None:
@@ -520,7 +560,7 @@ class DroneLoop:
             leader_waypoint_m=self._guidance.targets() if self._guidance is not None else np.zeros((1, 3)),
             role=role,
         )
-        return build_observations(cfg.obs_spec, inputs, self.rng)[0, me]
+        return build_own_observation(cfg.obs_spec, inputs, me, self.rng)
 
     def _action_ok(self, action: np.ndarray) -> bool:
         dims = self.config.action_spec.dims
@@ -539,7 +579,7 @@ class DroneLoop:
             return Setpoint.hold(decision.hold_position_m)
         return HOVER
 
-    def _publish(self, now: float, position, velocity, decision: SafetyDecision) -> None:
+    def _publish(self, now: float, position, velocity, safety_state: SafetyState) -> None:
         if not self._estimator_started:
             return  # no position of its own yet: nothing worth telling the swarm
         try:
@@ -550,7 +590,7 @@ class DroneLoop:
                 tuple(position),
                 tuple(velocity),
                 "leader" if self.is_leader else "follower",
-                HEALTH_OF_STATE[decision.state],
+                HEALTH_OF_STATE[safety_state],
             )
         except PeerMessageError:
             return  # a diverged estimate is not broadcast; peers see this drone go stale

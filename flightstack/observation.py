@@ -375,6 +375,100 @@ def build_observations(
     return np.where(alive[..., None], obs, 0.0).astype(np.float32)
 
 
+def build_own_observation(
+    spec: ObservationSpec, inputs: ObservationInputs, drone: int, rng: np.random.Generator | None = None
+) -> np.ndarray:
+    """(spec.size,) float32: the observation of one drone of a single group, what a drone builds of itself.
+
+    Equal to `build_observations(spec, inputs, rng)[0, drone]`, element for element, and it advances rng
+    exactly as that call does (random-slots draws the whole group's slot permutations, which costs a few
+    microseconds, and keeps this drone's), so the two can be swapped without changing a flight. It does
+    only this drone's share of the work: its distances to the others (N, not N x N), one sort, one
+    rotation of the vectors it observes."""
+    arrays = _checked(spec, inputs)
+    alive_all = arrays["alive"]
+    groups, drones = alive_all.shape
+    if groups != 1:
+        raise ValueError(f"build_own_observation: inputs must hold one group, got {groups}")
+    drone = operator.index(drone)
+    if not 0 <= drone < drones:
+        raise ValueError(f"drone: must lie in [0, {drones}), got {drone}")
+    slots, dims = spec.neighbour_slots, spec.dims
+    perm = None
+    if spec.slot_policy == "random-slots":
+        if rng is None:
+            raise ValueError("random-slots needs a random generator (rng)")
+        perm = rng.permuted(np.broadcast_to(np.arange(slots), (1, drones, slots)), axis=-1)[0, drone]
+    alive = alive_all[0]
+    if not alive[drone]:
+        return np.zeros(spec.size, dtype=np.float32)
+    pos, vel = arrays["pos_m"][0], arrays["vel_m_s"][0]
+    own_pos, own_vel = pos[drone], vel[drone]
+
+    # The same operations as the batched builder on this drone's row, so the floats agree bit for bit.
+    offsets = pos - own_pos
+    distance = np.linalg.norm(offsets[:, :dims], axis=-1)
+    sensed = alive & (distance <= spec.sense_m)
+    sensed[drone] = False
+    order = np.argsort(np.where(sensed, distance, np.inf), kind="stable")
+    kept = min(slots, drones)
+    chosen = np.zeros(slots, dtype=order.dtype)
+    filled = np.zeros(slots, dtype=bool)
+    chosen[:kept] = order[:kept]
+    filled[:kept] = sensed[chosen[:kept]]
+    if spec.slot_policy == "zero-fill":
+        by_index = np.argsort(np.where(filled, chosen, drones), kind="stable")
+        chosen, filled = chosen[by_index], filled[by_index]
+    elif perm is not None:
+        placed, placed_filled = np.empty_like(chosen), np.empty_like(filled)
+        placed[perm], placed_filled[perm] = chosen, filled
+        chosen, filled = placed, placed_filled
+
+    leader = int(arrays["leader"][0])
+    leader_index = max(leader, 0)
+    knows_leader = leader >= 0 and bool(alive[leader_index]) and drone != leader
+    # One rotation into the heading frame for every vector: K neighbour offsets, K relative velocities, the
+    # own velocity, the leader and the waypoint; then each row divided by its block's scale.
+    world = np.concatenate(
+        [
+            offsets[chosen],
+            vel[chosen] - own_vel,
+            own_vel[None],
+            pos[leader_index][None] - own_pos,
+            arrays["leader_waypoint_m"][0][None] - own_pos,
+        ]
+    )
+    yaw = arrays["yaw_rad"][0]
+    cos, sin = np.cos(yaw)[drone], np.sin(yaw)[drone]
+    x, y = world[:, 0], world[:, 1]
+    turned = np.stack([cos * x + sin * y, cos * y - sin * x, world[:, 2]], axis=-1)[:, :dims]
+    neighbour_position = np.where(filled[:, None], turned[:slots] / spec.sense_m, 0.0)
+    neighbour_velocity = np.where(filled[:, None], turned[slots : 2 * slots] / spec.max_speed_m_s, 0.0)
+    own_velocity = turned[2 * slots] / spec.max_speed_m_s
+    if knows_leader:
+        guide = _clip_norm(turned[2 * slots + 1 :] / spec.sense_m)
+        leader_block = np.concatenate([guide[0], guide[1], [1.0]])
+    else:
+        leader_block = np.zeros(2 * dims + 1)
+
+    fence = arrays["geofence_m"][0]
+    boundary = np.array([fence[1] - own_pos[0], own_pos[0] - fence[0], fence[3] - own_pos[1], own_pos[1] - fence[2]])
+    role = arrays["role"][0, drone]
+    blocks = {
+        "own_velocity": own_velocity,
+        "neighbour_position": neighbour_position.ravel(),
+        "neighbour_velocity": neighbour_velocity.ravel(),
+        "neighbour_mask": filled.astype(float),
+        "rays": np.clip(arrays["rays_m"][0, drone] / spec.ray_range_m, 0.0, 1.0),
+        "boundary": np.clip(boundary / spec.sense_m, 0.0, 1.0),
+        "heading": np.array([cos, sin]),
+        "formation": arrays["sensed_counts"][0, drone] / spec.neighbour_slots,
+        "leader": leader_block,
+        "role": np.array([role == 0, role == 1], dtype=float),
+    }
+    return np.concatenate([blocks[name] for name, _ in spec.layout()]).astype(np.float32)
+
+
 def decode(spec: ObservationSpec, obs: np.ndarray) -> dict[str, np.ndarray]:
     """Split observations (..., spec.size) into their named blocks.
 

@@ -21,7 +21,7 @@ import pytest
 import yaml
 
 from flightstack import cli
-from flightstack.bench import JITTER_DRONES, TARGETS_MS, table
+from flightstack.bench import JITTER_DRONES, SWARM_PLAN, TARGETS_MS, table
 
 
 @pytest.fixture(scope="module")
@@ -101,12 +101,13 @@ def test_scheduler_floor(result):
 
 
 def test_swarm_rows(result):
-    rows = {(r["drones"], r["schedule"], r["tick"]): r for r in result["swarm"]}
-    assert set(rows) == {
-        (JITTER_DRONES, "independent", "full"),
-        (6, "independent", "link"),
-        (16, "independent", "link"),
-        (16, "aligned", "link"),
+    rows = {(r["drones"], r["schedule"], r["tick"], r["processes"]): r for r in result["swarm"]}
+    assert list(rows) == list(SWARM_PLAN)
+    assert set(SWARM_PLAN) >= {
+        (JITTER_DRONES, "independent", "full", 1),
+        (JITTER_DRONES, "aligned", "full", JITTER_DRONES),  # one process per drone
+        (16, "aligned", "link", 16),
+        (16, "aligned", "full", 16),
     }
     for key, row in rows.items():
         drones = row["drones"]
@@ -120,18 +121,25 @@ def test_swarm_rows(result):
         jitter = row["jitter"]
         assert 0 <= jitter["p50_ms"] <= jitter["p99_ms"] <= jitter["max_ms"], key
         check_percentiles(row["tick_compute"], f"{key} compute")
-    assert rows[(JITTER_DRONES, "independent", "full")]["loop"] == "flightstack.loop.DroneLoop"
-    assert rows[(16, "aligned", "link")]["use_offset_ms"] > 0
+    for key, row in rows.items():
+        assert row["loop"] == ("flightstack.loop.DroneLoop" if key[2] == "full" else "flightstack.bench.link_drone")
+        assert (row["use_offset_ms"] > 0) is (key[1] == "aligned")
+        if key[3] > 1:  # spawned processes: every drone heard its neighbours from the other processes
+            assert "frozen" in row["gc"], key
+            assert row["neighbour_state_uses"] > row["ticks"] * (key[0] - 1) // 2, key
 
 
 def test_targets_compare_the_right_numbers(result):
     compute = {row["neighbours"]: row for row in result["compute"]}
-    swarm = {(r["drones"], r["schedule"], r["tick"]): r for r in result["swarm"]}
+    swarm = {(r["drones"], r["schedule"], r["tick"], r["processes"]): r for r in result["swarm"]}
     expected = [
         ("compute_p99_15_neighbours", compute[15]["tick"]["p99_ms"]),
-        ("age_p99_16_drones", swarm[(16, "independent", "link")]["age"]["p99_ms"]),
-        ("age_p99_16_drones", swarm[(16, "aligned", "link")]["age"]["p99_ms"]),
-        ("jitter_p99_6_loops", swarm[(JITTER_DRONES, "independent", "full")]["jitter"]["p99_ms"]),
+        ("age_p99_16_drones", swarm[(16, "independent", "link", 1)]["age"]["p99_ms"]),
+        ("age_p99_16_drones", swarm[(16, "aligned", "link", 1)]["age"]["p99_ms"]),
+        ("age_p99_16_drones", swarm[(16, "aligned", "link", 16)]["age"]["p99_ms"]),
+        ("age_p99_16_drones", swarm[(16, "aligned", "full", 16)]["age"]["p99_ms"]),
+        ("jitter_p99_6_loops", swarm[(JITTER_DRONES, "independent", "full", 1)]["jitter"]["p99_ms"]),
+        ("jitter_p99_6_loops", swarm[(JITTER_DRONES, "aligned", "full", JITTER_DRONES)]["jitter"]["p99_ms"]),
     ]
     rows = result["targets"]
     assert [(r["target"], r["measured_ms"]) for r in rows] == expected
@@ -140,12 +148,14 @@ def test_targets_compare_the_right_numbers(result):
         assert row["met"] is (row["measured_ms"] <= row["target_ms"])
     assert TARGETS_MS == {"compute_p99_15_neighbours": 1.0, "age_p99_16_drones": 10.0, "jitter_p99_6_loops": 2.0}
     assert "note" not in rows[0]  # a 15-slot policy: the full 15-neighbour case
-    assert rows[3]["scheduler_floor_p99_ms"] == result["scheduler_floor"]["lateness"]["p99_ms"]
+    for row in rows[5:]:
+        assert row["scheduler_floor_p99_ms"] == result["scheduler_floor"]["lateness"]["p99_ms"]
+    assert "one process per drone" in rows[4]["what"] and "one process per drone" in rows[6]["what"]
 
 
 def test_human_table(result):
     text = table(result)
-    assert "15 neighbours" in text and "16 aligned link" in text
+    assert "15 neighbours" in text and "16 aligned link x1" in text and "16 aligned full x16" in text
     assert text.count(" met") + text.count("NOT met") >= len(result["targets"])
 
 

@@ -336,6 +336,92 @@ def test_ticks_run_on_absolute_deadlines_and_record_lateness_and_missed_ticks():
     assert all(c > 0 for c in stats.compute_s)
 
 
+class GridClock(ManualClock):
+    """A ManualClock that records every wake-up, and while the loop waits to read its neighbours
+    (between a deadline and deadline + read offset) lets the other drones publish this tick's states."""
+
+    def __init__(self, t_s: float, peers_publish) -> None:
+        super().__init__(t_s)
+        self.wakeups: list[float] = []
+        self.peers_publish = peers_publish
+
+    async def sleep_until(self, t_s: float) -> None:
+        if self.wakeups and self.wakeups[-1] < t_s < self.wakeups[-1] + PERIOD_S / 2:  # the read-offset wait
+            self.peers_publish(self.wakeups[-1])
+        await super().sleep_until(t_s)
+        self.wakeups.append(self.t_s)
+
+
+def test_aligned_ticks_lie_on_the_clock_grid_publish_first_and_use_the_same_ticks_neighbour_states(tmp_path):
+    offset = 0.004
+    config = replace(make_config(), tick_grid=True, read_offset_s=offset)
+    path = tmp_path / "drone_1.jsonl"
+    order: list[tuple[str, float]] = []
+    heard_seq: list[int] = []  # neighbour 0's state of each tick, published while the loop waits to read
+    used_seq: list[int] = []  # neighbour 0's state each tick read
+    with FlightLog(path, {"drone_id": 1}) as log:
+        loop, _, _, peers = make_loop(config, log=log)
+
+        def neighbours_publish(tick_s: float) -> None:
+            for i, position in NEIGHBOURS.items():
+                peers.hear(i, position)
+            heard_seq.append(peers.states[0][0].seq)
+
+        clock = GridClock(0.0137, neighbours_publish)
+        loop.clock = loop.vehicle.clock = peers.clock = clock
+        publish, read = peers.publish, peers.fresh_peers
+
+        def fresh_peers(*args):
+            order.append(("read", clock.now()))
+            fresh = read(*args)
+            used_seq.append(fresh[0].seq)
+            return fresh
+
+        peers.publish = lambda state: (order.append(("publish", clock.now())), publish(state))[1]
+        peers.fresh_peers = fresh_peers
+        neighbours_publish(0.0)
+        stats = asyncio.run(loop.run(start_s=0.0137, duration_s=6 * PERIOD_S))
+    # Deadlines on k / rate_hz, from the first grid point after the start, whatever the start.
+    assert [r["deadline_s"] for r in read_log(path).ticks()] == [k / RATE_HZ for k in range(1, 7)]
+    assert clock.wakeups[::2][:6] == [k / RATE_HZ for k in range(1, 7)]
+    assert clock.wakeups[1::2][:6] == pytest.approx([k / RATE_HZ + offset for k in range(1, 7)], abs=1e-12)
+    # Each tick publishes its state (stamped with the tick's time) before it reads its neighbours ...
+    assert [kind for kind, _ in order] == ["publish", "read"] * 6
+    for (_, published_at), (_, read_at), state in zip(order[::2], order[1::2], peers.published, strict=True):
+        assert read_at == pytest.approx(published_at + offset) and state.stamp_s == published_at
+    # ... and uses its neighbours' states of the same tick.
+    assert used_seq == heard_seq[1:7]
+    assert stats.ticks == 6 and stats.missed_ticks == 0
+    assert loop.tracks.counters.fused == 2 * 6
+
+
+def test_aligned_ticks_of_separate_loops_agree_without_a_message():
+    deadlines = []
+    for start in (0.0137, 0.0312):
+        loop, clock, _, _ = make_loop(replace(make_config(), tick_grid=True))
+        clock.t_s = start
+        seen: list[float] = []
+        tick = loop.tick
+
+        async def record(deadline_s: float, lateness_s: float = 0.0, tick=tick, seen=seen) -> None:
+            seen.append(deadline_s)
+            await tick(deadline_s, lateness_s)
+
+        loop.tick = record
+        asyncio.run(loop.run(start_s=start, duration_s=5 * PERIOD_S))
+        deadlines.append(seen)
+    assert deadlines[0][1:] == deadlines[1][: len(deadlines[0]) - 1]  # the same floats, one tick apart
+
+
+def test_aligned_tick_options_are_checked():
+    with pytest.raises(ValueError, match="read_offset_s"):
+        replace(make_config(), tick_grid=True, read_offset_s=PERIOD_S)
+    with pytest.raises(ValueError, match="lockstep"):
+        replace(make_config(), tick_grid=True, peer_sync_timeout_s=0.1)
+    config = make_config()
+    assert (config.tick_grid, config.read_offset_s) == (False, 0.005)  # today's behaviour by default
+
+
 def test_a_vehicle_that_goes_down_ends_the_loop_and_closes_its_links():
     loop, _, vehicle, peers = make_loop()
 

@@ -18,6 +18,7 @@ from flightstack.observation import (
     ObservationSpec,
     ObservationSpecError,
     build_observations,
+    build_own_observation,
     count_neighbours,
     decode,
     update_sensed_counts,
@@ -448,6 +449,38 @@ def test_bad_inputs_are_refused_by_name() -> None:
         build_observations(spec, good)
     with pytest.raises(ObservationSpecError, match="last axis must be"):
         decode(spec, np.zeros((3, spec.size + 1)))
+
+
+@pytest.mark.parametrize("policy", SLOT_POLICIES)
+@pytest.mark.parametrize("dims", [2, 3])
+@pytest.mark.parametrize(("slots", "drones"), [(3, 8), (5, 5), (15, 16), (6, 3)])
+def test_the_own_observation_is_the_batched_builders_row_with_the_same_random_draws(policy, dims, slots, drones):
+    spec = ObservationSpec(neighbour_slots=slots, rays=3, dims=dims, slot_policy=policy)
+    situations = np.random.default_rng(slots * 100 + drones + dims)
+    for _ in range(10):
+        inputs = random_situation(situations, groups=1, drones=drones, rays=3)
+        inputs.pos_m[~inputs.alive] = np.nan  # dead drones' entries are never read
+        for drone in range(drones):
+            batched_rng, own_rng = np.random.default_rng(drone), np.random.default_rng(drone)
+            for _call in range(3):  # the generators stay in step call after call
+                batched = build_observations(spec, inputs, batched_rng)[0, drone]
+                own = build_own_observation(spec, inputs, drone, own_rng)
+                assert own.dtype == np.float32 and own.shape == (spec.size,)
+                assert own.tobytes() == batched.tobytes(), (drone, np.flatnonzero(own != batched))
+            assert own_rng.random() == batched_rng.random()
+
+
+def test_the_own_observation_refuses_several_groups_a_bad_index_and_a_missing_rng() -> None:
+    spec = ObservationSpec(neighbour_slots=2, rays=0)
+    one = inputs_for([[0, 0, 1], [1, 0, 1]])
+    with pytest.raises(ValueError, match="one group"):
+        build_own_observation(spec, random_situation(np.random.default_rng(0), groups=2, drones=2), 0)
+    with pytest.raises(ValueError, match=r"^drone:"):
+        build_own_observation(spec, one, 2, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="rng"):
+        build_own_observation(spec, one, 0)
+    with pytest.raises(ValueError, match=r"^pos_m:"):
+        build_own_observation(spec, dataclasses.replace(one, pos_m=np.zeros((1, 2, 2))), 0, np.random.default_rng(0))
 
 
 def test_sensed_counts_shift_and_keep_the_largest() -> None:
