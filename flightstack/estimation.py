@@ -23,9 +23,9 @@ predict` only moves the filter's time, and the state is predicted when a measure
 so a fix that arrives late but after every step already recorded (the common case: it was taken during the
 tick just predicted) is an ordinary forward step, with nothing to re-run.
 
-The filter steps are filterpy's `KalmanFilter.predict` and `update` equations, the same numpy operations in
-the same order (`_Gaussian`, checked against filterpy in the tests), without filterpy's per-call copies
-and bookkeeping, which cost more than the 6-state arithmetic itself.
+Every single-filter step is filterpy's: each filter is a filterpy `KalmanFilter` and is stepped with its
+`predict` and `update` (the issue and the mission name filterpy; its per-call bookkeeping costs about
+10 us a step, which the lazy prediction above keeps to one or two steps per tick).
 
 Neighbour tracks are fused one message at a time through those predict and update steps, or a tick's worth
 at once (`update_many`, `update_ranges`), where the common case is one batched numpy step over all tracks
@@ -41,6 +41,7 @@ from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
 import numpy as np
+from filterpy.kalman import KalmanFilter
 
 from flightstack.profile import VehicleProfile, load_profile
 
@@ -87,31 +88,8 @@ class _Input(NamedTuple):
     density: float
 
 
-class _Gaussian:
-    """A filter's state x (6, 1) and covariance P (6, 6), stepped with filterpy's `KalmanFilter.predict` and
-    `update` equations (its operations in its order, so the results agree to the bit) but none of its
-    per-call copies (x_prior, P_post, z, ...), which this project never reads. Each step replaces `x` and
-    `P` by new arrays rather than writing into them, as filterpy does, so checkpoints may hold references."""
-
-    __slots__ = ("P", "x")
-
-    def __init__(self, x: np.ndarray, P: np.ndarray) -> None:
-        self.x, self.P = x, P
-
-    def predict(self, F: np.ndarray, Q: np.ndarray, u: np.ndarray | None = None, B: np.ndarray | None = None) -> None:
-        self.x = np.dot(F, self.x) if u is None else np.dot(F, self.x) + np.dot(B, u)
-        self.P = np.dot(np.dot(F, self.P), F.T) + Q
-
-    def update(self, z: np.ndarray, R: np.ndarray, H: np.ndarray) -> None:
-        PHT = np.dot(self.P, H.T)
-        K = np.dot(PHT, np.linalg.inv(np.dot(H, PHT) + R))
-        self.x = self.x + np.dot(K, z - np.dot(H, self.x))
-        I_KH = _EYE6 - np.dot(K, H)
-        self.P = np.dot(np.dot(I_KH, self.P), I_KH.T) + np.dot(np.dot(K, R), K.T)
-
-
 class _Measurement(Protocol):
-    def __call__(self, kf: _Gaussian) -> bool:
+    def __call__(self, kf: KalmanFilter) -> bool:
         """Fuse into `kf` at its current time; False where the measurement was rejected."""
         ...
 
@@ -140,9 +118,9 @@ class _RefilteredKalman:
     """
 
     def __init__(self, x: np.ndarray, P: np.ndarray, t: float, input_: _Input) -> None:
-        self._kf = _Gaussian(
-            np.asarray(x, dtype=float).reshape(_STATE, 1), np.asarray(P, dtype=float).reshape(_STATE, _STATE)
-        )
+        self._kf = KalmanFilter(dim_x=_STATE, dim_z=3)
+        self._kf.x = np.asarray(x, dtype=float).reshape(_STATE, 1)
+        self._kf.P = np.asarray(P, dtype=float).reshape(_STATE, _STATE)
         self.t = self._kf_t = t
         self._input = input_
         self._base_t = t
@@ -152,7 +130,7 @@ class _RefilteredKalman:
         self._after: list[_Checkpoint] = []
 
     @property
-    def kf(self) -> _Gaussian:
+    def kf(self) -> KalmanFilter:
         """The state and covariance at the filter's time `t`."""
         self._step_to(self.t)
         return self._kf
@@ -176,9 +154,10 @@ class _RefilteredKalman:
         F = _EYE6 + dt * _DRIFT
         Q = process_noise(dt, self._input.density)
         if self._input.accel is None:
-            self._kf.predict(F, Q)
+            self._kf.predict(F=F, Q=Q)
         else:
-            self._kf.predict(F, Q, self._input.accel, (0.5 * dt * dt) * _B_POSITION + dt * _B_VELOCITY)
+            B = (0.5 * dt * dt) * _B_POSITION + dt * _B_VELOCITY
+            self._kf.predict(u=self._input.accel, B=B, F=F, Q=Q)
         self._kf_t = t
 
     def set_input(self, input_: _Input) -> None:
@@ -258,12 +237,12 @@ class _LinearFix:
     def __init__(self, z: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
         self.z, self.H, self.R = z, H, R
 
-    def __call__(self, kf: _Gaussian) -> bool:
+    def __call__(self, kf: KalmanFilter) -> bool:
         kf.update(self.z, R=self.R, H=self.H)
         return True
 
 
-def _scalar_update(kf: _Gaussian, residual: float, H: np.ndarray, variance: float, gate_sigma: float) -> bool:
+def _scalar_update(kf: KalmanFilter, residual: float, H: np.ndarray, variance: float, gate_sigma: float) -> bool:
     """Fuse one scalar measurement with row H (1, 6) and this residual (measured minus predicted), unless
     the residual is more than gate_sigma standard deviations of its prediction."""
     PHt = kf.P @ H.T
@@ -285,7 +264,7 @@ class _Altitude:
     def __init__(self, altitude_m: float, variance: float, gate_sigma: float) -> None:
         self.altitude_m, self.variance, self.gate_sigma = altitude_m, variance, gate_sigma
 
-    def __call__(self, kf: _Gaussian) -> bool:
+    def __call__(self, kf: KalmanFilter) -> bool:
         residual = self.altitude_m - float(kf.x[2, 0])
         return _scalar_update(kf, residual, _ALTITUDE_ROW, self.variance, self.gate_sigma)
 
@@ -306,7 +285,7 @@ class _RangeTo:
         self.range_m, self.origin, self.origin_covariance = range_m, origin, origin_covariance
         self.variance, self.gate_sigma = variance, gate_sigma
 
-    def __call__(self, kf: _Gaussian) -> bool:
+    def __call__(self, kf: KalmanFilter) -> bool:
         offset = kf.x[:3, 0] - self.origin
         predicted = float(np.linalg.norm(offset))
         if predicted < 1e-6:
@@ -784,7 +763,7 @@ class NeighbourTracks:
 
     def _fuse_messages(self, batch: list[tuple[_Track, np.ndarray, float, int]]) -> None:
         """Predict each track to its message's stamp and fuse the message, all at once (Joseph form, as
-        `_Gaussian.update`)."""
+        `KalmanFilter.update`)."""
         tracks = [track for track, _, _, _ in batch]
         z = np.stack([z for _, z, _, _ in batch])
         stamps = np.array([stamp for _, _, stamp, _ in batch])

@@ -444,35 +444,6 @@ def test_batched_updates_equal_one_by_one(neighbour_config: NeighbourConfig) -> 
     np.testing.assert_allclose(b.ages_s, a.ages_s, rtol=0, atol=0)
 
 
-def test_filter_steps_are_filterpys_equations_to_the_bit() -> None:
-    """The lean predict and update (`_Gaussian`) give what filterpy's KalmanFilter gives for the same steps."""
-    from filterpy.kalman import KalmanFilter
-
-    from flightstack.estimation import _B_POSITION, _B_VELOCITY, _DRIFT, _EYE6, _Gaussian, process_noise
-
-    rng = np.random.default_rng(3)
-    root = rng.normal(0.0, 0.1, (6, 6))
-    x, P = rng.normal(0.0, 1.0, (6, 1)), root @ root.T + 1e-3 * np.eye(6)
-    reference = KalmanFilter(dim_x=6, dim_z=3)
-    reference.x, reference.P = x, P
-    lean = _Gaussian(x, P)
-    H = np.hstack([np.eye(3), np.zeros((3, 3))])
-    for step in range(20):
-        dt = rng.uniform(0.001, 0.03)
-        F, Q = _EYE6 + dt * _DRIFT, process_noise(dt, 0.5)
-        if step % 2:
-            u, B = rng.normal(0.0, 1.0, (3, 1)), 0.5 * dt * dt * _B_POSITION + dt * _B_VELOCITY
-            reference.predict(u=u, B=B, F=F, Q=Q)
-            lean.predict(F, Q, u, B)
-        else:
-            reference.predict(F=F, Q=Q)
-            lean.predict(F, Q)
-        z, R = rng.normal(0.0, 1.0, (3, 1)), np.diag(rng.uniform(1e-4, 1e-2, 3))
-        reference.update(z, R=R, H=H)
-        lean.update(z, R, H)
-        assert lean.x.tobytes() == reference.x.tobytes() and lean.P.tobytes() == reference.P.tobytes()
-
-
 def test_predicting_lazily_gives_the_eager_filter(own_config: OwnStateConfig) -> None:
     """Reading the state between steps (which predicts it then) changes nothing but float noise."""
     read, unread = OwnStateEstimator(own_config), OwnStateEstimator(own_config)
