@@ -103,15 +103,26 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    import signal
+
     from .train import load_train_config, train
 
+    # Ctrl-C, and SIGTERM from a launcher, end a run with its checkpoint and final policy saved. Installed
+    # explicitly: a run started with `nohup ... &` inherits SIGINT ignored, and Python then leaves it so.
+    for number in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(number, signal.default_int_handler)
     if args.resume:
         run = Path(args.resume)
         config = load_train_config(args.config or run / "config.yaml", **_overrides(args.set))
-        train(config, run, resume=True)
     else:
         config = load_train_config(args.config, **_overrides(args.set))
-        run = train(config, Path(args.out) if args.out else None)
+        run = Path(args.out) if args.out else None
+    try:
+        run = train(config, run, resume=bool(args.resume))
+    except KeyboardInterrupt:
+        print("sim-bullet train: interrupted; once PPO has started, the run keeps its checkpoint and final.zip",
+              file=sys.stderr)  # fmt: skip
+        return 130
     print(f"policy: {run / 'final.zip'}")
     return 0
 

@@ -339,3 +339,25 @@ def test_a_mixed_run_trains_and_evaluates_every_scenario_at_once(tmp_path: Path)
     assert (run / "checkpoints" / "best-mixed.zip").exists()
     progress = read_lines(run / "progress.jsonl")
     assert progress[-1]["phase"] == "mixed"
+
+
+def test_sigterm_ends_a_run_with_its_final_policy_saved(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    data = tiny_config(tmp_path, total_steps=10_000_000, eval={"every_steps": 10_000_000, "episodes": 1})
+    config = write_yaml(tmp_path / "train.yaml", data)
+    run = tmp_path / "run"
+    command = [sys.executable, "-m", "sim_bullet.cli", "train", "--config", str(config), "--out", str(run)]
+    process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (run / "progress.jsonl").exists() and time.monotonic() < deadline:  # PPO is stepping
+        time.sleep(0.2)
+    process.send_signal(signal.SIGTERM)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr
+    assert "interrupted" in stderr
+    assert PPO.load(run / "final.zip", device="cpu").num_timesteps > 0
+    assert json.loads((run / "checkpoints" / "state.json").read_text())["steps"] > 0
