@@ -164,6 +164,21 @@ def write_card(run_dir: Path, onnx_path: Path, out_dir: Path, episodes: int = 10
     )
     best_lines = best_lines or "none"
     checks = target_checks(policy_results)
+    pretrain_line = ""
+    if (run_dir / "pretrain.json").exists():
+        pre = json.loads((run_dir / "pretrain.json").read_text())
+        last = pre["rounds"][-1]
+        pretrain_line = (
+            f"\n- **Warm start**: DAgger from the {pre['teacher']} on {', '.join(pre['scenarios'])}: "
+            f"{len(pre['rounds'])} rounds, {last['dataset']:,} labelled follower decisions, action MSE "
+            f"{last['mse']:.4f}, {pre['wall_s'] / 60:.1f} min before PPO; then a critic-only warm-up of "
+            f"{config['pretrain']['critic_warmup_steps']:,} steps"
+        )
+    if config.get("mixed"):
+        curriculum_line = "every scenario of the curriculum at once (`mixed: true`), areas of each side by side"
+    else:
+        promotions = [p["phase"] for p in state["promotions"]]
+        curriculum_line = f"phases reached {state['phase'] + 1}; promotions {promotions}"
     card = f"""# Model card: {shipped.stem}
 
 - **Status**: meets {sum(met for _, met in checks)} of {len(checks)} of issue 4's targets (checklist below)
@@ -171,9 +186,10 @@ def write_card(run_dir: Path, onnx_path: Path, out_dir: Path, episodes: int = 10
 - **Training**: `sim-bullet train --config training_config.yaml` (config hash `{config["hash"]}`), PPO
   (Stable-Baselines3), one network shared by every drone of {config["areas"]} training areas,
   encoder `{config["policy"]["encoder"]}`, net {config["policy"]["net_arch"]}
-- **Steps**: {state["steps"]:,} agent steps in {state["wall_s"] / 60:.0f} min of wall time on this 2-core machine
-- **Best evaluations kept per phase** (in-training, 16 episodes): {best_lines}
-- **Curriculum**: phases reached {state["phase"] + 1}; promotions {[p["phase"] for p in state["promotions"]]}
+- **Steps**: the run trained {state["steps"]:,} agent steps in {state["wall_s"] / 60:.0f} min of PPO wall time on this
+  2-core machine; the shipped policy is the best evaluation kept{pretrain_line}
+- **Best evaluations kept** (in-training, {config["eval_episodes"]} episodes per scenario): {best_lines}
+- **Curriculum**: {curriculum_line}
 - **Evaluation**: {episodes} episodes per row, sensor noise on, seeds from {EVAL_SEED} (never used in training);
   mean [95 % bootstrap interval]; reproduce with `sim-bullet card RUN --policy {shipped.name} --out DIR`
 
