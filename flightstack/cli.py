@@ -1,5 +1,6 @@
 """`flightstack`: the drone-side command line: inspect and validate vehicle profiles (`profile`), fly a
-scenario through the onboard loops (`fly`)."""
+scenario through the onboard loops (`fly`), the main job on SITL vehicles with one onboard process per drone
+(`demo`) and one such process (`onboard`)."""
 
 from __future__ import annotations
 
@@ -108,6 +109,35 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from sim_bullet.cli import _overrides
+
+    from .demo import DemoOptions, run_demo
+
+    options = DemoOptions(
+        out=Path(args.out),
+        short=args.short,
+        scenario=args.scenario,
+        policy=args.policy,
+        seed=args.seed,
+        overrides=_overrides(args.set),
+        limit_s=args.limit_s,
+    )
+    # With --json the progress lines go to stderr and stdout carries only the report.
+    stream = sys.stderr if args.json else sys.stdout
+    code = run_demo(options, say=lambda line: print(line, file=stream, flush=True))
+    report = options.out / "report.json"
+    if args.json and report.is_file():
+        print(report.read_text())
+    return code
+
+
+def _cmd_onboard(args: argparse.Namespace) -> int:
+    from .onboard import onboard_main
+
+    return onboard_main(args.config)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flightstack", description=__doc__)
     parser.add_argument("--version", action="version", version=f"flightstack {__version__}")
@@ -142,6 +172,23 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--out", help="also write the JSON to this file")
     bench.set_defaults(func=_cmd_bench)
+    demo = sub.add_parser(
+        "demo",
+        help="the main job: the demo mission (a narrow alley, a leader failure) on SITL vehicles, one onboard "
+        "process per drone (MAVSDK + Zenoh); writes report.md; exits 1 when the mission fails",
+    )
+    demo.add_argument("--out", default="runs/demo", help="run directory (its earlier demo files are replaced)")
+    demo.add_argument("--short", action="store_true", help="CI form: 3 drones, a shorter route (under 90 s)")
+    demo.add_argument("--scenario", default="demo", help="shipped scenario name or YAML path")
+    demo.add_argument("--policy", default="baseline", help="'baseline' (classical flocking) or an exported .onnx")
+    demo.add_argument("--seed", type=int, help="scenario seed (default: the scenario's); draws the failure time")
+    demo.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
+    demo.add_argument("--limit-s", type=_seconds, default=170.0, help="wall-clock limit of the whole run")
+    demo.add_argument("--json", action="store_true", help="print the report as JSON (progress goes to stderr)")
+    demo.set_defaults(func=_cmd_demo)
+    onboard = sub.add_parser("onboard", help="one drone's onboard process (what `demo` starts per drone)")
+    onboard.add_argument("--config", required=True, help="the drone's onboard config (drone_<i>.json)")
+    onboard.set_defaults(func=_cmd_onboard)
     return parser
 
 

@@ -433,6 +433,14 @@ class MavsdkLink:
                 await self._command("disarm", action.disarm)
         await self._wait(lambda: not self._armed, deadline, lambda: "on the ground but still armed")
 
+    async def kill(self) -> None:
+        """Cut the motors now, in the air too (MAVSDK action.kill: a forced disarm); the vehicle falls. For a
+        scripted motor failure or a last-resort emergency; returns once the vehicle reports itself disarmed."""
+        action = self._require("kill")
+        await self._command("kill", action.kill)
+        await self._wait(lambda: not self._armed, self.clock.now() + self.command_timeout_s, lambda: "still armed")
+        self._offboard_started_s = None  # nothing left to stop on close
+
     async def _start_landing(self) -> None:
         assert self._action is not None
         await self._command("land", self._action.land)

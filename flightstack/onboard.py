@@ -1,0 +1,536 @@
+"""One drone's onboard process: `flightstack onboard --config drone_<i>.json` (or `python -m flightstack.onboard`).
+
+Everything the drone needs is in its config file (`OnboardConfig`, JSON): the loop's configuration (specs,
+rate, geofence, mission), the safety thresholds, the MAVSDK address of its vehicle, its Zenoh endpoints (the
+swarm mesh, and the ground station's control endpoint), the policy, the takeoff altitude and, for a scripted
+motor failure, the mission time at which it cuts its own motors. Nothing here knows the simulator exists.
+
+The flight, in order:
+1. open the control session to the ground station and the peer link to the swarm; publish progress (the
+   phase, leader, waypoints) on `swarm/v1/<swarm>/progress/<id>` twice a second from here on;
+2. connect to the vehicle, arm, take off; wait until every other drone's liveliness token is seen;
+3. announce readiness (`ready/<id>`) and wait for the ground station's go (`go`: the common start time on
+   CLOCK_MONOTONIC, which every process of this machine shares);
+4. run the `DroneLoop` from that start time until the ground station says stop (`stop`), the episode's
+   duration has passed, the vehicle goes down, or the process that started this one is gone;
+5. land, write the summary (`OnboardConfig.summary_path`) and exit.
+
+A drone given `fail_at_s` instead cuts its motors (MAVSDK kill) at that mission time and exits without
+landing: its loop ends when the vehicle reports itself disarmed, its peer messages stop, and the others
+elect a new leader (see `flightstack.loop`).
+
+Exit codes: 0 the drone flew its part (a scripted failure included), 1 the flight went wrong (vehicle refused
+or timed out, no go, landing failed), 2 the config file is unusable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .action import ActionSpec
+from .estimation import NeighbourConfig, NeighbourTracks, OwnStateConfig, OwnStateEstimator
+from .flightlog import FlightLog
+from .guidance import GuidanceConfig
+from .loop import DroneLoop, LoopConfig, MissionConfig, Policy
+from .observation import ObservationSpec
+from .peer import KEY_PREFIX, PeerLink, zenoh_config
+from .profile import load_profile
+from .safety import Geofence, SafetyConfig, SafetyMonitor
+from .vehicle import VehicleError, WallClock
+from .zones import ZoneRadii
+
+CONFIG_FORMAT = "flightstack-onboard-v1"
+PROGRESS_PERIOD_S = 0.5
+CONNECT_TIMEOUT_S = 30.0
+TAKEOFF_TIMEOUT_S = 30.0
+MESH_TIMEOUT_S = 20.0
+GO_TIMEOUT_S = 60.0
+LAND_TIMEOUT_S = 20.0
+PHASES = ("starting", "connecting", "taking_off", "ready", "flying", "landing", "landed", "failed", "error")
+
+
+# -- the ground-station control keys (next to peer.py's swarm/v1 keys; JSON payloads) ----------------------
+def ready_key(swarm: str, drone_id: int) -> str:
+    """A drone announces it is airborne and meshed: {"drone_id", "t_s"}."""
+    return f"{KEY_PREFIX}/{swarm}/ready/{drone_id}"
+
+
+def ready_selector(swarm: str) -> str:
+    return f"{KEY_PREFIX}/{swarm}/ready/*"
+
+
+def go_key(swarm: str) -> str:
+    """The ground station's start: {"start_s": CLOCK_MONOTONIC seconds, "duration_s": mission length}."""
+    return f"{KEY_PREFIX}/{swarm}/go"
+
+
+def stop_key(swarm: str) -> str:
+    """The ground station's end of mission: {"reason"}; every loop stops and its drone lands."""
+    return f"{KEY_PREFIX}/{swarm}/stop"
+
+
+def progress_key(swarm: str, drone_id: int) -> str:
+    """A drone's progress (`Onboard.progress`), twice a second."""
+    return f"{KEY_PREFIX}/{swarm}/progress/{drone_id}"
+
+
+def progress_selector(swarm: str) -> str:
+    return f"{KEY_PREFIX}/{swarm}/progress/*"
+
+
+# -- the config file ---------------------------------------------------------------------------------------
+def loop_config_to_dict(config: LoopConfig) -> dict[str, Any]:
+    """A LoopConfig as JSON-ready data (the specs as their metadata entries); `loop_config_from_dict` reads it."""
+    data = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+    data["obs_spec"] = config.obs_spec.to_metadata()
+    data["action_spec"] = config.action_spec.to_metadata()
+    data["geofence_m"] = list(config.geofence_m)
+    if config.mission is not None:
+        mission = config.mission
+        data["mission"] = {
+            "waypoints_m": [list(w) for w in mission.waypoints_m],
+            "guidance": dataclasses.asdict(mission.guidance),
+            "leader_timeout_s": mission.leader_timeout_s,
+            "initial_leader": mission.initial_leader,
+        }
+    return data
+
+
+def loop_config_from_dict(data: dict[str, Any]) -> LoopConfig:
+    data = dict(data)
+    data["obs_spec"] = ObservationSpec.from_metadata(data["obs_spec"])
+    data["action_spec"] = ActionSpec.from_metadata(data["action_spec"])
+    data["geofence_m"] = tuple(float(v) for v in data["geofence_m"])
+    mission = data.get("mission")
+    if mission is not None:
+        data["mission"] = MissionConfig(
+            waypoints_m=tuple(tuple(float(v) for v in w) for w in mission["waypoints_m"]),
+            guidance=GuidanceConfig(**mission["guidance"]),
+            leader_timeout_s=float(mission["leader_timeout_s"]),
+            initial_leader=int(mission["initial_leader"]),
+        )
+    return LoopConfig(**data)
+
+
+def safety_config_to_dict(config: SafetyConfig) -> dict[str, Any]:
+    return dataclasses.asdict(config)
+
+
+def safety_config_from_dict(data: dict[str, Any]) -> SafetyConfig:
+    return SafetyConfig(**{**data, "geofence": Geofence(**data["geofence"])})
+
+
+@dataclass(frozen=True)
+class OnboardConfig:
+    """What one drone's process is told (the JSON file `flightstack onboard --config` reads)."""
+
+    loop: LoopConfig
+    """The onboard loop's configuration; its takeoff_altitude_m is ignored (this process takes off itself)."""
+    safety: SafetyConfig
+    address: str
+    """MAVSDK connection URL of this drone's vehicle, e.g. udpin://0.0.0.0:14540."""
+    swarm: str
+    """Swarm name in the Zenoh keys."""
+    listen: tuple[str, ...]
+    """Zenoh endpoints of this drone's peer session (the swarm mesh)."""
+    connect: tuple[str, ...]
+    """Peers' endpoints this drone's peer session connects to."""
+    control: str
+    """The ground station's Zenoh endpoint (readiness, go, stop, progress)."""
+    policy: str
+    """'baseline' (flightstack.baseline flocking) or a path to an exported .onnx policy."""
+    zones: ZoneRadii
+    """The swarm's zone radii (the baseline's spacing)."""
+    takeoff_altitude_m: float
+    duration_s: float
+    """Mission length from the go time; the loop stops by itself after it."""
+    log_path: str
+    summary_path: str
+    profile: str = "cf21"
+    """Vehicle profile (name or YAML path): the estimators' noise."""
+    fail_at_s: float | None = None
+    """Mission time at which this drone cuts its motors (a scripted motor failure); None: it does not."""
+    lease_ms: int = 500
+    header: dict[str, Any] = field(default_factory=dict)
+    """Extra fields for the flight log's header (scenario, seed, ...)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        data["loop"] = loop_config_to_dict(self.loop)
+        data["safety"] = safety_config_to_dict(self.safety)
+        data["zones"] = dataclasses.asdict(self.zones)
+        data["listen"], data["connect"] = list(self.listen), list(self.connect)
+        return {"format": CONFIG_FORMAT, **data}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> OnboardConfig:
+        data = dict(data)
+        if data.pop("format", None) != CONFIG_FORMAT:
+            raise ValueError(f"not an onboard config (format must be {CONFIG_FORMAT!r})")
+        data["loop"] = loop_config_from_dict(data["loop"])
+        data["safety"] = safety_config_from_dict(data["safety"])
+        data["zones"] = ZoneRadii(**data["zones"])
+        data["listen"], data["connect"] = tuple(data["listen"]), tuple(data["connect"])
+        return cls(**data)
+
+    def write(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2))
+
+    @classmethod
+    def read(cls, path: str | Path) -> OnboardConfig:
+        try:
+            return cls.from_dict(json.loads(Path(path).read_text()))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"{path}: unusable onboard config: {exc}") from exc
+
+
+def make_policy(config: OnboardConfig) -> Policy:
+    loop = config.loop
+    if config.policy == "baseline":
+        from .baseline import FlockingBaseline
+
+        return FlockingBaseline.from_zones(loop.obs_spec, loop.action_spec, config.zones)
+    from .policy_runtime import OnnxPolicy
+
+    return OnnxPolicy(config.policy, loop.obs_spec, loop.action_spec)
+
+
+class _LinkHeldOpen:
+    """The vehicle link as the loop sees it: the loop closes its link when it ends, but this process still
+    has to land the vehicle, so `close` here does nothing and the process closes the real link itself."""
+
+    def __init__(self, link) -> None:
+        self._link = link
+        self.drone_id = link.drone_id
+
+    def __getattr__(self, name: str):
+        return getattr(self._link, name)
+
+    async def close(self) -> None:
+        return None
+
+
+class ControlLink:
+    """This drone's Zenoh session to the ground station: progress out, go and stop in."""
+
+    def __init__(self, config: OnboardConfig) -> None:
+        import zenoh
+
+        self.swarm, self.drone_id = config.swarm, config.loop.drone_id
+        self.go = threading.Event()
+        self.stop = threading.Event()
+        self.start_s = math.nan
+        self.stop_reason = ""
+        self._session = zenoh.open(zenoh_config((), (config.control,), lease_ms=config.lease_ms))
+        self._declared = [
+            self._session.declare_subscriber(go_key(self.swarm), self._on_go),
+            self._session.declare_subscriber(stop_key(self.swarm), self._on_stop),
+        ]
+        self._progress = self._session.declare_publisher(progress_key(self.swarm, self.drone_id))
+
+    def _on_go(self, sample) -> None:
+        try:
+            self.start_s = float(json.loads(sample.payload.to_bytes())["start_s"])
+            self.go.set()
+        except (ValueError, KeyError, TypeError):
+            pass  # a malformed go is no go; the ground station repeats it
+
+    def _on_stop(self, sample) -> None:
+        try:
+            self.stop_reason = str(json.loads(sample.payload.to_bytes()).get("reason", "stop"))
+        except (ValueError, TypeError, AttributeError):
+            self.stop_reason = "stop"
+        self.stop.set()
+
+    def publish_progress(self, progress: dict[str, Any]) -> None:
+        self._progress.put(json.dumps(progress))
+
+    def announce_ready(self) -> None:
+        self._session.put(ready_key(self.swarm, self.drone_id), json.dumps({"drone_id": self.drone_id}))
+
+    def close(self) -> None:
+        for entity in reversed(self._declared + [self._progress]):
+            with contextlib.suppress(Exception):
+                entity.undeclare()
+        with contextlib.suppress(Exception):
+            self._session.close()
+
+
+class Onboard:
+    """One drone's flight (module docstring), composed of its vehicle link, peer link, control link and loop."""
+
+    def __init__(self, config: OnboardConfig) -> None:
+        from .mavsdk_link import MavsdkLink
+
+        self.config = config
+        self.drone_id = config.loop.drone_id
+        self.clock = WallClock()
+        self._parent_pid = os.getppid()
+        self._phase = "starting"
+        self.error = ""
+        self.killed_at_s: float | None = None
+        self.airborne_at_s: float | None = None
+        self.landed = False
+        profile = load_profile(config.profile)
+        self.vehicle = MavsdkLink(self.drone_id, config.address, clock=self.clock)
+        self.peers = PeerLink(
+            config.swarm,
+            self.drone_id,
+            zenoh_config(config.listen, config.connect, lease_ms=config.lease_ms),
+            clock=self.clock.now,
+        )
+        self.control: ControlLink | None = None
+        loop_config = dataclasses.replace(config.loop, takeoff_altitude_m=None)
+        header = {
+            **config.header,
+            "drone_id": self.drone_id,
+            "policy": config.policy,
+            "obs_spec": loop_config.obs_spec.spec_id,
+            "action_spec": loop_config.action_spec.spec_id,
+            "rate_hz": loop_config.rate_hz,
+            "swarm_size": loop_config.swarm_size,
+            "clock": "CLOCK_MONOTONIC",
+        }
+        self.log = FlightLog(config.log_path, header)
+        self.loop = DroneLoop(
+            loop_config,
+            vehicle=_LinkHeldOpen(self.vehicle),
+            peers=self.peers,
+            policy=make_policy(config),
+            safety=SafetyMonitor(config.safety),
+            clock=self.clock,
+            estimator=OwnStateEstimator(OwnStateConfig.from_profile(profile)),
+            tracks=NeighbourTracks(NeighbourConfig.from_profile(profile)),
+            log=self.log,
+        )
+
+    @property
+    def phase(self) -> str:
+        """Where the flight stands (PHASES); each change goes out to the ground station at once."""
+        return self._phase
+
+    @phase.setter
+    def phase(self, value: str) -> None:
+        if value not in PHASES:
+            raise ValueError(f"phase must be one of {PHASES}, got {value!r}")
+        self._phase = value
+        self._publish_progress()
+
+    def progress(self) -> dict[str, Any]:
+        loop = self.loop
+        waypoints = loop.config.mission.waypoints_m if loop.config.mission is not None else ()
+        return {
+            "drone_id": self.drone_id,
+            "phase": self.phase,
+            "t_s": self.clock.now(),
+            "airborne": self.phase in ("ready", "flying", "landing") and not self.killed_at_s,
+            "leader": loop.leader_id,
+            "waypoints_reached": loop.waypoints_reached,
+            "waypoints_total": len(waypoints),
+            "mission_finished": loop.mission_finished,
+            "safety": loop.safety.state.value,
+        }
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            **self.progress(),
+            "error": self.error,
+            "killed_at_s": self.killed_at_s,
+            "airborne_at_s": self.airborne_at_s,
+            "start_s": None if self.control is None or not self.control.go.is_set() else self.control.start_s,
+            "landed": self.landed,
+            "stats": self.loop.stats.summary(),
+        }
+
+    async def fly(self) -> int:
+        """The whole flight (module docstring); returns the exit code."""
+        reporter = None
+        try:
+            self.control = ControlLink(self.config)
+            reporter = asyncio.create_task(self._report_progress())
+            self.peers.start()
+            self.phase = "connecting"
+            await self.vehicle.connect(timeout_s=CONNECT_TIMEOUT_S)
+            await self.vehicle.arm()
+            self.phase = "taking_off"
+            await self.vehicle.takeoff(self.config.takeoff_altitude_m, timeout_s=TAKEOFF_TIMEOUT_S)
+            self.airborne_at_s = self.clock.now()
+            await self._wait_for_mesh()
+            self.phase = "ready"
+            start_s = await self._wait_for_go()
+            self.phase = "flying"
+            await self._run_loop(start_s)
+            if self.killed_at_s is not None:
+                self.phase = "failed"
+                return 0
+            self.phase = "landing"
+            await self.vehicle.land(timeout_s=LAND_TIMEOUT_S)
+            self.landed = True
+            self.phase = "landed"
+            return 0
+        except (VehicleError, TimeoutError) as exc:
+            self.error = f"{type(exc).__name__}: {exc}"
+            self.phase = "error"
+            await self._land_after_error()
+            return 1
+        finally:
+            if reporter is not None:
+                reporter.cancel()
+                await asyncio.gather(reporter, return_exceptions=True)
+            self._publish_progress()
+            self.log.close()
+            self.peers.close()
+            await self.vehicle.close()
+            if self.control is not None:
+                self.control.close()
+
+    async def _run_loop(self, start_s: float) -> None:
+        helpers = [asyncio.create_task(self._stop_when_told())]
+        failure = None
+        if self.config.fail_at_s is not None:
+            failure = asyncio.create_task(self._fail_at(start_s + self.config.fail_at_s))
+        try:
+            await self.loop.run(start_s=start_s, duration_s=self.config.duration_s)
+        finally:
+            if failure is not None and self.killed_at_s is not None:
+                # The kill began: let it see the disarm through (bounded by the link's own timeout), so the
+                # link is not left believing it still flies offboard.
+                await asyncio.gather(failure, return_exceptions=True)
+            elif failure is not None:
+                helpers.append(failure)
+            for helper in helpers:
+                helper.cancel()
+            await asyncio.gather(*helpers, return_exceptions=True)
+        reason = self.loop.stats.stop_reason
+        if reason.startswith("vehicle") and self.killed_at_s is None:
+            raise VehicleError(f"the loop ended: {reason}")
+
+    async def _fail_at(self, t_s: float) -> None:
+        """The scripted motor failure: cut the motors (the loop then sees the vehicle disarmed and ends)."""
+        await self.clock.sleep_until(t_s)
+        self.killed_at_s = self.clock.now()
+        self.log.write({"event": "motor_failure", "t_s": self.killed_at_s, "scripted": True})
+        await self.vehicle.kill()
+
+    async def _stop_when_told(self) -> None:
+        assert self.control is not None
+        while not self.control.stop.is_set():
+            if self._orphaned():
+                self.loop.stop("the process that started this one is gone")
+                return
+            await asyncio.sleep(0.05)
+        self.loop.stop(f"ground station: {self.control.stop_reason}")
+
+    def _orphaned(self) -> bool:
+        """The starting process (the ground station) died without a stop: land rather than fly on alone."""
+        return os.getppid() != self._parent_pid
+
+    async def _wait_for_mesh(self) -> None:
+        others = set(range(self.config.loop.swarm_size)) - {self.drone_id}
+        deadline = self.clock.now() + MESH_TIMEOUT_S
+        while not self.peers.alive_peers() >= others:
+            if self.clock.now() > deadline:
+                missing = sorted(others - self.peers.alive_peers())
+                raise TimeoutError(f"peers {missing} not alive within {MESH_TIMEOUT_S:g} s")
+            await asyncio.sleep(0.05)
+
+    async def _wait_for_go(self) -> float:
+        assert self.control is not None
+        deadline = self.clock.now() + GO_TIMEOUT_S
+        while not self.control.go.is_set():
+            if self.control.stop.is_set():
+                raise TimeoutError(f"stopped before the go: {self.control.stop_reason}")
+            if self._orphaned():
+                raise TimeoutError("the process that started this one is gone, no go will come")
+            if self.clock.now() > deadline:
+                raise TimeoutError(f"no go from the ground station within {GO_TIMEOUT_S:g} s")
+            self.control.announce_ready()
+            await asyncio.sleep(0.2)
+        return self.control.start_s
+
+    async def _land_after_error(self) -> None:
+        """A flight that went wrong in the air still ends on the ground, if the vehicle lets it."""
+        if self.killed_at_s is not None:
+            return
+        if not self.vehicle.telemetry().armed:
+            return  # down already: crashed or disarmed, nothing left to land
+        try:
+            await self.vehicle.land(timeout_s=LAND_TIMEOUT_S)
+            self.landed = True
+        except VehicleError as exc:
+            self.error += f"; landing failed: {exc}"
+
+    async def _report_progress(self) -> None:
+        while True:
+            self._publish_progress()
+            await asyncio.sleep(PROGRESS_PERIOD_S)
+
+    def _publish_progress(self) -> None:
+        if self.control is not None:
+            with contextlib.suppress(Exception):  # the ground station is not needed to fly
+                self.control.publish_progress(self.progress())
+
+
+async def run_onboard(config: OnboardConfig) -> int:
+    """Fly one drone; writes the summary JSON (config.summary_path) whatever happens. Returns the exit code."""
+    onboard = Onboard(config)
+    code = 1
+    try:
+        code = await onboard.fly()
+    except Exception:
+        onboard.error = traceback.format_exc()
+        onboard.phase = "error"
+        raise
+    finally:
+        Path(config.summary_path).write_text(json.dumps({**onboard.summary(), "exit_code": code}, indent=2))
+    return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="flightstack onboard", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", required=True, help="the drone's onboard config (JSON)")
+    args = parser.parse_args(argv)
+    return onboard_main(args.config)
+
+
+def onboard_main(config_path: str) -> int:
+    try:
+        config = OnboardConfig.read(config_path)
+    except ValueError as exc:
+        print(f"flightstack onboard: {exc}", file=sys.stderr)
+        return 2
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # the ground station's terminate lands cleanly
+    try:
+        return asyncio.run(run_onboard(config))
+    except KeyboardInterrupt:
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+__all__ = [
+    "Onboard",
+    "OnboardConfig",
+    "go_key",
+    "loop_config_from_dict",
+    "loop_config_to_dict",
+    "progress_key",
+    "ready_key",
+    "run_onboard",
+    "stop_key",
+]

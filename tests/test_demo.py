@@ -1,0 +1,131 @@
+"""`flightstack demo --short` for real: the SITL and three onboard processes (real MAVSDK, real Zenoh) fly the
+short demo mission with its leader failure; the exit code, the report files, the takeover and that nothing is
+left running. Also: each drone's config file reads back to the configs the plan derived, setup errors exit 2,
+and both Ctrl-C in the middle of a flight and the wall-clock limit end every process."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("mavsdk.asyncio")
+
+from flightstack.demo import DemoOptions, make_plan
+from flightstack.onboard import OnboardConfig
+
+SHORT_LIMIT_S = 90.0
+
+
+def demo_command(out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "flightstack.cli", "demo", "--short", "--out", str(out), *extra]
+
+
+def processes_mentioning(text: str) -> list[tuple[int, str]]:
+    """Live processes whose command line contains text (the run directory names every child's files)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmdline:
+            found.append((int(entry.name), cmdline))
+    return found
+
+
+def assert_nothing_left(out: Path) -> None:
+    deadline = time.monotonic() + 5.0
+    while (left := processes_mentioning(str(out))) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not left, f"processes left behind: {left}"
+
+
+def test_short_demo_flies_the_mission_with_a_takeover(tmp_path):
+    out = tmp_path / "demo"
+    started = time.monotonic()
+    result = subprocess.run(demo_command(out), capture_output=True, text=True, timeout=SHORT_LIMIT_S + 60)
+    wall_s = time.monotonic() - started
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert wall_s < SHORT_LIMIT_S, f"the short demo took {wall_s:.0f} s"
+    assert "report" in result.stdout and "SUCCESS" in result.stdout
+    assert "mission " in result.stdout and "leader" in result.stdout  # progress lines
+    for name in ("report.md", "report.json", "timeline.png", "scenario.yaml", "sitl/flight.gif", "sitl/metrics.json",
+                 "sitl/trajectories.png"):  # fmt: skip
+        assert (out / name).is_file(), name
+    report = json.loads((out / "report.json").read_text())
+    assert report["success"] and report["drones"] == 3
+    assert report["failed_leader"] == 0 and report["acting_leader"] in (1, 2)
+    assert 0.0 < report["takeover_s"] < 2.0
+    assert report["waypoints_reached"] == report["waypoints_total"]
+    assert report["drones_lost"] == 0 and report["collisions"]["drone"] == 0
+    roles = {row["drone"]: row for row in report["per_drone"]}
+    assert roles[0]["stop_reason"] == "vehicle down: disarmed" and not roles[0]["landed"]
+    assert all(roles[i]["landed"] and roles[i]["ticks"] > 100 for i in (1, 2))
+    markdown = (out / "report.md").read_text()
+    assert "](sitl/flight.gif)" in markdown and "](sitl/trajectories.png)" in markdown
+    assert "takeover time" in markdown and "Success means" in markdown
+    assert_nothing_left(out)
+
+
+def test_each_drone_config_reads_back_exactly(tmp_path):
+    plan = make_plan(DemoOptions(out=tmp_path, short=True))
+    assert plan.drones == 3 and plan.fail_at_s is not None and 18.0 <= plan.fail_at_s <= 18.5
+    for config, path in zip(plan.configs, plan.config_paths, strict=True):
+        assert OnboardConfig.read(path) == config
+    assert [c.fail_at_s is not None for c in plan.configs] == [True, False, False]
+    assert len({c.address for c in plan.configs} | {c.listen[0] for c in plan.configs}) == 6
+
+
+def test_setup_errors_exit_2(tmp_path):
+    result = subprocess.run(
+        demo_command(tmp_path / "demo", "--policy", str(tmp_path / "missing.onnx")),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert "missing.onnx" in result.stderr
+    bad = subprocess.run(
+        [sys.executable, "-m", "flightstack.cli", "onboard", "--config", str(tmp_path / "nope.json")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert bad.returncode == 2 and "nope.json" in bad.stderr
+
+
+def test_interrupt_mid_flight_ends_every_process(tmp_path):
+    out = tmp_path / "demo"
+    demo = subprocess.Popen(demo_command(out), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert demo.stdout is not None
+        deadline = time.monotonic() + 60
+        for line in demo.stdout:
+            if "every drone airborne" in line or time.monotonic() > deadline:
+                break
+        assert processes_mentioning(str(out)), "no child processes seen"
+        demo.send_signal(signal.SIGINT)
+        rest = demo.communicate(timeout=40)[0]
+        assert demo.returncode == 130, rest
+        assert_nothing_left(out)
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait()
+
+
+def test_wall_clock_limit_ends_every_process(tmp_path):
+    out = tmp_path / "demo"
+    result = subprocess.run(demo_command(out, "--limit-s", "8"), capture_output=True, text=True, timeout=60)
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert "wall-clock limit of 8 s reached" in result.stdout
+    assert_nothing_left(out)
