@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError, ActionResult
-from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync, MavlinkDirectError, MavlinkMessage
 from mavsdk.asyncio.plugins.offboard import (
     OffboardAsync,
     OffboardError,
@@ -65,6 +65,8 @@ YAW_STEP_MAX_S = 0.5  # a longer gap between setpoints integrates the yaw rate o
 STATUS_TEXT_WAIT_S = 0.3  # how long a refusal waits for the vehicle's reason (STATUSTEXT follows the ack)
 POLL_S = 0.02  # condition waits look at the telemetry snapshot this often
 SHUTDOWN_TIMEOUT_S = 3.0
+SET_MESSAGE_INTERVAL = 511  # MAV_CMD_SET_MESSAGE_INTERVAL
+OBSTACLE_DISTANCE_ID, DISTANCE_SENSOR_ID = 330, 132  # MAVLink message ids
 UNKNOWN_DISTANCE_CM = 65535  # OBSTACLE_DISTANCE: no reading for this ray
 BODY_FRD = 12  # MAV_FRAME_BODY_FRD: OBSTACLE_DISTANCE angles relative to the vehicle's heading
 
@@ -244,6 +246,22 @@ class MavsdkLink:
                 await asyncio.wait_for(setter(self.telemetry_rate_hz), timeout_s)
             except (TelemetryError, TimeoutError) as exc:
                 _log.warning("%s: %s rate not set (%s), the default rate applies", self.name, name, exc)
+        # The range sensors have no telemetry setter: at a vehicle's default rates (PX4: 10 Hz) the rays a
+        # loop steers by are up to 100 ms old, which is enough to make wall avoidance in an alley oscillate.
+        for name, message_id in (("OBSTACLE_DISTANCE", OBSTACLE_DISTANCE_ID), ("DISTANCE_SENSOR", DISTANCE_SENSOR_ID)):
+            try:
+                timeout_s = max(min(self.command_timeout_s, self._left(deadline)), POLL_S)
+                await asyncio.wait_for(self._request_interval(message_id, self.telemetry_rate_hz), timeout_s)
+            except (MavlinkDirectError, TimeoutError) as exc:
+                _log.warning("%s: %s rate not set (%s), the default rate applies", self.name, name, exc)
+
+    async def _request_interval(self, message_id: int, rate_hz: float) -> None:
+        """SET_MESSAGE_INTERVAL (MAV_CMD 511) for one message, through mavlink_direct."""
+        fields = {"target_system": self.system_id, "target_component": 1, "command": SET_MESSAGE_INTERVAL,
+                  "confirmation": 0, "param1": message_id, "param2": 1e6 / rate_hz, "param3": 0, "param4": 0,
+                  "param5": 0, "param6": 0, "param7": 0}  # fmt: skip
+        command = MavlinkMessage("COMMAND_LONG", 0, 0, self.system_id, 1, json.dumps(fields))
+        await self._direct.send_command(command)
 
     async def _pump(self, name: str, stream: AsyncIterator, handle: Callable[[Any], None]) -> None:
         try:

@@ -280,7 +280,13 @@ def test_two_vehicles_two_links():
         server.start()
         telemetry = asyncio.run(asyncio.wait_for(run(), 20.0))
         truth = [vehicle.view.position_m.copy() for vehicle in server.vehicles]
+        intervals = [vehicle.links[0].interval_s for vehicle in server.vehicles]
     assert [link.system_id for link in links] == [1, 2]  # vehicle i is sysid i + 1
+    # the loop steers by the rays and the down range: both asked for at the telemetry rate (50 Hz), not
+    # left at the vehicle's default 10 Hz
+    for interval in intervals:
+        assert interval[330] == pytest.approx(0.02)  # OBSTACLE_DISTANCE
+        assert interval[132] == pytest.approx(0.02)  # DISTANCE_SENSOR
     for each, position in zip(telemetry, truth, strict=True):
         assert each.position_m == pytest.approx(position, abs=0.01)
 
