@@ -45,7 +45,6 @@ import math
 import os
 import platform
 import queue
-import socket
 import sys
 import time
 from collections.abc import Sequence
@@ -66,6 +65,7 @@ from .estimation import (
 from .observation import ObservationInputs, build_own_observation, update_sensed_counts
 from .peer import PeerLink, PeerState, zenoh_config
 from .policy_runtime import OnnxPolicy
+from .ports import free_ports
 from .profile import DEFAULT_PROFILE, VehicleProfile, load_profile
 from .vehicle import Setpoint, Telemetry, WallClock
 
@@ -362,20 +362,6 @@ def run_compute(
 
 
 # ----------------------------------------------------------------------------------------------- swarm
-
-
-def free_ports(count: int) -> list[int]:
-    """`count` distinct loopback TCP ports free right now (all held open until all are chosen)."""
-    probes = []
-    try:
-        for _ in range(count):
-            probe = socket.socket()
-            probe.bind(("127.0.0.1", 0))
-            probes.append(probe)
-        return [probe.getsockname()[1] for probe in probes]
-    finally:
-        for probe in probes:
-            probe.close()
 
 
 def open_mesh(count: int) -> list[PeerLink]:

@@ -37,7 +37,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -49,6 +48,7 @@ from typing import Any
 
 from .config import ConfigError
 from .onboard import OnboardConfig, go_key, progress_selector, ready_selector, stop_key
+from .ports import free_ports, free_udp_range
 
 DEMO_SCENARIO = "demo"
 DEFAULT_OUT = "runs/demo"
@@ -100,42 +100,6 @@ class DemoOptions:
     """Wall-clock limit of the whole run."""
 
 
-# -- ports -------------------------------------------------------------------------------------------------
-def free_tcp_ports(count: int) -> list[int]:
-    """Distinct free TCP ports on loopback (held open together while choosing, so they differ)."""
-    probes = [socket.socket() for _ in range(count)]
-    try:
-        for probe in probes:
-            probe.bind(("127.0.0.1", 0))
-        return [probe.getsockname()[1] for probe in probes]
-    finally:
-        for probe in probes:
-            probe.close()
-
-
-def free_udp_range(count: int, attempts: int = 50) -> int:
-    """A base port b with b .. b + count - 1 all free for UDP on loopback (the SITL's offboard links)."""
-    for _ in range(attempts):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-            probe.bind(("127.0.0.1", 0))
-            base = probe.getsockname()[1]
-        if base + count > 65535:
-            continue
-        probes = []
-        try:
-            for port in range(base, base + count):
-                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                probes.append(sock)
-                sock.bind(("0.0.0.0", port))
-            return base
-        except OSError:
-            continue
-        finally:
-            for sock in probes:
-                sock.close()
-    raise SetupError(f"no {count} consecutive free UDP ports found")
-
-
 # -- the plan: every drone's config, from the scenario -------------------------------------------------------
 @dataclass
 class DemoPlan:
@@ -183,8 +147,11 @@ def make_plan(options: DemoOptions) -> DemoPlan:
     out.mkdir(parents=True, exist_ok=True)
     scenario_path = out / "scenario.yaml"
     scenario_path.write_text(yaml.safe_dump(resolved, sort_keys=False))
-    offboard_base = free_udp_range(n)
-    *mesh_ports, control_port = free_tcp_ports(n + 1)
+    try:
+        offboard_base = free_udp_range(n)
+    except OSError as exc:
+        raise SetupError(str(exc)) from exc
+    *mesh_ports, control_port = free_ports(n + 1)
     mesh = [f"tcp/127.0.0.1:{port}" for port in mesh_ports]
     control = f"tcp/127.0.0.1:{control_port}"
     configs, paths = [], []

@@ -27,7 +27,6 @@ import asyncio
 import heapq
 import itertools
 import json
-import socket
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -42,6 +41,7 @@ from flightstack.flightlog import FlightLog
 from flightstack.guidance import GuidanceConfig
 from flightstack.loop import DroneLoop, LoopConfig, LoopStats, MissionConfig, Policy
 from flightstack.peer import PeerLink, zenoh_config
+from flightstack.ports import free_ports
 from flightstack.safety import Geofence, SafetyConfig, SafetyMonitor
 from flightstack.vehicle import Clock, Setpoint, SetpointKind, Telemetry, VehicleError, VehicleTimeout, WallClock
 
@@ -355,18 +355,6 @@ class SimVehicleLink:
 # ---------------------------------------------------------------------------------------------- a mission
 
 
-def free_ports(count: int) -> list[int]:
-    """Distinct free TCP ports on loopback (held open together while choosing, so they differ)."""
-    probes = [socket.socket() for _ in range(count)]
-    try:
-        for probe in probes:
-            probe.bind(("127.0.0.1", 0))
-        return [probe.getsockname()[1] for probe in probes]
-    finally:
-        for probe in probes:
-            probe.close()
-
-
 def make_policy(policy: str, world: SimWorld) -> Policy:
     """'baseline' (the classical flocking controller) or a path to an exported .onnx policy."""
     if policy == "baseline":
@@ -564,7 +552,6 @@ __all__ = [
     "SimWorld",
     "consensus",
     "fly_swarm",
-    "free_ports",
     "loop_config",
     "make_policy",
     "safety_config",

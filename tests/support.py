@@ -3,20 +3,13 @@
 from __future__ import annotations
 
 import asyncio
-import socket
 import time
+
+from flightstack.ports import free_ports
 
 
 def free_udp_ports(count: int) -> list[int]:
-    """Distinct free UDP ports on loopback, chosen at run time (held open together, so they differ)."""
-    probes = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(count)]
-    try:
-        for probe in probes:
-            probe.bind(("127.0.0.1", 0))
-        return [probe.getsockname()[1] for probe in probes]
-    finally:
-        for probe in probes:
-            probe.close()
+    return free_ports(count, "udp")
 
 
 async def wait_until(read, accept, timeout_s: float, what: str):
