@@ -47,7 +47,8 @@ from pathlib import Path
 from typing import Any
 
 from .config import ConfigError
-from .onboard import OnboardConfig, go_key, progress_selector, ready_selector, stop_key
+from .onboard import OnboardConfig
+from .peer import go_key, progress_selector, ready_selector, stop_key
 from .ports import free_ports, free_udp_range
 
 DEMO_SCENARIO = "demo"

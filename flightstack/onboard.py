@@ -46,7 +46,7 @@ from .flightlog import FlightLog
 from .guidance import GuidanceConfig
 from .loop import DroneLoop, LoopConfig, MissionConfig, Policy
 from .observation import ObservationSpec
-from .peer import KEY_PREFIX, PeerLink, zenoh_config
+from .peer import PeerLink, go_key, progress_key, ready_key, stop_key, zenoh_config
 from .profile import load_profile
 from .safety import Geofence, SafetyConfig, SafetyMonitor
 from .vehicle import VehicleError, WallClock
@@ -60,35 +60,6 @@ MESH_TIMEOUT_S = 20.0
 GO_TIMEOUT_S = 60.0
 LAND_TIMEOUT_S = 20.0
 PHASES = ("starting", "connecting", "taking_off", "ready", "flying", "landing", "landed", "failed", "error")
-
-
-# -- the ground-station control keys (next to peer.py's swarm/v1 keys; JSON payloads) ----------------------
-def ready_key(swarm: str, drone_id: int) -> str:
-    """A drone announces it is airborne and meshed: {"drone_id", "t_s"}."""
-    return f"{KEY_PREFIX}/{swarm}/ready/{drone_id}"
-
-
-def ready_selector(swarm: str) -> str:
-    return f"{KEY_PREFIX}/{swarm}/ready/*"
-
-
-def go_key(swarm: str) -> str:
-    """The ground station's start: {"start_s": CLOCK_MONOTONIC seconds, "duration_s": mission length}."""
-    return f"{KEY_PREFIX}/{swarm}/go"
-
-
-def stop_key(swarm: str) -> str:
-    """The ground station's end of mission: {"reason"}; every loop stops and its drone lands."""
-    return f"{KEY_PREFIX}/{swarm}/stop"
-
-
-def progress_key(swarm: str, drone_id: int) -> str:
-    """A drone's progress (`Onboard.progress`), twice a second."""
-    return f"{KEY_PREFIX}/{swarm}/progress/{drone_id}"
-
-
-def progress_selector(swarm: str) -> str:
-    return f"{KEY_PREFIX}/{swarm}/progress/*"
 
 
 # -- the config file ---------------------------------------------------------------------------------------
@@ -526,11 +497,7 @@ if __name__ == "__main__":
 __all__ = [
     "Onboard",
     "OnboardConfig",
-    "go_key",
     "loop_config_from_dict",
     "loop_config_to_dict",
-    "progress_key",
-    "ready_key",
     "run_onboard",
-    "stop_key",
 ]
