@@ -838,10 +838,12 @@ def run_demo(options: DemoOptions, say=print) -> int:
         raise ConfigError("--limit-s", str(options.limit_s), "must be a positive number of seconds")
     # The children live in their own sessions, so a closed terminal or a `kill` reaches only this process:
     # treat them like Ctrl-C, which ends every child. (The onboard processes also land by themselves when
-    # this process is gone without a word.)
+    # this process is gone without a word.) SIGINT too, explicitly: started from a background job
+    # (`nohup ... &`, some CI runners) a process inherits SIGINT ignored and Python leaves it so.
     previous = {}
     if threading.current_thread() is threading.main_thread():
-        previous = {sig: signal.signal(sig, signal.default_int_handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
+        signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+        previous = {sig: signal.signal(sig, signal.default_int_handler) for sig in signals}
     try:
         return Demo(options, say).run()
     finally:
