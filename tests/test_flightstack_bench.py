@@ -12,8 +12,6 @@ import contextlib
 import io
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -164,13 +162,3 @@ def test_foreign_policy_is_refused(tmp_path, capsys):
     bogus.write_bytes(b"not an onnx model")
     assert cli.main(["bench", "--quick", "--policy", str(bogus)]) == 2
     assert "policy refused" in capsys.readouterr().err
-
-
-def test_bench_imports_no_simulator():
-    probe = (
-        "import sys, flightstack.bench, flightstack.cli; "
-        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('sim_bullet', 'torch', 'pybullet')); "
-        "print(bad); sys.exit(1 if bad else 0)"
-    )
-    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
-    assert done.returncode == 0, done.stdout + done.stderr

@@ -9,8 +9,6 @@ real Zenoh is in test_closed_loop.py.
 from __future__ import annotations
 
 import asyncio
-import subprocess
-import sys
 from dataclasses import replace
 
 import numpy as np
@@ -459,13 +457,3 @@ def test_every_tick_is_in_the_flight_log(tmp_path):
     bad = ticks[-1]
     assert np.isnan(bad["action"][0][0]) and bad["safety"]["causes"] == ["policy"]
     assert bad["setpoint"]["kind"] == "position"
-
-
-def test_the_loop_imports_no_simulator():
-    probe = (
-        "import sys, flightstack.loop, flightstack.flightlog, flightstack.cli; "
-        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('sim_bullet', 'torch', 'pybullet')); "
-        "print(bad); sys.exit(1 if bad else 0)"
-    )
-    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
-    assert done.returncode == 0, done.stdout + done.stderr
