@@ -6,7 +6,7 @@ This is a ground-station tool. It derives every drone's configuration from the s
 simulator's own backend does (`sim_bullet.sim_vehicles.loop_config` / `safety_config`, imported here
 only), writes one `drone_<i>.json` per drone (`flightstack.onboard.OnboardConfig`), starts `sim-bullet sitl`
 and the N onboard processes, each in its own process group, and talks to them over one Zenoh control
-session (keys in `flightstack.onboard`):
+session (keys in `flightstack.peer`, beside the state keys):
 
 1. setup: free ports, configs, the SITL, the onboard processes (their output in `drone_<i>.log`);
 2. takeoff: every drone connects, arms, takes off and meshes on its own, then announces `ready/<id>`;
