@@ -1,6 +1,7 @@
 """`flightstack`: the drone-side command line: inspect and validate vehicle profiles (`profile`), fly a
 scenario through the onboard loops (`fly`), the main job on SITL vehicles with one onboard process per drone
-(`demo`) and one such process (`onboard`)."""
+(`demo`) and one such process (`onboard`), measure the loop's compute, neighbour-state age and jitter
+(`bench`)."""
 
 from __future__ import annotations
 
