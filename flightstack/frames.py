@@ -18,8 +18,8 @@ import math
 import numpy as np
 
 # ENU <-> NED and FLU <-> FRD: each map is a proper rotation and its own inverse.
-_SWAP_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-_SWAP_FLU_FRD = np.diag([1.0, -1.0, -1.0])
+SWAP_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+SWAP_FLU_FRD = np.diag([1.0, -1.0, -1.0])
 
 
 def enu_to_ned(v: np.ndarray) -> np.ndarray:
@@ -44,24 +44,29 @@ def flu_to_frd(v: np.ndarray) -> np.ndarray:
     return frd_to_flu(v)
 
 
-def wrap_pi(angle: float) -> float:
-    """An angle wrapped to [-pi, pi)."""
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+def wrap_pi(angle):
+    """Angle(s) wrapped to (-pi, pi]; a float for a scalar."""
+    wrapped = np.mod(np.asarray(angle, dtype=float) + math.pi, 2 * math.pi) - math.pi
+    wrapped = np.where(wrapped == -math.pi, math.pi, wrapped)
+    return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
 
 
-def yaw_ned_to_enu(yaw_ned_rad: float) -> float:
-    """Heading clockwise from north -> yaw counter-clockwise from east, wrapped to [-pi, pi)."""
-    return wrap_pi(math.pi / 2.0 - yaw_ned_rad)
+def yaw_enu_to_ned(yaw_enu_rad):
+    """Yaw counter-clockwise from east -> heading clockwise from north, wrapped to (-pi, pi]."""
+    return wrap_pi(math.pi / 2.0 - np.asarray(yaw_enu_rad, dtype=float))
 
 
-def yaw_enu_to_ned(yaw_enu_rad: float) -> float:
-    """Yaw counter-clockwise from east -> heading clockwise from north, wrapped to [-pi, pi)."""
-    return wrap_pi(math.pi / 2.0 - yaw_enu_rad)
+def yaw_ned_to_enu(yaw_ned_rad):
+    """Heading clockwise from north -> yaw counter-clockwise from east; the map is its own inverse."""
+    return yaw_enu_to_ned(yaw_ned_rad)
 
 
 def yaw_rate_enu_to_ned(rate_rad_s: float) -> float:
-    """A yaw rate about up -> the same rotation as a rate about down."""
+    """A yaw rate about up -> the same rotation as a rate about down (and back: its own inverse)."""
     return -rate_rad_s
+
+
+yaw_rate_ned_to_enu = yaw_rate_enu_to_ned
 
 
 def rotation_from_wxyz(q_wxyz: np.ndarray) -> np.ndarray:
@@ -78,7 +83,7 @@ def rotation_from_wxyz(q_wxyz: np.ndarray) -> np.ndarray:
 
 def rotation_enu_flu(q_ned_frd_wxyz: np.ndarray) -> np.ndarray:
     """MAVLink attitude (body FRD -> world NED, [w, x, y, z]) -> the rotation matrix body FLU -> world ENU."""
-    return _SWAP_ENU_NED @ rotation_from_wxyz(q_ned_frd_wxyz) @ _SWAP_FLU_FRD
+    return SWAP_ENU_NED @ rotation_from_wxyz(q_ned_frd_wxyz) @ SWAP_FLU_FRD
 
 
 def yaw_enu_of(rotation_enu_flu: np.ndarray) -> float:

@@ -1,4 +1,6 @@
-"""The one place where the project's ENU/FLU meets MAVLink's NED/FRD (DESIGN.md contract 1).
+"""The simulator's side of the MAVLink edge, where the project's ENU/FLU meets NED/FRD (DESIGN.md contract 1).
+The vector and yaw maps are `flightstack.frames`' (re-exported here); this module adds what only the
+simulator needs: its [x, y, z, w] quaternions, body-frame setpoints and geodetic positions.
 
 World: ENU (x east, y north, z up) inside the project, NED (x north, y east, z down) on the wire.
 Body: FLU (x forward, y left, z up) inside, FRD (x forward, y right, z down) on the wire.
@@ -16,56 +18,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flightstack.frames import (
+    SWAP_ENU_NED,
+    SWAP_FLU_FRD,
+    enu_to_ned,
+    flu_to_frd,
+    frd_to_flu,
+    ned_to_enu,
+    wrap_pi,
+    yaw_enu_to_ned,
+    yaw_ned_to_enu,
+    yaw_rate_ned_to_enu,
+)
+
 EARTH_RADIUS_M = 6_378_137.0  # WGS-84 equatorial radius
 
-# Rotation of ENU coordinates into NED coordinates (a proper rotation: pi about (1, 1, 0)/sqrt 2).
-_NED_FROM_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-# FRD from FLU and back: pi about the forward axis.
-_FLU_FROM_FRD = np.diag([1.0, -1.0, -1.0])
-
-
-def enu_to_ned(v: np.ndarray) -> np.ndarray:
-    """World vector(s) ENU -> NED (positions, velocities, accelerations)."""
-    v = np.asarray(v, dtype=float)
-    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
-
-
-def ned_to_enu(v: np.ndarray) -> np.ndarray:
-    """World vector(s) NED -> ENU; the map is its own inverse."""
-    return enu_to_ned(v)
-
-
-def flu_to_frd(v: np.ndarray) -> np.ndarray:
-    """Body vector(s) FLU -> FRD (rates, specific force, body velocities)."""
-    v = np.asarray(v, dtype=float)
-    return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
-
-
-def frd_to_flu(v: np.ndarray) -> np.ndarray:
-    """Body vector(s) FRD -> FLU; the map is its own inverse."""
-    return flu_to_frd(v)
-
-
-def yaw_enu_to_ned(yaw_enu: float | np.ndarray) -> float | np.ndarray:
-    """Yaw counter-clockwise from east -> heading clockwise from north, wrapped to (-pi, pi]."""
-    return wrap_pi(math.pi / 2 - np.asarray(yaw_enu, dtype=float))
-
-
-def yaw_ned_to_enu(yaw_ned: float | np.ndarray) -> float | np.ndarray:
-    """Heading clockwise from north -> yaw counter-clockwise from east; the map is its own inverse."""
-    return yaw_enu_to_ned(yaw_ned)
-
-
-def yaw_rate_ned_to_enu(rate: float) -> float:
-    """A yaw rate about down (NED) is minus the rate about up (ENU)."""
-    return -rate
-
-
-def wrap_pi(angle):
-    """Angle(s) wrapped to (-pi, pi]."""
-    wrapped = np.mod(np.asarray(angle, dtype=float) + math.pi, 2 * math.pi) - math.pi
-    wrapped = np.where(wrapped == -math.pi, math.pi, wrapped)
-    return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
+# The vector and yaw maps are flightstack's (the drone side of the same MAVLink edge): one definition.
+_NED_FROM_ENU = SWAP_ENU_NED
+_FLU_FROM_FRD = SWAP_FLU_FRD
 
 
 def _matrix_from_xyzw(q: np.ndarray) -> np.ndarray:
