@@ -366,7 +366,10 @@ def run_sitl(config: SitlConfig, duration_s: float | None = None, out_dir: str |
     if out_dir is not None and not config.record:
         config = dataclasses.replace(config, record=True)
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, signal.default_int_handler)  # a launcher's terminate() ends it cleanly
+        # A launcher's terminate() and Ctrl-C end it cleanly; SIGINT explicitly, since a background job inherits
+        # it ignored.
+        for number in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(number, signal.default_int_handler)
     with SitlServer(config) as server:
         stop = threading.Event()
         driver = None
