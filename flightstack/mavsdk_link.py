@@ -537,25 +537,21 @@ class MavsdkLink:
             await asyncio.sleep(POLL_S)
 
     async def _command(self, what: str, call: Callable[[], Awaitable[Any]]) -> None:
-        """One action command: refusal -> CommandDenied with the vehicle's reason, no answer -> VehicleTimeout."""
-        sent_s = self.clock.now()
-        try:
-            await asyncio.wait_for(call(), self.command_timeout_s)
-        except TimeoutError as exc:
-            raise VehicleTimeout(f"{self.name}: no answer to {what} within {self.command_timeout_s:g} s") from exc
-        except ActionError as exc:
-            if exc.result in _NO_ANSWER_ACTION:
-                raise VehicleTimeout(f"{self.name}: {what} not answered: {exc.result.name}") from exc
-            raise CommandDenied(f"{self.name}: {what} denied: {exc.result.name}{await self._reason(sent_s)}") from exc
+        """One action command (see `_answered`)."""
+        await self._answered(what, call(), ActionError, _NO_ANSWER_ACTION)
 
     async def _offboard_call(self, what: str, call: Awaitable[Any]) -> None:
+        await self._answered(what, call, OffboardError, _NO_ANSWER_OFFBOARD)
+
+    async def _answered(self, what: str, call: Awaitable[Any], error: type, no_answer: tuple) -> None:
+        """Await a plugin call: refusal -> CommandDenied with the vehicle's reason, no answer -> VehicleTimeout."""
         sent_s = self.clock.now()
         try:
             await asyncio.wait_for(call, self.command_timeout_s)
         except TimeoutError as exc:
             raise VehicleTimeout(f"{self.name}: no answer to {what} within {self.command_timeout_s:g} s") from exc
-        except OffboardError as exc:
-            if exc.result in _NO_ANSWER_OFFBOARD:
+        except error as exc:
+            if exc.result in no_answer:
                 raise VehicleTimeout(f"{self.name}: {what} not answered: {exc.result.name}") from exc
             raise CommandDenied(f"{self.name}: {what} denied: {exc.result.name}{await self._reason(sent_s)}") from exc
 
