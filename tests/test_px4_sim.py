@@ -329,16 +329,21 @@ def test_without_lockstep_the_world_runs_on(make_server, how: str) -> None:
 def test_lockstep_waits_for_every_vehicle_of_the_swarm(make_server) -> None:
     server = make_server(drones=2)
     assert len(set(server.ports)) == 2
-    px4 = [Px4Side(port) for port in server.ports]
-    for side in px4:
-        side.actuators([0.0] * 4, armed=False)
-    time.sleep(0.2)
-    last = [side.drain()[-1].time_usec for side in px4]
-    assert last[0] == last[1]
+    px4 = [Px4Side(server.ports[0])]
+    last = enter_lockstep(px4[0])  # the world now waits for vehicle 0's answer
+    px4.append(Px4Side(server.ports[1]))
+    px4[1].actuators([0.0] * 4, armed=False)  # vehicle 1 joins the lockstep while the world stands still
+    deadline = time.monotonic() + 5.0
+    while server.summary()["lockstep"] != [True, True]:
+        assert time.monotonic() < deadline, f"vehicle 1 never entered lockstep: {server.summary()['lockstep']}"
+        time.sleep(0.01)
+    assert px4[1].drain(0.2) == []  # nothing was sent while the world waited
     px4[0].actuators([0.0] * 4, armed=False)
-    assert px4[0].drain(0.3) == []  # vehicle 1 has not answered: nobody moves
+    assert [side.next().time_usec for side in px4] == [last + PERIOD_US] * 2  # one step, sent to both
+    px4[0].actuators([0.0] * 4, armed=False)
+    assert px4[0].drain(0.3) == [] and px4[1].drain(0.01) == []  # vehicle 1 has not answered: nobody moves
     px4[1].actuators([0.0] * 4, armed=False)
-    assert [side.next().time_usec for side in px4] == [last[0] + PERIOD_US] * 2
+    assert [side.next().time_usec for side in px4] == [last + 2 * PERIOD_US] * 2
     for side in px4:
         side.close()
 
