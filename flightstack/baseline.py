@@ -93,15 +93,31 @@ class FlockingGains:
     rendezvous_gain_per_s: float = 0.25
     """Without a leader, m/s of pull per metre towards the geofence's centre (estimated from the boundary
     block): groups that cannot sense each other meet there instead of forming separate flocks."""
+    search_speed_m_s: float = 0.6
+    """A drone that senses nobody and follows no leader searches at this speed instead of heading for the
+    geofence's centre: the boundary block saturates at the sensing radius, so the centre can only be
+    estimated near a side, and two groups resting in the arena's middle more than a sensing radius apart
+    would never meet. The searcher leaves the middle (east, in world axes) and circles the arena
+    counter-clockwise on a ring `search_ring_m` inside the geofence, from where it senses the middle."""
+    search_ring_m: float = 1.2
+    """Distance from the nearest geofence side at which a searching drone circles; below the sensing
+    radius (where the boundary block saturates)."""
+    chain: bool = False
+    """Leader-follower chain (off in the baseline; the imitation teacher's option): a follower is pulled
+    to its predecessor, the nearest neighbour closer to the leader than itself, instead of to the leader,
+    and yields to every neighbour closer to the leader, so the swarm files through a gap in the order of
+    its distance to the leader instead of arriving side by side."""
     speed_limit_m_s: float = 0.8
     """Horizontal speed limit of the setpoint (further limited by the action's maximum speed): leaves a
     follower 0.3 m/s to catch up with a 0.5 m/s leader."""
 
     def __post_init__(self) -> None:
         for name, value in vars(self).items():
+            if isinstance(value, bool):
+                continue
             if not (np.isfinite(value) and value >= 0.0):
                 raise ValueError(f"FlockingGains.{name} must be finite and >= 0, got {value!r}")
-        for name in ("obstacle_margin_m", "boundary_margin_m", "waypoint_fade_m", "speed_limit_m_s"):
+        for name in ("obstacle_margin_m", "boundary_margin_m", "waypoint_fade_m", "speed_limit_m_s", "search_ring_m"):
             if getattr(self, name) <= 0.0:
                 raise ValueError(f"FlockingGains.{name} must be > 0, got {getattr(self, name)!r}")
 
@@ -130,6 +146,8 @@ class FlockingBaseline:
             raise ValueError(
                 f"boundary_margin_m {gains.boundary_margin_m} must be below the sensing radius {obs_spec.sense_m}"
             )
+        if not gains.search_ring_m < obs_spec.sense_m:
+            raise ValueError(f"search_ring_m {gains.search_ring_m} must be below the sensing radius {obs_spec.sense_m}")
         if action_spec.dims != obs_spec.dims:
             raise ValueError(f"action dims {action_spec.dims} differ from observation dims {obs_spec.dims}")
         self.obs_spec = obs_spec
@@ -224,7 +242,10 @@ class FlockingBaseline:
         along = np.einsum("mkd,md->mk", offset[..., :2], direction)
         lateral = np.linalg.norm(offset[..., :2] - along[..., None] * direction[:, None, :], axis=-1)
         distance = np.linalg.norm(offset, axis=-1)
-        ahead = filled & (along > 0) & (lateral < along) & (distance < yield_m)
+        ahead = (along > 0) & (lateral < along)
+        if self.gains.chain:
+            ahead |= self._closer_to_leader(blocks) & (along > 0)
+        ahead &= filled & (distance < yield_m)
         room = np.clip((distance - self.too_close_m) / (yield_m - self.too_close_m), 0.0, 1.0)
         factor = np.where(ahead, room, 1.0).min(axis=1, initial=1.0)
         return velocity * factor[:, None]
@@ -249,9 +270,18 @@ class FlockingBaseline:
         )
         east, west, north, south = np.moveaxis(strength, -1, 0)
         push_x, push_y = west - east, south - north  # world axes: away from the nearer sides
-        cos_yaw, sin_yaw = np.moveaxis(blocks["heading"], -1, 0)
-        heading_frame = np.stack([cos_yaw * push_x + sin_yaw * push_y, -sin_yaw * push_x + cos_yaw * push_y], axis=-1)
-        return self._planar(heading_frame)
+        return self._planar(_world_to_heading(blocks, np.stack([push_x, push_y], axis=-1)))
+
+    def _closer_to_leader(self, blocks: dict[str, np.ndarray]) -> np.ndarray:
+        """(M, K): filled slots whose neighbour is closer to the leader than the drone (by a tenth of the
+        desired spacing, so that two drones level with each other do not both yield); False for drones
+        that follow no leader."""
+        filled, offset, _ = self._neighbours(blocks)
+        to_leader = blocks["leader_vector"] * self.obs_spec.sense_m
+        follows = (blocks["leader_known"] > 0.5) & (blocks["role"][..., 0] > 0.5)
+        own = np.linalg.norm(to_leader, axis=-1)
+        theirs = np.linalg.norm(to_leader[:, None, :] - offset, axis=-1)
+        return filled & follows[:, None] & (theirs < own[:, None] - 0.1 * self.desired_spacing_m)
 
     def _leader(self, blocks: dict[str, np.ndarray]) -> np.ndarray:
         gains = self.gains
@@ -259,9 +289,18 @@ class FlockingBaseline:
         to_leader = blocks["leader_vector"] * sense_m  # both saturate at the sensing radius
         to_waypoint = blocks["waypoint_vector"] * sense_m
         follows = (blocks["leader_known"] > 0.5) & (blocks["role"][..., 0] > 0.5)
-        distance = np.linalg.norm(to_leader, axis=-1, keepdims=True)
-        pull = gains.leader_gain_per_s * np.maximum(distance - gains.leader_standoff_m, 0.0)
-        pull_velocity = pull * to_leader / np.where(distance > 1e-9, distance, np.inf)
+        target, standoff = to_leader, np.full((len(to_leader), 1), gains.leader_standoff_m)
+        if gains.chain:
+            _, offset, _ = self._neighbours(blocks)
+            ahead = self._closer_to_leader(blocks)
+            gap = np.where(ahead, np.linalg.norm(offset, axis=-1), np.inf)
+            nearest = gap.argmin(axis=1)
+            has = np.isfinite(gap.min(axis=1, initial=np.inf))[:, None]
+            target = np.where(has, offset[np.arange(len(offset)), nearest], to_leader)
+            standoff = np.where(has, self.desired_spacing_m, standoff)
+        distance = np.linalg.norm(target, axis=-1, keepdims=True)
+        pull = gains.leader_gain_per_s * np.maximum(distance - standoff, 0.0)
+        pull_velocity = pull * target / np.where(distance > 1e-9, distance, np.inf)
         # Feed-forward along the leader's own course (leader to its waypoint), the same for every follower,
         # so followers fly parallel to the leader instead of converging on its waypoint.
         course = to_waypoint - to_leader
@@ -274,12 +313,28 @@ class FlockingBaseline:
         for drones that follow no leader."""
         east, west, north, south = np.moveaxis(blocks["boundary"] * self.obs_spec.sense_m, -1, 0)
         world = 0.5 * np.stack([east - west, north - south], axis=-1) * self.gains.rendezvous_gain_per_s
-        cos_yaw, sin_yaw = np.moveaxis(blocks["heading"], -1, 0)
-        heading_frame = np.stack(
-            [cos_yaw * world[:, 0] + sin_yaw * world[:, 1], -sin_yaw * world[:, 0] + cos_yaw * world[:, 1]], axis=-1
-        )
+        heading_frame = _world_to_heading(blocks, world)
         leaderless = blocks["leader_known"] < 0.5
-        return self._planar(np.where(leaderless[:, None], heading_frame, 0.0))
+        alone = (blocks["neighbour_mask"] < 0.5).all(axis=-1)
+        search = self.gains.search_speed_m_s > 0.0
+        toward = np.where((search & alone)[:, None], self._search(blocks), heading_frame)
+        return self._planar(np.where(leaderless[:, None], toward, 0.0))
+
+    def _search(self, blocks: dict[str, np.ndarray]) -> np.ndarray:
+        """(M, 2) heading-frame velocity of a drone that senses nobody: east out of the middle (where every
+        side reads saturated), then counter-clockwise on the ring `search_ring_m` inside the nearest side."""
+        gains = self.gains
+        sides = blocks["boundary"] * self.obs_spec.sense_m  # east, west, north, south
+        nearest = sides.argmin(axis=-1)
+        outward = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])[nearest]  # towards that side
+        tangent = np.stack([-outward[:, 1], outward[:, 0]], axis=-1)  # counter-clockwise about the centre
+        error = sides.min(axis=-1, keepdims=True) - gains.search_ring_m  # > 0: too far in
+        radial = np.clip(error / gains.search_ring_m, -1.0, 1.0) * outward
+        direction = tangent + radial
+        world = gains.search_speed_m_s * direction / np.linalg.norm(direction, axis=-1, keepdims=True)
+        middle = (sides >= 0.999 * self.obs_spec.sense_m).all(axis=-1)
+        world = np.where(middle[:, None], [gains.search_speed_m_s, 0.0], world)
+        return _world_to_heading(blocks, world)
 
     def _planar(self, horizontal: np.ndarray) -> np.ndarray:
         """(M, 2) horizontal vector as (M, dims): zero altitude component when dims is 3."""
@@ -296,3 +351,11 @@ class FlockingBaseline:
         if spec.dims == 3:
             action = np.concatenate([action, velocity[:, 2:3] / spec.max_speed_z_m_s], axis=1)
         return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+
+def _world_to_heading(blocks: dict[str, np.ndarray], world: np.ndarray) -> np.ndarray:
+    """(M, 2) horizontal world (ENU) vectors turned into each drone's heading frame."""
+    cos_yaw, sin_yaw = np.moveaxis(blocks["heading"], -1, 0)
+    return np.stack(
+        [cos_yaw * world[:, 0] + sin_yaw * world[:, 1], -sin_yaw * world[:, 0] + cos_yaw * world[:, 1]], axis=-1
+    )

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flightstack.baseline import FlockingBaseline
+from flightstack.baseline import FlockingBaseline, FlockingGains
 from flightstack.config import ConfigError
 
 from .env import LEADER, SwarmEnvCore
@@ -29,13 +29,10 @@ EVAL_SEED = 1_000_003  # far from the small seeds training uses
 BOOTSTRAP_RESAMPLES = 2000
 
 
-def baseline_policy(core: SwarmEnvCore) -> Policy:
-    zones = core.scenario.swarm.zones
-    return FlockingBaseline(
-        core.obs_spec,
-        core.action_spec,
-        desired_spacing_m=(zones.good_inner_m + zones.good_outer_m) / 2,
-        too_close_m=zones.too_close_m,
+def baseline_policy(core: SwarmEnvCore, gains: FlockingGains | None = None) -> Policy:
+    """The flocking baseline (default gains) for `core`'s specs and zones."""
+    return FlockingBaseline.from_zones(
+        core.obs_spec, core.action_spec, core.scenario.swarm.zones, gains or FlockingGains()
     )
 
 

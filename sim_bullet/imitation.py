@@ -8,7 +8,8 @@ flies the teacher, each later round flies a mixture that hands more and more tic
 every follower's observation is labelled with the teacher's action, and the student is fitted to the
 aggregate by least squares on its action mean. Then PPO starts from a policy that flies like the
 baseline and improves on what the reward pays for and the baseline cannot do (queueing through an
-alley, no contact at all).
+alley, no contact at all). The teacher is the baseline itself or the same flocking with its leader-follower
+chain on (`TEACHERS`), which files through a gap rather than arriving side by side.
 
 Two details keep PPO from wrecking the warm start: the action noise is set small after fitting
 (`log_std`), and the critic, which knows nothing yet, trains alone for `critic_warmup_steps` (every other
@@ -23,16 +24,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flightstack.baseline import FlockingGains
+
 from .env import FOLLOWER, SwarmEnvCore
 from .eval import baseline_policy
 from .scenario import Scenario
 
 VALUE_PARAMETERS = ("mlp_extractor.value_net", "value_net")  # SB3 ActorCriticPolicy's critic-only parts
+# Teachers by name: the flocking baseline as every results table carries it, and the same flocking with
+# its leader-follower chain on (`FlockingGains.chain`: followers file through gaps by distance to the leader).
+TEACHERS = {"baseline": FlockingGains(), "chain": FlockingGains(chain=True)}
 
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    teacher: str | None = None  # "baseline" to warm-start from the flocking baseline; None: no pre-training
+    teacher: str | None = None  # a name of TEACHERS to warm-start from; None: no pre-training
     rounds: int = 4  # DAgger rounds; round r flies the teacher on a share 0.5**r of the ticks
     steps_per_round: int = 50_000  # follower decisions collected per scenario per round
     epochs: int = 6  # passes over the aggregate dataset after each round
@@ -40,6 +46,8 @@ class PretrainConfig:
     learning_rate: float = 1e-3
     log_std: float = -1.2  # the Gaussian's log standard deviation PPO starts from (std 0.30)
     critic_warmup_steps: int = 0  # PPO steps that train only the critic
+    teacher_weight: float = 0.0  # during PPO: after each update, pull the actor towards the teacher this much
+    teacher_decay_steps: int = 0  # the pull falls linearly to zero over these PPO steps (0: it stays constant)
 
 
 def _actor_parameters(policy) -> list:
@@ -99,13 +107,13 @@ def pretrain(policy, config: PretrainConfig, scenarios: list[Scenario], areas: i
     """DAgger from the baseline on every scenario in `scenarios`; returns a summary for the run directory."""
     import torch
 
-    if config.teacher != "baseline":
-        raise ValueError(f"unknown teacher {config.teacher!r}: only 'baseline' is implemented")
+    if config.teacher not in TEACHERS:
+        raise ValueError(f"unknown teacher {config.teacher!r}: choose one of {sorted(TEACHERS)}")
     progress = progress or sys.stderr
     rng = np.random.default_rng(seed)
     optimizer = torch.optim.Adam(_actor_parameters(policy), lr=config.learning_rate)
     cores = [SwarmEnvCore(sc, seed=seed + 7919 * i, auto_reset=True, areas=areas) for i, sc in enumerate(scenarios)]
-    teachers = [baseline_policy(core) for core in cores]
+    teachers = [baseline_policy(core, TEACHERS[config.teacher]) for core in cores]
 
     def student(obs: np.ndarray) -> np.ndarray:
         return policy.predict(obs.astype(np.float32), deterministic=False)[0]
@@ -145,4 +153,45 @@ def pretrain(policy, config: PretrainConfig, scenarios: list[Scenario], areas: i
     }
 
 
-__all__ = ["PretrainConfig", "freeze_all_but_critic", "pretrain"]
+class TeacherPull:
+    """A DAgger term inside PPO: after every PPO update, the followers' observations of the rollout just
+    flown are labelled by the teacher and the actor takes one least-squares pass towards those labels,
+    scaled by a weight that decays over training. PPO fine-tuning alone drifts away from the imitated
+    behaviour before it finds a better one (the swarm-ppo-v1 card); the pull keeps the policy near the
+    teacher where the reward has nothing better to say, and lets go as it decays."""
+
+    def __init__(self, policy, config: PretrainConfig, core: SwarmEnvCore, seed: int) -> None:
+        import torch
+
+        if config.teacher not in TEACHERS:
+            raise ValueError(f"unknown teacher {config.teacher!r}: choose one of {sorted(TEACHERS)}")
+        self.policy, self.config = policy, config
+        self.teacher = baseline_policy(core, TEACHERS[config.teacher])
+        self.follower = core.obs_spec.slices()["role"].start  # role block: (follower, leader) one-hot
+        self.optimizer = torch.optim.Adam(_actor_parameters(policy), lr=config.learning_rate)
+        self.rng = np.random.default_rng(seed)
+
+    def weight(self, steps: int) -> float:
+        cfg = self.config
+        if cfg.teacher_decay_steps <= 0:
+            return cfg.teacher_weight
+        return cfg.teacher_weight * max(0.0, 1.0 - steps / cfg.teacher_decay_steps)
+
+    def step(self, observations: np.ndarray, steps: int) -> float | None:
+        """One weighted pass over the followers among `observations` (any leading shape); the action MSE
+        before it, or None when the weight has decayed to zero or no follower was flown."""
+        weight = self.weight(steps)
+        obs = np.asarray(observations, dtype=np.float32).reshape(-1, observations.shape[-1])
+        obs = obs[obs[:, self.follower] > 0.5]
+        if weight <= 0.0 or len(obs) == 0:
+            return None
+        labels = self.teacher(obs)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.config.learning_rate * weight
+        self.policy.set_training_mode(True)
+        losses = _fit(self.policy, self.optimizer, obs, labels, 1, self.config.batch_size, self.rng)
+        self.policy.set_training_mode(False)
+        return losses[0]
+
+
+__all__ = ["TEACHERS", "PretrainConfig", "TeacherPull", "freeze_all_but_critic", "pretrain"]

@@ -26,7 +26,7 @@ from flightstack.config import ConfigError, Section, apply_overrides, load_yaml_
 
 from .curriculum import Phase, load_curriculum
 from .eval import run_episodes, summarise
-from .imitation import PretrainConfig, freeze_all_but_critic, pretrain
+from .imitation import TEACHERS, PretrainConfig, TeacherPull, freeze_all_but_critic, pretrain
 from .scenario import load_scenario
 
 
@@ -106,7 +106,7 @@ def load_train_config(path: str | Path, **overrides) -> TrainConfig:
     pol_s.finish()
     pre_s = top.section("pretrain", {})
     pre = PretrainConfig(
-        teacher=pre_s.string("teacher", "none", choices=("none", "baseline")),
+        teacher=pre_s.string("teacher", "none", choices=("none", *TEACHERS)),
         rounds=pre_s.number("rounds", 4, lo=1, hi=20, integer=True),
         steps_per_round=pre_s.number("steps_per_round", 50_000, lo=100, integer=True),
         epochs=pre_s.number("epochs", 6, lo=1, integer=True),
@@ -114,6 +114,8 @@ def load_train_config(path: str | Path, **overrides) -> TrainConfig:
         learning_rate=pre_s.number("learning_rate", 1e-3, lo=0, lo_open=True),
         log_std=pre_s.number("log_std", -1.2, lo=-5, hi=1),
         critic_warmup_steps=pre_s.number("critic_warmup_steps", 0, lo=0, integer=True),
+        teacher_weight=pre_s.number("teacher_weight", 0.0, lo=0, hi=1),
+        teacher_decay_steps=pre_s.number("teacher_decay_steps", 0, lo=0, integer=True),
     )
     pre_s.finish()
     if pre.teacher == "none":
@@ -266,8 +268,13 @@ def _make_callback_class():
             self.component_count = 0
             self.pending_switch = False
             self.critic_warmup = state["steps"] < config.pretrain.critic_warmup_steps
+            self.pull = None
+            self.flown: np.ndarray | None = None  # the last rollout's observations, for the teacher's pull
 
         def _on_training_start(self) -> None:
+            pre = self.config.pretrain
+            if pre.teacher is not None and pre.teacher_weight > 0:
+                self.pull = TeacherPull(self.model.policy, pre, self.env.core, self.config.seed)
             if self.critic_warmup:
                 freeze_all_but_critic(self.model.policy, True)
                 steps = self.config.pretrain.critic_warmup_steps
@@ -376,12 +383,25 @@ def _make_callback_class():
                 self.pending_switch = True  # at the end of this rollout: SB3 is still stepping the old env
             return False
 
+        def _on_rollout_start(self) -> None:
+            """After each PPO update (and before the next rollout): the teacher's pull, if configured."""
+            if self.pull is None or self.flown is None or self.critic_warmup:
+                return
+            mse = self.pull.step(self.flown, self.num_timesteps)
+            self.flown = None
+            if mse is not None:
+                self.logger.record("train/teacher_mse", mse)
+                self.logger.record("train/teacher_weight", self.pull.weight(self.num_timesteps))
+
         def _on_rollout_end(self) -> None:
+            if self.pull is not None:
+                self.flown = self.model.rollout_buffer.observations.copy()
             if self.critic_warmup and self.num_timesteps >= self.config.pretrain.critic_warmup_steps:
                 self.critic_warmup = False
                 freeze_all_but_critic(self.model.policy, False)
                 print(f"[train {self.config.name}] critic warm-up over at {self.num_timesteps:,} steps: "
                       "the whole policy trains", file=self.progress, flush=True)  # fmt: skip
+                self._evaluate_and_maybe_promote(self.num_timesteps)  # the imitated policy is a candidate too
             if self.pending_switch:
                 self.pending_switch = False
                 name = self.phases[self.state["phase"]].name

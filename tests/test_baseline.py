@@ -17,7 +17,7 @@ ZONES = ZoneRadii(too_close_m=0.15, good_inner_m=0.3, good_outer_m=0.6, sense_m=
 SPEC = ObservationSpec(neighbour_slots=3, rays=8, slot_policy="random-slots", sense_m=ZONES.sense_m)
 ACTION = ActionSpec()
 # The hand-computed numbers below use these gains; the rendezvous term is tested on its own.
-GAINS = FlockingGains(obstacle_gain_m_s=0.4, obstacle_margin_m=0.3, rendezvous_gain_per_s=0.0)
+GAINS = FlockingGains(obstacle_gain_m_s=0.4, obstacle_margin_m=0.3, rendezvous_gain_per_s=0.0, search_speed_m_s=0.0)
 BASELINE = FlockingBaseline.from_zones(SPEC, ACTION, ZONES, GAINS)
 FAR_FENCE = (-50.0, 50.0, -50.0, 50.0)  # geofence sides farther than sensing: boundary reads 1
 
