@@ -107,6 +107,8 @@ class FlockingGains:
     to its predecessor, the nearest neighbour closer to the leader than itself, instead of to the leader,
     and yields to every neighbour closer to the leader, so the swarm files through a gap in the order of
     its distance to the leader instead of arriving side by side."""
+    cautious_share: float = 1.0
+    """With `chain`: the share of the speed limit left at contact with an obstacle (1: no slowing)."""
     speed_limit_m_s: float = 0.8
     """Horizontal speed limit of the setpoint (further limited by the action's maximum speed): leaves a
     follower 0.3 m/s to catch up with a 0.5 m/s leader."""
@@ -184,7 +186,7 @@ class FlockingBaseline:
             + self._rendezvous(blocks)
         )
         steer = self._yield(blocks, steer)
-        return self._to_action(self._slide(blocks, steer) + separation + self._obstacles(blocks))
+        return self._to_action(self._slide(blocks, steer) + separation + self._obstacles(blocks), self._caution(blocks))
 
     def _neighbours(self, blocks: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Filled-slot mask (M, K), and relative positions (M, K, dims) m and velocities m/s, zero in
@@ -342,9 +344,18 @@ class FlockingBaseline:
             return horizontal
         return np.concatenate([horizontal, np.zeros_like(horizontal[:, :1])], axis=1)
 
-    def _to_action(self, velocity: np.ndarray) -> np.ndarray:
+    def _caution(self, blocks: dict[str, np.ndarray]) -> np.ndarray:
+        """(M, 1) share of the speed limit allowed: with `chain`, falling with the nearest ray inside the
+        obstacle margin to `cautious_share` at contact (slow near walls, where crowding turns into crashes)."""
+        share = self.gains.cautious_share
+        if not self.gains.chain or share >= 1.0 or self.obs_spec.rays == 0:
+            return np.ones((len(blocks["rays"]), 1))
+        nearest = (blocks["rays"] * self.obs_spec.ray_range_m).min(axis=-1, keepdims=True)
+        return share + (1.0 - share) * np.clip(nearest / self.gains.obstacle_margin_m, 0.0, 1.0)
+
+    def _to_action(self, velocity: np.ndarray, caution: np.ndarray) -> np.ndarray:
         spec = self.action_spec
-        limit = min(self.gains.speed_limit_m_s, spec.max_speed_xy_m_s)
+        limit = min(self.gains.speed_limit_m_s, spec.max_speed_xy_m_s) * caution
         speed = np.linalg.norm(velocity[:, :2], axis=1, keepdims=True)
         horizontal = velocity[:, :2] * np.minimum(1.0, limit / np.maximum(speed, 1e-12))
         action = horizontal / spec.max_speed_xy_m_s

@@ -1,7 +1,8 @@
 """Curriculum files: the training phases (each a scenario) and the metric thresholds that promote.
 
 A threshold on a metric that should be small (collisions, losses, times) is an upper bound, any other is
-a lower bound; both are compared with the mean over the evaluation episodes of the phase.
+a lower bound; both are compared with the mean over the evaluation episodes of the phase. A phase may
+`set` scenario keys (dotted, as `--set` does), for example a swarm size.
 """
 
 from __future__ import annotations
@@ -74,8 +75,11 @@ def load_curriculum(name_or_path: str | Path = "default") -> Curriculum:
     phases = []
     for s in top.sections("phases"):
         scenario_name = s.string("scenario")
+        overrides = s.raw("set", {})
+        if not isinstance(overrides, dict) or not all(isinstance(key, str) for key in overrides):
+            raise s.error("set", f"must map dotted scenario keys to values, got {overrides!r}")
         try:
-            scenario = load_scenario(scenario_name)
+            scenario = load_scenario(scenario_name, **overrides)
         except ConfigError as exc:
             raise ConfigError(path, s.key("scenario"), f"scenario {scenario_name!r} does not load: {exc}") from exc
         thresholds = s.section("promote_when")

@@ -33,7 +33,8 @@ from .scenario import Scenario
 VALUE_PARAMETERS = ("mlp_extractor.value_net", "value_net")  # SB3 ActorCriticPolicy's critic-only parts
 # Teachers by name: the flocking baseline as every results table carries it, and the same flocking with
 # its leader-follower chain on (`FlockingGains.chain`: followers file through gaps by distance to the leader).
-TEACHERS = {"baseline": FlockingGains(), "chain": FlockingGains(chain=True)}
+# The chain teacher also slows down near walls (`cautious_share`), which halves the crashes at an alley's mouth.
+TEACHERS = {"baseline": FlockingGains(), "chain": FlockingGains(chain=True, cautious_share=0.3)}
 
 
 @dataclass(frozen=True)
