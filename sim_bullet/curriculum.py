@@ -79,9 +79,14 @@ def load_curriculum(name_or_path: str | Path = "default") -> Curriculum:
         if not isinstance(overrides, dict) or not all(isinstance(key, str) for key in overrides):
             raise s.error("set", f"must map dotted scenario keys to values, got {overrides!r}")
         try:
-            scenario = load_scenario(scenario_name, **overrides)
+            scenario = load_scenario(scenario_name)
         except ConfigError as exc:
             raise ConfigError(path, s.key("scenario"), f"scenario {scenario_name!r} does not load: {exc}") from exc
+        if overrides:
+            try:
+                scenario = load_scenario(scenario_name, **overrides)
+            except ConfigError as exc:
+                raise ConfigError(path, s.key("set"), f"scenario {scenario_name!r} refuses {overrides}: {exc}") from exc
         thresholds = s.section("promote_when")
         promote = {}
         for metric in list(thresholds.data):

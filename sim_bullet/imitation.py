@@ -179,8 +179,8 @@ class TeacherPull:
         return cfg.teacher_weight * max(0.0, 1.0 - steps / cfg.teacher_decay_steps)
 
     def step(self, observations: np.ndarray, steps: int) -> float | None:
-        """One weighted pass over the followers among `observations` (any leading shape); the action MSE
-        before it, or None when the weight has decayed to zero or no follower was flown."""
+        """One weighted pass over the followers among `observations` (any leading shape); the mean action
+        MSE of its batches, or None when the weight has decayed to zero or no follower was flown."""
         weight = self.weight(steps)
         obs = np.asarray(observations, dtype=np.float32).reshape(-1, observations.shape[-1])
         obs = obs[obs[:, self.follower] > 0.5]

@@ -311,3 +311,71 @@ def test_a_drone_slows_down_for_a_neighbour_ahead_and_not_for_one_beside() -> No
     beside = 0.3 * np.array([np.cos(np.pi / 3), np.sin(np.pi / 3)])
     obs, _ = observe([[0.0, 0.0], beside, [3.0, 0.0]], **leader)
     np.testing.assert_allclose(BASELINE(obs)[0], no_yield(obs)[0], atol=1e-6)
+
+
+SEARCH = FlockingBaseline.from_zones(SPEC, ACTION, ZONES, FlockingGains(**{**vars(GAINS), "search_speed_m_s": 0.6}))
+ARENA = (-3.0, 3.0, -3.0, 3.0)  # 6 m square: its middle (2 m square) reads every side saturated
+
+
+def world_velocity(baseline: FlockingBaseline, obs: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    return action_to_velocity(ACTION, baseline(obs), yaw)[:, :2]
+
+
+def test_a_drone_that_senses_nobody_leaves_the_middle_east_and_circles_counter_clockwise() -> None:
+    yaw = 0.7  # world axes, whatever the heading
+    obs, yaws = observe([[0.3, -0.2]], yaw=yaw, geofence=ARENA)
+    np.testing.assert_allclose(world_velocity(SEARCH, obs, yaws)[0], [0.6, 0.0], atol=1e-5)
+    obs, yaws = observe([[1.8, 0.0]], yaw=yaw, geofence=ARENA)  # on the ring, 1.2 m inside the east side
+    np.testing.assert_allclose(world_velocity(SEARCH, obs, yaws)[0], [0.0, 0.6], atol=1e-5)
+    obs, yaws = observe([[0.0, -1.8]], yaw=yaw, geofence=ARENA)  # south side: counter-clockwise is east
+    np.testing.assert_allclose(world_velocity(SEARCH, obs, yaws)[0], [0.6, 0.0], atol=1e-5)
+    obs, yaws = observe([[1.4, 0.0]], yaw=yaw, geofence=ARENA)  # 0.4 m inside the ring: outwards a third
+    direction = np.array([0.4 / 1.2, 1.0])
+    np.testing.assert_allclose(
+        world_velocity(SEARCH, obs, yaws)[0], 0.6 * direction / np.linalg.norm(direction), atol=1e-5
+    )
+    obs, yaws = observe([[-2.4, 0.0]], yaw=yaw, geofence=ARENA)  # 0.6 m from the west side: back in, south
+    direction = np.array([0.5, -1.0])
+    np.testing.assert_allclose(
+        world_velocity(SEARCH, obs, yaws)[0], 0.6 * direction / np.linalg.norm(direction), atol=1e-5
+    )
+
+
+def test_a_drone_with_a_neighbour_or_a_leader_does_not_search() -> None:
+    still = FlockingBaseline.from_zones(SPEC, ACTION, ZONES, GAINS)
+    obs, _ = observe([[1.8, 0.0], [1.8, 0.45]], geofence=ARENA)
+    np.testing.assert_allclose(SEARCH(obs), still(obs), atol=1e-6)
+    obs, _ = observe([[1.8, 0.0], [1.8, 0.45]], leader=1, waypoint=(1.8, 0.45, 1.0), geofence=ARENA)
+    np.testing.assert_allclose(SEARCH(obs), still(obs), atol=1e-6)
+
+
+CHAIN_GAINS = FlockingGains(**{**vars(GAINS), "cohesion_gain_per_s": 0.0, "alignment_gain": 0.0, "chain": True})
+
+
+def test_a_chain_follower_is_pulled_to_its_predecessor_not_to_the_leader() -> None:
+    # Leader 3 m east (its waypoint where it is: no feed-forward). Neighbour 1 (1, 1) is closer to the leader
+    # than drone 0, neighbour 2 (-1, 0) is not: drone 0 follows neighbour 1 to the desired spacing, with
+    # 0.8 /s * (sqrt(2) - 0.45) m, not the leader (which the plain baseline chases at the speed limit).
+    chain = FlockingBaseline.from_zones(SPEC, ACTION, ZONES, CHAIN_GAINS)
+    obs, _ = observe([[0.0, 0.0], [1.0, 1.0], [-1.0, 0.0], [3.0, 0.0]], leader=3, waypoint=(3.0, 0.0, 1.0))
+    expected = 0.8 * (np.sqrt(2.0) - 0.45) * np.array([1.0, 1.0]) / np.sqrt(2.0)
+    np.testing.assert_allclose(chain(obs)[0], expected, atol=1e-5)
+    plain = FlockingBaseline.from_zones(SPEC, ACTION, ZONES, FlockingGains(**{**vars(CHAIN_GAINS), "chain": False}))
+    np.testing.assert_allclose(plain(obs)[0], [0.8, 0.0], atol=1e-5)
+    # The first of the file (nobody between it and the leader) follows the leader itself.
+    np.testing.assert_allclose(chain(obs)[1], plain(obs)[1], atol=1e-6)
+
+
+def test_a_chain_follower_slows_down_near_a_wall() -> None:
+    # Pulled along a wall 0.15 m to its north (half the 0.3 m margin): with a share 0.3 left at contact the
+    # speed limit is 0.8 * (0.3 + 0.7 * 0.5) m/s; the plain baseline keeps 0.8.
+    rays = np.full((2, SPEC.rays), np.inf)
+    rays[0, 2] = 0.15  # ray 2 of 8 points north (heading frame, yaw 0)
+    positions, leader = [[0.0, 0.0], [3.0, 0.0]], dict(leader=1, waypoint=(3.0, 0.0, 1.0))
+    obs, _ = observe(positions, rays_m=rays, **leader)
+    cautious = FlockingBaseline.from_zones(
+        SPEC, ACTION, ZONES, FlockingGains(**{**vars(CHAIN_GAINS), "cautious_share": 0.3})
+    )
+    speed = np.linalg.norm(cautious(obs)[0])
+    assert speed == pytest.approx(0.8 * (0.3 + 0.7 * 0.5), abs=1e-5)
+    assert np.linalg.norm(BASELINE(obs)[0]) == pytest.approx(0.8, abs=1e-5)

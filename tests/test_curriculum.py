@@ -100,6 +100,9 @@ BAD_CURRICULA = {
         "phases[4].promote_when.mission_completed",
     ),
     "unknown top-level key": (lambda d: d.update(phase=[]), "phase"),
+    "set not a mapping": (lambda d: d["phases"][0].update(set=["swarm.drones", 3]), "phases[0].set"),
+    "set of an unknown key": (lambda d: d["phases"][0].update(set={"swarm.drone": 3}), "phases[0].set"),
+    "set of a bad value": (lambda d: d["phases"][0].update(set={"swarm.drones": 0}), "phases[0].set"),
 }
 
 
@@ -119,3 +122,17 @@ def test_an_unknown_scenario_says_which_scenario(tmp_path: Path) -> None:
     data["phases"][0]["scenario"] = "obstacle_course"
     with pytest.raises(ConfigError, match="obstacle_course"):
         load_curriculum(write(tmp_path, data))
+
+
+def test_a_phase_may_set_scenario_keys() -> None:
+    """The swarm_sizes curriculum trains formation with 3, 6 and 12 drones, all with 5 neighbour slots (one
+    observation spec, as mixed training needs)."""
+    phases = {p.name: p.scenario for p in load_curriculum("swarm_sizes").phases}
+    assert {name: sc.swarm.drones for name, sc in phases.items() if name.startswith("formation")} == {
+        "formation": 6, "formation_3": 3, "formation_12": 12,
+    }  # fmt: skip
+    cores = [SwarmEnvCore(sc, seed=0, areas=1) for sc in phases.values()]
+    specs = {core.obs_spec.spec_id for core in cores}
+    for core in cores:
+        core.close()
+    assert len(specs) == 1, specs

@@ -17,11 +17,11 @@ from stable_baselines3 import PPO
 from flightstack.config import ConfigError
 from sim_bullet.env import FOLLOWER, SwarmEnvCore
 from sim_bullet.eval import baseline_policy
-from sim_bullet.imitation import PretrainConfig, freeze_all_but_critic, pretrain
+from sim_bullet.imitation import PretrainConfig, TeacherPull, freeze_all_but_critic, pretrain
 from sim_bullet.scenario import load_scenario
 from sim_bullet.train import load_train_config, train
 from sim_bullet.vec_env import SwarmVecEnv
-from tests.test_train import ROLLOUT, tiny_config, tiny_scenario, write_yaml
+from tests.test_train import ROLLOUT, read_lines, scalar_tags, tiny_config, tiny_scenario, write_yaml
 
 
 def held_out(scenario, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -80,21 +80,52 @@ def test_the_critic_warm_up_leaves_the_actor_untouched(scenario) -> None:
     env.close()
 
 
+def test_the_teacher_pull_moves_the_actor_towards_the_teacher_and_lets_go_as_it_decays(scenario) -> None:
+    torch.manual_seed(1)
+    env = SwarmVecEnv(scenario, seed=5, areas=2)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, device="cpu", policy_kwargs={"net_arch": [64, 64]})
+    core = SwarmEnvCore(scenario, seed=6, areas=1)
+    config = PretrainConfig(teacher="baseline", batch_size=256, teacher_weight=1.0, teacher_decay_steps=1000)
+    pull = TeacherPull(model.policy, config, core, seed=0)
+    obs, labels = held_out(scenario, seed=999)
+    before = mean_error(model, obs, labels)
+    losses = [pull.step(obs, steps=0) for _ in range(15)]
+    assert mean_error(model, obs, labels) < 0.3 * before, (before, losses)
+    assert losses[-1] < 0.5 * losses[0] <= before  # each pass reports its batches' mean action MSE
+    assert pull.weight(0) == 1.0 and pull.weight(500) == pytest.approx(0.5) and pull.weight(5000) == 0.0
+    frozen = {name: p.detach().clone() for name, p in model.policy.named_parameters()}
+    assert pull.step(obs, steps=1000) is None  # decayed: nothing moves
+    leaders = obs.copy()
+    leaders[:, core.obs_spec.slices()["role"]] = [0.0, 1.0]
+    assert TeacherPull(model.policy, config, core, seed=0).step(leaders, steps=0) is None  # leaders fly scripted
+    assert all(torch.equal(p, frozen[name]) for name, p in model.policy.named_parameters())
+    core.close()
+    env.close()
+
+
 def test_a_warm_started_run_records_its_pretraining(tmp_path: Path) -> None:
     data = tiny_config(
         tmp_path,
         total_steps=3 * ROLLOUT,
-        pretrain={"teacher": "baseline", "rounds": 1, "steps_per_round": 500, "critic_warmup_steps": ROLLOUT},
-    )
+        pretrain={
+            "teacher": "chain", "rounds": 1, "steps_per_round": 500, "critic_warmup_steps": ROLLOUT,
+            "teacher_weight": 0.5,
+        },
+        eval={"every_steps": 10 * ROLLOUT, "episodes": 2},
+    )  # fmt: skip
     progress = io.StringIO()
     run = train(load_train_config(write_yaml(tmp_path / "train.yaml", data)), tmp_path / "run", progress=progress)
     summary = json.loads((run / "pretrain.json").read_text())
-    assert summary["teacher"] == "baseline" and summary["rounds"][0]["dataset"] >= 500
+    assert summary["teacher"] == "chain" and summary["rounds"][0]["dataset"] >= 500
     assert (run / "checkpoints" / "pretrained.zip").exists()
     text = progress.getvalue()
     assert "critic warm-up: only the value function trains" in text
     assert "critic warm-up over at" in text
     assert json.loads((run / "config.json").read_text())["pretrain"]["critic_warmup_steps"] == ROLLOUT
+    # The imitated policy is evaluated as the warm-up ends (the periodic evaluation is not due yet), and
+    # the teacher's pull ran in the PPO updates after it.
+    assert [entry["steps"] for entry in read_lines(run / "evals.jsonl")] == [ROLLOUT]
+    assert {"train/teacher_mse", "train/teacher_weight"} <= scalar_tags(run)
 
 
 @pytest.mark.parametrize(
@@ -104,6 +135,7 @@ def test_a_warm_started_run_records_its_pretraining(tmp_path: Path) -> None:
         ({"teacher": "baseline", "rounds": 0}, "pretrain.rounds"),
         ({"teacher": "baseline", "log_std": 3}, "pretrain.log_std"),
         ({"teacher": "baseline", "warmup": 10}, "pretrain.warmup"),
+        ({"teacher": "chain", "teacher_weight": 2}, "pretrain.teacher_weight"),
     ],
 )
 def test_a_bad_pretrain_section_names_the_key(tmp_path: Path, pretrain_section: dict, key: str) -> None:
