@@ -25,7 +25,14 @@ the sum of
 - geofence repulsion from the four sides, in world axes, rotated into the heading frame;
 - for a follower that knows a leader: attraction to within a standoff distance of the leader, and a
   feed-forward velocity along the leader's course to its next waypoint, fading as the leader arrives;
+- without a leader: a pull towards the geofence's centre, or, for a drone that senses nobody, a search
+  (out of the arena's middle, then counter-clockwise on a ring inside the geofence, from where it senses
+  the middle: the boundary block saturates at the sensing radius, so the centre is unknown there);
 then limited to the speed limit and divided by the action's maximum speed.
+
+`FlockingGains.chain` (off here; the imitation teacher of `sim_bullet.imitation` turns it on) makes the
+leader-follower part a chain: each follower follows its predecessor, the nearest neighbour closer to the
+leader, yields to every neighbour closer to the leader, and slows down near walls.
 """
 
 from __future__ import annotations
