@@ -81,7 +81,11 @@ def evaluate_everywhere(policy: str, episodes: int, progress=None) -> dict[str, 
         scenario = load_scenario(name)
         episodes_run = run_episodes(scenario, policy_factory(policy), episodes, seed=EVAL_SEED, progress=progress)
         results[name] = summarise(episodes_run)
+    formation = load_scenario("formation")
     for drones in SWARM_SIZES:
+        if drones == formation.swarm.drones and (formation.observation.neighbour_slots or drones - 1) == 5:
+            results[f"formation, {drones} drones"] = results["formation"]  # the same scenario, the same seeds
+            continue
         scenario = load_scenario("formation", **{"swarm.drones": drones, "observation.neighbour_slots": 5})
         results[f"formation, {drones} drones"] = summarise(
             run_episodes(scenario, policy_factory(policy), episodes, seed=EVAL_SEED, progress=progress)
@@ -94,8 +98,12 @@ def _mean(results: dict, scenario: str, metric: str) -> float | None:
     return None if entry is None else entry["mean"]
 
 
-def target_checks(results: dict) -> list[tuple[str, bool]]:
-    """Issue 4's targets, each with whether the evaluation means meet it (a missing metric fails)."""
+BEATS_BASELINE = "narrow_alley: beats the baseline on alley passage and on intra-swarm and obstacle collisions"
+
+
+def target_checks(results: dict, baseline: dict | None = None) -> list[tuple[str, bool]]:
+    """Issue 4's targets, each with whether the evaluation means meet it (a missing metric fails); with the
+    baseline's results also the comparison with it (more passage, no more collisions of either kind)."""
 
     def at_least(scenario, metric, bound):
         value = _mean(results, scenario, metric)
@@ -128,6 +136,17 @@ def target_checks(results: dict) -> list[tuple[str, bool]]:
     for drones in SWARM_SIZES:
         name = f"formation, {drones} drones"
         checks.append((f"{name}: the formation target", formation_target(name)))
+    if baseline is not None:
+        passage = _mean(baseline, "narrow_alley", "alley_passage_fraction")
+        intra = _mean(baseline, "narrow_alley", "intra_swarm_collisions")
+        obstacle = _mean(baseline, "narrow_alley", "collisions.obstacle")
+        beats = (
+            None not in (passage, intra, obstacle)
+            and (_mean(results, "narrow_alley", "alley_passage_fraction") or 0.0) > passage
+        )
+        beats = beats and at_most("narrow_alley", "intra_swarm_collisions", intra)
+        beats = beats and at_most("narrow_alley", "collisions.obstacle", obstacle)
+        checks.append((BEATS_BASELINE, bool(beats)))
     return checks
 
 
@@ -163,17 +182,23 @@ def write_card(run_dir: Path, onnx_path: Path, out_dir: Path, episodes: int = 10
         for phase, entry in best.items()
     )
     best_lines = best_lines or "none"
-    checks = target_checks(policy_results)
+    checks = target_checks(policy_results, baseline_results)
     pretrain_line = ""
     if (run_dir / "pretrain.json").exists():
         pre = json.loads((run_dir / "pretrain.json").read_text())
         last = pre["rounds"][-1]
+        scenarios = ", ".join(dict.fromkeys(pre["scenarios"]))
         pretrain_line = (
-            f"\n- **Warm start**: DAgger from the {pre['teacher']} on {', '.join(pre['scenarios'])}: "
+            f"\n- **Warm start**: DAgger from the `{pre['teacher']}` teacher on {scenarios}: "
             f"{len(pre['rounds'])} rounds, {last['dataset']:,} labelled follower decisions, action MSE "
             f"{last['mse']:.4f}, {pre['wall_s'] / 60:.1f} min before PPO; then a critic-only warm-up of "
             f"{config['pretrain']['critic_warmup_steps']:,} steps"
         )
+        if config["pretrain"].get("teacher_weight", 0.0) > 0:
+            pretrain_line += (
+                f"; during PPO the teacher's pull (weight {config['pretrain']['teacher_weight']}, decaying to "
+                f"zero over {config['pretrain']['teacher_decay_steps']:,} steps)"
+            )
     if config.get("mixed"):
         curriculum_line = "every scenario of the curriculum at once (`mixed: true`), areas of each side by side"
     else:

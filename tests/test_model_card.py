@@ -53,6 +53,13 @@ def test_targets_are_checked_against_the_evaluation_means() -> None:
     assert met["formation: success >= 95 %, zero intra-swarm collisions"]
     assert all(value for label, value in met.items() if "12 drones" not in label)
     assert not met["formation, 12 drones: the formation target"]  # one collision in 100 episodes fails it
+    from sim_bullet.model_card import BEATS_BASELINE
+
+    assert BEATS_BASELINE not in met  # no baseline given: no comparison
+    alley = {"alley_passage_fraction": 0.4, "intra_swarm_collisions": 1.2, "collisions.obstacle": 0.6}
+    assert dict(target_checks(results, {"narrow_alley": row(**alley)}))[BEATS_BASELINE]
+    for metric, value in (("alley_passage_fraction", 0.95), ("collisions.obstacle", 0.01)):
+        assert not dict(target_checks(results, {"narrow_alley": row(**{**alley, metric: value})}))[BEATS_BASELINE]
     results["narrow_alley"] = row(alley_passage_fraction=0.93, intra_swarm_collisions=0.0)  # metric missing
     assert not dict(target_checks(results))[
         "narrow_alley: >= 90 % through, no intra-swarm collision, obstacle collisions <= 2 % of drones"
