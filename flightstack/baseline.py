@@ -32,7 +32,8 @@ then limited to the speed limit and divided by the action's maximum speed.
 
 `FlockingGains.chain` (off here; the imitation teacher of `sim_bullet.imitation` turns it on) makes the
 leader-follower part a chain: each follower follows its predecessor, the nearest neighbour closer to the
-leader, yields to every neighbour closer to the leader, and slows down near walls.
+leader, yields to every neighbour closer to the leader, does not overtake the leader near obstacles, and
+slows down near walls.
 """
 
 from __future__ import annotations
@@ -113,7 +114,8 @@ class FlockingGains:
     """Leader-follower chain (off in the baseline; the imitation teacher's option): a follower is pulled
     to its predecessor, the nearest neighbour closer to the leader than itself, instead of to the leader,
     and yields to every neighbour closer to the leader, so the swarm files through a gap in the order of
-    its distance to the leader instead of arriving side by side."""
+    its distance to the leader instead of arriving side by side; near obstacles a follower also stays
+    behind the leader along its course (one that overtook it at a gap would enter first and hold it up)."""
     cautious_share: float = 1.0
     """With `chain`: the share of the speed limit left at contact with an obstacle (1: no slowing)."""
     speed_limit_m_s: float = 0.8
@@ -193,6 +195,8 @@ class FlockingBaseline:
             + self._rendezvous(blocks)
         )
         steer = self._yield(blocks, steer)
+        if self.gains.chain:
+            steer = self._behind_leader(blocks, steer)
         return self._to_action(self._slide(blocks, steer) + separation + self._obstacles(blocks), self._caution(blocks))
 
     def _neighbours(self, blocks: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -258,6 +262,26 @@ class FlockingBaseline:
         room = np.clip((distance - self.too_close_m) / (yield_m - self.too_close_m), 0.0, 1.0)
         factor = np.where(ahead, room, 1.0).min(axis=1, initial=1.0)
         return velocity * factor[:, None]
+
+    def _behind_leader(self, blocks: dict[str, np.ndarray], velocity: np.ndarray) -> np.ndarray:
+        """velocity less its component along the leader's course (leader to waypoint) as a follower comes
+        level with the leader: all of it level or ahead, none a desired spacing behind. A follower that
+        overtook the leader at a gap would enter first and hold the leader up in it."""
+        sense_m = self.obs_spec.sense_m
+        to_leader = blocks["leader_vector"] * sense_m
+        course = blocks["waypoint_vector"] * sense_m - to_leader
+        length = np.linalg.norm(course[:, :2], axis=-1, keepdims=True)
+        heading = course[:, :2] / np.maximum(length, 1e-9)
+        follows = (blocks["leader_known"] > 0.5) & (blocks["role"][..., 0] > 0.5)
+        along = -np.einsum("md,md->m", to_leader[:, :2], heading)  # < 0: behind the leader
+        held = np.clip(1.0 + along / self.desired_spacing_m, 0.0, 1.0)
+        held *= np.clip(length[:, 0] / self.gains.waypoint_fade_m, 0.0, 1.0) * follows
+        if self.obs_spec.rays:  # only near obstacles (fully within the margin, not at all at twice it)
+            nearest = (blocks["rays"] * self.obs_spec.ray_range_m).min(axis=-1)
+            held *= np.clip(2.0 - nearest / self.gains.obstacle_margin_m, 0.0, 1.0)
+        forward = np.maximum(np.einsum("md,md->m", velocity[:, :2], heading), 0.0)
+        horizontal = velocity[:, :2] - (held * forward)[:, None] * heading
+        return np.concatenate([horizontal, velocity[:, 2:]], axis=1)
 
     def _slide(self, blocks: dict[str, np.ndarray], velocity: np.ndarray) -> np.ndarray:
         """velocity less its components towards close rays, each weighted by the ray's closeness."""

@@ -27,8 +27,9 @@ Zenoh sessions.
   Two schedules: "independent" (ticks evenly spread over the period, as drones without a common clock
   are; a state waits for its reader's next tick, on average half a period, so the age is bounded below by
   the phase difference whatever the transport does) and "aligned" (every drone ticks on one grid of the
-  shared clock, publishes at the tick's start and uses its neighbours' states `ALIGNED_USE_OFFSET_S`
-  later: `LoopConfig(tick_grid=True)` for DroneLoops). Each spawned process freezes its start-up objects
+  shared clock, publishes at the tick's start and uses its neighbours' states as soon as every live
+  neighbour's state of the tick is in, at the latest `ALIGNED_USE_OFFSET_S` later:
+  `LoopConfig(tick_grid=True)` for DroneLoops). Each spawned process freezes its start-up objects
   out of the garbage collector (`gc.freeze()`) and switches the collector off while its loops run.
 
 In one process, everything shares one interpreter and one GIL: the numbers include the other drones'
@@ -463,8 +464,10 @@ async def link_drone(
         link.publish(PeerState(index, time.monotonic(), seq, position, velocity))
         seq += 1
         published = time.monotonic()
-        if use_offset_s > 0.0:
-            await _sleep_until(deadline + use_offset_s)
+        if use_offset_s > 0.0:  # as DroneLoop's aligned ticks: until this tick's states are in, at most the offset
+            tick, silent = deadline - 1e-9, deadline - 2.0 * period
+            while link.awaited_peers(tick, silent) and time.monotonic() < deadline + use_offset_s:
+                await asyncio.sleep(0.0002)
         use_s = time.monotonic()
         for peer_id, (state, arrived_s) in link.peers().items():
             if recording and use_s - state.stamp_s <= timeout_s:
@@ -587,7 +590,8 @@ def _bench_drone_loop(
 ):
     """`flightstack.loop.DroneLoop` for drone `index` with its own policy, estimators, safety monitor, bench
     vehicle and recording peer link, on the wall clock; aligned: on the clock's tick grid, neighbours read
-    `ALIGNED_USE_OFFSET_S` after the deadline. (loop, its RecordingPeers)."""
+    once the tick's states are in, at the latest `ALIGNED_USE_OFFSET_S` after the deadline. (loop, its
+    RecordingPeers)."""
     from .loop import DroneLoop, LoopConfig
     from .safety import Geofence, SafetyConfig, SafetyMonitor
 

@@ -32,8 +32,9 @@ so every drone on a common clock (the same host's monotonic clock, or synchronis
 same instants without a message between them. A tick then publishes first: right after the own-state
 estimator, the drone's state at the tick's time goes out (its role and health as the previous tick left
 them), and the neighbours are read `read_offset_s` after the deadline, by when the other drones' states of
-the same tick have arrived. A neighbour's state is then a few milliseconds old when used, instead of half a
-period on average (up to a whole one) with independent tick phases.
+the same tick have arrived, or earlier, as soon as every live neighbour's state of this tick is in. A
+neighbour's state is then a few milliseconds old when used, instead of half a period on average (up to a
+whole one) with independent tick phases.
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ HEALTH_OF_STATE = {
     SafetyState.LAND_NOW: "failsafe",
 }
 _EPS_S = 1e-9
+PEER_POLL_S = 0.0002  # how often a wait for peers' states looks again
 
 
 class Policy(Protocol):
@@ -119,8 +121,9 @@ class LoopConfig:
     at the start of the tick, neighbours read `read_offset_s` later. False: deadlines from the run's start,
     own state published at the end of the tick. Not with lockstep (peer_sync_timeout_s > 0)."""
     read_offset_s: float = 0.005
-    """tick_grid only: how long after the deadline the neighbours are read. Assumption: room for every
-    drone's wake-up and estimator (well under 1 ms each) and the loopback or radio transport."""
+    """tick_grid only: how long after the deadline the neighbours are read at the latest (earlier once every
+    live neighbour's state of the tick has arrived). Assumption: room for every drone's wake-up and
+    estimator (well under 1 ms each) and the loopback or radio transport."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.drone_id < self.swarm_size:
@@ -332,7 +335,7 @@ class DroneLoop:
         if cfg.tick_grid:  # publish first, then give the other drones' states of this tick time to arrive
             self._publish(now, self.estimator.position, self.estimator.velocity, self.safety.state)
             waiting = time.perf_counter()
-            await self.clock.sleep_until(deadline_s + cfg.read_offset_s)
+            await self._await_tick_states(deadline_s)
             waited_s = time.perf_counter() - waiting
         positions, velocities, present, heard, claims = self._neighbours(now)
         self._lead(now, dt, positions, present, heard, claims)
@@ -438,7 +441,18 @@ class DroneLoop:
             if time.monotonic() > deadline:
                 self.stats.sync_timeouts += 1
                 return
-            await asyncio.sleep(0.0002)
+            await asyncio.sleep(PEER_POLL_S)
+
+    async def _await_tick_states(self, deadline_s: float) -> None:
+        """Aligned ticks: until every live neighbour still publishing has sent its state of this tick, at
+        most until `read_offset_s` after the deadline (a neighbour silent for two periods is not awaited)."""
+        latest_s = deadline_s + self.config.read_offset_s
+        tick_s, silent_s = deadline_s - _EPS_S, deadline_s - 2.0 * self.period_s
+        while self.peers.awaited_peers(tick_s, silent_s):
+            now = self.clock.now()
+            if now >= latest_s:
+                return
+            await self.clock.sleep_until(min(latest_s, now + PEER_POLL_S))
 
     def _estimate(self, telemetry, now: float) -> float:
         """Own state to now from the telemetry; returns the time since the last tick."""

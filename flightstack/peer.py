@@ -29,7 +29,7 @@ import re
 import struct
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, TypeVar
@@ -307,6 +307,15 @@ def _bounded(call: Callable[[], _T], timeout_s: float, what: str) -> _T:
     return value
 
 
+def awaited_peers(
+    latest: dict[int, tuple[PeerState, float]], alive: Iterable[int], tick_s: float, silent_before_s: float
+) -> list[int]:
+    """Aligned ticks: the alive peers still publishing (newest state stamped at or after `silent_before_s`)
+    whose state of the tick at `tick_s` (stamped at or after it) has not arrived yet. A peer alive but never
+    heard, or silent since before `silent_before_s`, is not awaited."""
+    return [i for i in alive if i in latest and silent_before_s <= latest[i][0].stamp_s < tick_s]
+
+
 class PeerLink:
     """One drone's Zenoh session: publishes its own state, keeps the latest valid state of every peer.
 
@@ -406,6 +415,11 @@ class PeerLink:
         now = self._clock() if now_s is None else now_s
         with self._lock:
             return {i: s for i, (s, t) in self._latest.items() if now - t <= max_age_s}
+
+    def awaited_peers(self, tick_s: float, silent_before_s: float) -> list[int]:
+        """`awaited_peers` of this link's latest states and liveliness."""
+        with self._lock:
+            return awaited_peers(self._latest, self._alive, tick_s, silent_before_s)
 
     def alive_peers(self) -> frozenset[int]:
         """Peers whose liveliness token is present (this drone excluded)."""

@@ -33,8 +33,13 @@ from .scenario import Scenario
 VALUE_PARAMETERS = ("mlp_extractor.value_net", "value_net")  # SB3 ActorCriticPolicy's critic-only parts
 # Teachers by name: the flocking baseline as every results table carries it, and the same flocking with
 # its leader-follower chain on (`FlockingGains.chain`: followers file through gaps by distance to the leader).
-# The chain teacher also slows down near walls (`cautious_share`), which halves the crashes at an alley's mouth.
-TEACHERS = {"baseline": FlockingGains(), "chain": FlockingGains(chain=True, cautious_share=0.3)}
+# The chain teacher also slows down near walls (`cautious_share`), pushes away from them harder and yields
+# earlier; on 64 narrow_alley episodes (seeds from 1000003) it passed 0.95 of the drones with no crash,
+# where the chain alone passed 0.65 and crashed 18 % of the followers, and the baseline passes 0.39.
+TEACHERS = {
+    "baseline": FlockingGains(),
+    "chain": FlockingGains(chain=True, cautious_share=0.3, obstacle_gain_m_s=0.8, yield_m=0.7),
+}
 
 
 @dataclass(frozen=True)

@@ -17,8 +17,8 @@ import pytest
 from flightstack.action import ActionSpec, action_to_velocity
 from flightstack.flightlog import FlightLog, read_log
 from flightstack.guidance import GuidanceConfig
-from flightstack.loop import DroneLoop, LoopConfig, LoopStats, MissionConfig
-from flightstack.peer import PeerState
+from flightstack.loop import PEER_POLL_S, DroneLoop, LoopConfig, LoopStats, MissionConfig
+from flightstack.peer import PeerState, awaited_peers
 from flightstack.safety import Geofence, SafetyConfig, SafetyMonitor
 from flightstack.vehicle import HOVER, LAND, Setpoint, SetpointKind, Telemetry, VehicleError
 
@@ -115,6 +115,9 @@ class FakePeers:
 
     def alive_peers(self) -> frozenset[int]:
         return frozenset(self.alive)
+
+    def awaited_peers(self, tick_s: float, silent_before_s: float) -> list[int]:
+        return awaited_peers(self.states, self.alive, tick_s, silent_before_s)
 
     def publish(self, state: PeerState) -> None:
         self.published.append(state)
@@ -335,7 +338,7 @@ def test_ticks_run_on_absolute_deadlines_and_record_lateness_and_missed_ticks():
 
 
 class GridClock(ManualClock):
-    """A ManualClock that records every wake-up, and while the loop waits to read its neighbours
+    """A ManualClock that records every wake-up, and when the loop first waits to read its neighbours
     (between a deadline and deadline + read offset) lets the other drones publish this tick's states."""
 
     def __init__(self, t_s: float, peers_publish) -> None:
@@ -382,15 +385,30 @@ def test_aligned_ticks_lie_on_the_clock_grid_publish_first_and_use_the_same_tick
     # Deadlines on k / rate_hz, from the first grid point after the start, whatever the start.
     assert [r["deadline_s"] for r in read_log(path).ticks()] == [k / RATE_HZ for k in range(1, 7)]
     assert clock.wakeups[::2][:6] == [k / RATE_HZ for k in range(1, 7)]
-    assert clock.wakeups[1::2][:6] == pytest.approx([k / RATE_HZ + offset for k in range(1, 7)], abs=1e-12)
+    # The neighbours' states of the tick arrive during the first look (PEER_POLL_S), well before the offset:
+    # the loop reads then instead of waiting for the offset.
+    assert clock.wakeups[1::2][:6] == pytest.approx([k / RATE_HZ + PEER_POLL_S for k in range(1, 7)], abs=1e-12)
     # Each tick publishes its state (stamped with the tick's time) before it reads its neighbours ...
     assert [kind for kind, _ in order] == ["publish", "read"] * 6
     for (_, published_at), (_, read_at), state in zip(order[::2], order[1::2], peers.published, strict=True):
-        assert read_at == pytest.approx(published_at + offset) and state.stamp_s == published_at
+        assert read_at == pytest.approx(published_at + PEER_POLL_S) and state.stamp_s == published_at
     # ... and uses its neighbours' states of the same tick.
     assert used_seq == heard_seq[1:7]
     assert stats.ticks == 6 and stats.missed_ticks == 0
     assert loop.tracks.counters.fused == 2 * 6
+
+
+def test_aligned_ticks_wait_for_a_late_neighbour_up_to_the_offset_and_not_for_a_silent_one():
+    offset = 0.004
+    loop, clock, _, peers = make_loop(replace(make_config(), tick_grid=True, read_offset_s=offset))
+    deadline = 1.0
+    for silent_for, waits in ((1, offset), (3, 0.0), (0, 0.0)):  # last heard this many periods before
+        clock.t_s = deadline - silent_for * PERIOD_S
+        peers.hear(0, (1.0, 0.0, 1.0))
+        clock.t_s = deadline
+        asyncio.run(loop._await_tick_states(deadline))
+        assert clock.now() == pytest.approx(deadline + waits), silent_for
+        deadline += 1.0
 
 
 def test_aligned_ticks_of_separate_loops_agree_without_a_message():
