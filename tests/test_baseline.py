@@ -379,3 +379,20 @@ def test_a_chain_follower_slows_down_near_a_wall() -> None:
     speed = np.linalg.norm(cautious(obs)[0])
     assert speed == pytest.approx(0.8 * (0.3 + 0.7 * 0.5), abs=1e-5)
     assert np.linalg.norm(BASELINE(obs)[0]) == pytest.approx(0.8, abs=1e-5)
+
+
+def test_near_an_obstacle_a_chain_follower_does_not_overtake_the_leader() -> None:
+    # Leader 1 m north of drone 0, flying east (its waypoint 1.5 m east of it, inside sensing); drone 0 is
+    # pulled north by the leader and fed forward east. Level with the leader along its course and with a
+    # wall at the obstacle margin to its south (a ray there pushes and slides nothing, it only makes the
+    # hold full), its eastward component goes; more than a desired spacing behind the leader it stays.
+    gains = FlockingGains(**{**vars(CHAIN_GAINS), "obstacle_margin_m": 0.3})
+    chain = FlockingBaseline.from_zones(SPEC, ACTION, ZONES, gains)
+    rays = np.full((2, SPEC.rays), np.inf)
+    rays[0, 6] = 0.3  # ray 6 of 8 points south
+    for leader_x, held in ((0.0, True), (0.6, False)):
+        positions, leader = [[0.0, 0.0], [leader_x, 1.0]], dict(leader=1, waypoint=(leader_x + 1.5, 1.0, 1.0))
+        free = chain(observe(positions, **leader)[0])[0]
+        near_wall = chain(observe(positions, rays_m=rays, **leader)[0])[0]
+        assert free[0] > 0.2 and free[1] > 0.2  # east and north without a wall
+        np.testing.assert_allclose(near_wall, [0.0 if held else free[0], free[1]], atol=1e-5)
