@@ -401,3 +401,14 @@ def _world_to_heading(blocks: dict[str, np.ndarray], world: np.ndarray) -> np.nd
     return np.stack(
         [cos_yaw * world[:, 0] + sin_yaw * world[:, 1], -sin_yaw * world[:, 0] + cos_yaw * world[:, 1]], axis=-1
     )
+
+
+# The baseline's gain sets by name (`sim-bullet eval --policy NAME`, the imitation teacher `pretrain.teacher`):
+# the flocking baseline every results table carries, and the chain the imitation teacher flies, which also
+# slows down near walls, pushes away from them harder and yields earlier. On 64 narrow_alley episodes
+# (seeds from 1000003) the chain passed 0.95 of the drones with no crash; the chain with the baseline's
+# other gains passed 0.65 and crashed 18 % of the followers; the baseline passes 0.39.
+FLOCKING_VARIANTS = {
+    "baseline": FlockingGains(),
+    "chain": FlockingGains(chain=True, cautious_share=0.3, obstacle_gain_m_s=0.8, yield_m=0.7),
+}

@@ -248,7 +248,11 @@ def build_parser() -> argparse.ArgumentParser:
     render.set_defaults(func=_cmd_render)
 
     evaluate = sub.add_parser("eval", help="fly a policy for N episodes; metrics with 95 %% intervals")
-    evaluate.add_argument("--policy", default="baseline", help="'baseline' (classical flocking) or an exported .onnx")
+    evaluate.add_argument(
+        "--policy",
+        default="baseline",
+        help="'baseline' (classical flocking), 'chain' (the imitation teacher) or an .onnx",
+    )
     evaluate.add_argument("--scenario", default="formation", help="shipped scenario name or YAML path")
     evaluate.add_argument("--episodes", type=int, default=20)
     evaluate.add_argument("--seed", type=int, default=1_000_003, help="first evaluation seed (never used in training)")

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flightstack.baseline import FlockingBaseline, FlockingGains
+from flightstack.baseline import FLOCKING_VARIANTS, FlockingBaseline, FlockingGains
 from flightstack.config import ConfigError
 
 from .env import LEADER, SwarmEnvCore
@@ -37,14 +37,17 @@ def baseline_policy(core: SwarmEnvCore, gains: FlockingGains | None = None) -> P
 
 
 def policy_factory(policy: str) -> Callable[[SwarmEnvCore], Policy]:
-    """'baseline', or a path to an exported ONNX policy (refused unless its specs match the scenario's)."""
-    if policy == "baseline":
-        return baseline_policy
+    """'baseline' (or another of FLOCKING_VARIANTS, such as the imitation teacher 'chain'), or a path to
+    an exported ONNX policy (refused unless its specs match the scenario's)."""
+    if policy in FLOCKING_VARIANTS:
+        return lambda core: baseline_policy(core, FLOCKING_VARIANTS[policy])
     if policy.endswith(".onnx"):
         from flightstack.policy_runtime import OnnxPolicy
 
         return lambda core: OnnxPolicy(policy, core.obs_spec, core.action_spec)
-    raise ConfigError("--policy", policy, "must be 'baseline' or a path to an exported .onnx policy")
+    raise ConfigError(
+        "--policy", policy, f"must be one of {sorted(FLOCKING_VARIANTS)} or a path to an exported .onnx policy"
+    )
 
 
 def run_episodes(

@@ -24,22 +24,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flightstack.baseline import FlockingGains
+from flightstack.baseline import FLOCKING_VARIANTS
 
 from .env import FOLLOWER, SwarmEnvCore
 from .eval import baseline_policy
 from .scenario import Scenario
 
 VALUE_PARAMETERS = ("mlp_extractor.value_net", "value_net")  # SB3 ActorCriticPolicy's critic-only parts
-# Teachers by name: the flocking baseline as every results table carries it, and the same flocking with
-# its leader-follower chain on (`FlockingGains.chain`: followers file through gaps by distance to the leader).
-# The chain teacher also slows down near walls (`cautious_share`), pushes away from them harder and yields
-# earlier; on 64 narrow_alley episodes (seeds from 1000003) it passed 0.95 of the drones with no crash,
-# where the chain alone passed 0.65 and crashed 18 % of the followers, and the baseline passes 0.39.
-TEACHERS = {
-    "baseline": FlockingGains(),
-    "chain": FlockingGains(chain=True, cautious_share=0.3, obstacle_gain_m_s=0.8, yield_m=0.7),
-}
+# Teachers by name: the flocking baseline's gain sets (`flightstack.baseline.FLOCKING_VARIANTS`).
+TEACHERS = FLOCKING_VARIANTS
 
 
 @dataclass(frozen=True)

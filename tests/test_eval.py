@@ -141,7 +141,7 @@ def test_eval_cli_writes_json_and_markdown(tmp_path: Path, capsys: pytest.Captur
 
 
 def test_evaluate_rejects_an_unknown_policy() -> None:
-    with pytest.raises(ValueError, match=r"ppo-latest.*'baseline' or a path to an exported .onnx"):
+    with pytest.raises(ValueError, match=r"ppo-latest.*\['baseline', 'chain'\] or a path to an exported .onnx"):
         evaluate("ppo-latest", "formation", 1, overrides={"episode_s": 1.0})
 
 
@@ -155,3 +155,17 @@ def test_eval_cli_with_an_unknown_policy_fails_with_a_message(capsys: pytest.Cap
     assert code not in (0, None)
     err = capsys.readouterr().err
     assert "ppo-latest" in err and "Traceback" not in err
+
+
+def test_the_imitation_teacher_flies_by_name_and_differs_from_the_baseline() -> None:
+    from sim_bullet.env import SwarmEnvCore
+    from sim_bullet.eval import policy_factory
+
+    core = SwarmEnvCore(load_scenario("narrow_alley"), seed=3, areas=1)
+    teacher, baseline = policy_factory("chain")(core), policy_factory("baseline")(core)
+    assert teacher.gains.chain and not baseline.gains.chain
+    obs = core.observe()
+    for _ in range(200):  # into the flight, where the leader pulls and the chain orders the followers
+        obs, *_ = core.step(baseline(obs))
+    core.close()
+    assert not np.allclose(teacher(obs), baseline(obs))
