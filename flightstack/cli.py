@@ -15,6 +15,8 @@ from . import __version__
 from .config import ConfigError, run_cli
 from .profile import DEFAULT_PROFILE, load_profile
 
+POLICY_HELP = "'baseline' (classical flocking), 'chain' (the imitation teacher) or an exported .onnx"
+
 
 def _cmd_profile(args: argparse.Namespace) -> int:
     profile = load_profile(args.profile)
@@ -154,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     timing.add_argument("--lockstep", action="store_true", help="simulated time, deterministic (the default)")
     timing.add_argument("--realtime", action="store_true", help="the world and the loops on the wall clock")
     fly.add_argument("--drones", type=int, help="swarm size (default: the scenario's)")
-    fly.add_argument("--policy", default="baseline", help="'baseline' (classical flocking) or an exported .onnx")
+    fly.add_argument("--policy", default="baseline", help=POLICY_HELP)
     fly.add_argument("--seed", type=int, help="episode seed (default: the scenario's)")
     fly.add_argument("--duration-s", type=float, help="episode length (default: the scenario's)")
     fly.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
@@ -181,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="runs/demo", help="run directory (its earlier demo files are replaced)")
     demo.add_argument("--short", action="store_true", help="CI form: 3 drones, a shorter route (under 90 s)")
     demo.add_argument("--scenario", default="demo", help="shipped scenario name or YAML path")
-    demo.add_argument("--policy", default="baseline", help="'baseline' (classical flocking) or an exported .onnx")
+    demo.add_argument("--policy", default="baseline", help=POLICY_HELP)
     demo.add_argument("--seed", type=int, help="scenario seed (default: the scenario's); draws the failure time")
     demo.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
     demo.add_argument("--limit-s", type=_seconds, default=170.0, help="wall-clock limit of the whole run")

@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .baseline import FLOCKING_VARIANTS
 from .config import ConfigError
 from .onboard import OnboardConfig
 from .peer import go_key, progress_selector, ready_selector, stop_key
@@ -130,8 +131,12 @@ def make_plan(options: DemoOptions) -> DemoPlan:
     scenario = load_scenario(options.scenario, **overrides)
     if not scenario.leader.enabled:
         raise ConfigError(scenario.source, "leader.enabled", "the demo flies a leader's mission")
-    if options.policy != "baseline" and not Path(options.policy).is_file():
-        raise ConfigError("--policy", options.policy, "no such file (expected 'baseline' or an exported .onnx)")
+    if options.policy not in FLOCKING_VARIANTS and not Path(options.policy).is_file():
+        raise ConfigError(
+            "--policy",
+            options.policy,
+            f"no such file (expected one of {sorted(FLOCKING_VARIANTS)} or an exported .onnx)",
+        )
     seed = scenario.seed if options.seed is None else options.seed
     world = SimWorld(scenario, seed=seed, mode=REALTIME)
     try:
@@ -165,7 +170,7 @@ def make_plan(options: DemoOptions) -> DemoPlan:
             listen=(mesh[i],),
             connect=tuple(mesh[:i]),
             control=control,
-            policy=str(Path(options.policy).resolve()) if options.policy != "baseline" else "baseline",
+            policy=options.policy if options.policy in FLOCKING_VARIANTS else str(Path(options.policy).resolve()),
             zones=zones,
             takeoff_altitude_m=scenario.swarm.spawn.altitude_m,
             duration_s=scenario.episode_s,

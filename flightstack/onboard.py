@@ -170,10 +170,12 @@ class OnboardConfig:
 
 def make_policy(config: OnboardConfig) -> Policy:
     loop = config.loop
-    if config.policy == "baseline":
-        from .baseline import FlockingBaseline
+    from .baseline import FLOCKING_VARIANTS, FlockingBaseline
 
-        return FlockingBaseline.from_zones(loop.obs_spec, loop.action_spec, config.zones)
+    if config.policy in FLOCKING_VARIANTS:
+        return FlockingBaseline.from_zones(
+            loop.obs_spec, loop.action_spec, config.zones, FLOCKING_VARIANTS[config.policy]
+        )
     from .policy_runtime import OnnxPolicy
 
     return OnnxPolicy(config.policy, loop.obs_spec, loop.action_spec)

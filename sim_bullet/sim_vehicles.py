@@ -356,11 +356,13 @@ class SimVehicleLink:
 
 
 def make_policy(policy: str, world: SimWorld) -> Policy:
-    """'baseline' (the classical flocking controller) or a path to an exported .onnx policy."""
-    if policy == "baseline":
-        from flightstack.baseline import FlockingBaseline
+    """'baseline' (the classical flocking controller; or another of its FLOCKING_VARIANTS, such as 'chain')
+    or a path to an exported .onnx policy."""
+    from flightstack.baseline import FLOCKING_VARIANTS, FlockingBaseline
 
-        return FlockingBaseline.from_zones(world.core.obs_spec, world.core.action_spec, world.core.radii)
+    if policy in FLOCKING_VARIANTS:
+        core = world.core
+        return FlockingBaseline.from_zones(core.obs_spec, core.action_spec, core.radii, FLOCKING_VARIANTS[policy])
     if policy.endswith(".onnx"):
         from flightstack.policy_runtime import OnnxPolicy
 
