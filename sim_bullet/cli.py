@@ -138,7 +138,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _cmd_card(args: argparse.Namespace) -> int:
     from .model_card import write_card
 
-    card = write_card(Path(args.run), Path(args.policy), Path(args.out), episodes=args.episodes)
+    card = write_card(
+        Path(args.run), Path(args.policy), Path(args.out), args.episodes, teacher=args.teacher, workers=args.workers
+    )
     print(f"wrote {card}")
     return 0
 
@@ -278,6 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
     card.add_argument("--policy", required=True, help="the exported .onnx policy")
     card.add_argument("--out", required=True, help="directory to ship into, e.g. policies/NAME")
     card.add_argument("--episodes", type=int, default=100)
+    card.add_argument("--teacher", help="also evaluate this imitation teacher (e.g. 'chain') and show its rows")
+    card.add_argument("--workers", type=int, default=1, help="evaluations run at a time (processes)")
     card.set_defaults(func=_cmd_card)
 
     sitl = sub.add_parser("sitl", help="PX4-style SITL vehicles speaking MAVLink 2, for MAVSDK and ground stations")

@@ -150,11 +150,26 @@ def target_checks(results: dict, baseline: dict | None = None) -> list[tuple[str
     return checks
 
 
-def results_table(policy_results: dict, baseline_results: dict) -> str:
+def evaluate_all(policies: list[str], episodes: int, workers: int = 1) -> list[dict[str, dict]]:
+    """`evaluate_everywhere` for each policy, `workers` of them at a time in spawned processes."""
+    if workers <= 1 or len(policies) <= 1:
+        return [evaluate_everywhere(policy, episodes) for policy in policies]
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    with ProcessPoolExecutor(max_workers=min(workers, len(policies)), mp_context=get_context("spawn")) as pool:
+        return list(pool.map(evaluate_everywhere, policies, [episodes] * len(policies)))
+
+
+def results_table(policy_results: dict, baseline_results: dict, teacher: tuple[str, dict] | None = None) -> str:
+    """Rows PPO and baseline per scenario, and the imitation teacher's `(name, results)` when given."""
     header = "| scenario | policy | " + " | ".join(label for _, label in TABLE_METRICS) + " |"
     rows = [header, "|" + "---|" * (len(TABLE_METRICS) + 2)]
+    flown = [("PPO", policy_results), ("baseline", baseline_results)]
+    if teacher is not None:
+        flown.append((f"teacher `{teacher[0]}`", teacher[1]))
     for scenario in policy_results:
-        for label, results in (("PPO", policy_results), ("baseline", baseline_results)):
+        for label, results in flown:
             cells = []
             for metric, _ in TABLE_METRICS:
                 s = results[scenario].get(metric)
@@ -163,7 +178,11 @@ def results_table(policy_results: dict, baseline_results: dict) -> str:
     return "\n".join(rows)
 
 
-def write_card(run_dir: Path, onnx_path: Path, out_dir: Path, episodes: int = 100) -> Path:
+def write_card(
+    run_dir: Path, onnx_path: Path, out_dir: Path, episodes: int = 100, teacher: str | None = None, workers: int = 1
+) -> Path:
+    """Evaluate the policy, the baseline (and the imitation teacher, by name) everywhere, `workers`
+    evaluations at a time, and write the card, its curves, its evaluation and training config."""
     out_dir.mkdir(parents=True, exist_ok=True)
     shipped = out_dir / onnx_path.name
     if onnx_path.resolve() != shipped.resolve():
@@ -171,9 +190,11 @@ def write_card(run_dir: Path, onnx_path: Path, out_dir: Path, episodes: int = 10
     config = json.loads((run_dir / "config.json").read_text())
     state = json.loads((run_dir / "checkpoints" / "state.json").read_text())
     plot_curves(run_dir, out_dir / "training_curves.png")
-    policy_results = evaluate_everywhere(str(shipped), episodes)
-    baseline_results = evaluate_everywhere("baseline", episodes)
+    flown = [str(shipped), "baseline"] + ([teacher] if teacher else [])
+    policy_results, baseline_results, *teacher_results = evaluate_all(flown, episodes, workers)
     evaluation = {"policy": policy_results, "baseline": baseline_results, "episodes": episodes, "seed": EVAL_SEED}
+    if teacher:
+        evaluation["teacher"] = {"name": teacher, "results": teacher_results[0]}
     (out_dir / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
     shutil.copyfile(run_dir / "config.yaml", out_dir / "training_config.yaml")
     best = state.get("best", {})
@@ -226,7 +247,7 @@ def write_card(run_dir: Path, onnx_path: Path, out_dir: Path, episodes: int = 10
 
 ## Evaluation
 
-{results_table(policy_results, baseline_results)}
+{results_table(policy_results, baseline_results, (teacher, teacher_results[0]) if teacher else None)}
 """
     (out_dir / "model_card.md").write_text(card)
     return out_dir / "model_card.md"

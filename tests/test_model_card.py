@@ -31,6 +31,8 @@ def test_results_table_has_one_row_per_scenario_and_policy() -> None:
     assert len(lines) == 4
     assert lines[2].startswith("| formation | PPO | 0.95 [0.90, 1.00]")
     assert lines[3].startswith("| formation | baseline | - ")
+    with_teacher = results_table({"formation": summary}, {"formation": {}}, ("chain", {"formation": summary}))
+    assert with_teacher.splitlines()[4].startswith("| formation | teacher `chain` | 0.95 [0.90, 1.00]")
 
 
 def test_targets_are_checked_against_the_evaluation_means() -> None:
