@@ -138,8 +138,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _cmd_card(args: argparse.Namespace) -> int:
     from .model_card import write_card
 
+    evaluation = json.loads(Path(args.from_evaluation).read_text()) if args.from_evaluation else None
     card = write_card(
-        Path(args.run), Path(args.policy), Path(args.out), args.episodes, teacher=args.teacher, workers=args.workers
+        Path(args.run), Path(args.policy), Path(args.out), args.episodes, args.teacher, args.workers, evaluation
     )
     print(f"wrote {card}")
     return 0
@@ -282,6 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     card.add_argument("--episodes", type=int, default=100)
     card.add_argument("--teacher", help="also evaluate this imitation teacher (e.g. 'chain') and show its rows")
     card.add_argument("--workers", type=int, default=1, help="evaluations run at a time (processes)")
+    card.add_argument("--from-evaluation", help="write the card from this evaluation.json instead of flying")
     card.set_defaults(func=_cmd_card)
 
     sitl = sub.add_parser("sitl", help="PX4-style SITL vehicles speaking MAVLink 2, for MAVSDK and ground stations")

@@ -83,6 +83,8 @@ def export(model_path: str | Path, out_path: str | Path, *, parity_observations:
         "training_config_hash": config["hash"],
         "training_config_name": config["name"],
         "scenario": scenario.name,
+        "training_checkpoint": model_path.name,
+        "training_steps": str(model.num_timesteps),
         **obs_spec.to_metadata(),
         **action_spec.to_metadata(),
     }

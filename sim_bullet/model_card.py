@@ -178,11 +178,28 @@ def results_table(policy_results: dict, baseline_results: dict, teacher: tuple[s
     return "\n".join(rows)
 
 
+def shipped_checkpoint(onnx_path: Path) -> str:
+    """Which checkpoint the ONNX file was exported from, as its metadata says (older exports: unknown)."""
+    import onnx
+
+    props = {p.key: p.value for p in onnx.load(str(onnx_path), load_external_data=False).metadata_props}
+    if "training_steps" not in props:
+        return "the shipped policy's checkpoint is not recorded in its file"
+    return f"the shipped policy is `{props.get('training_checkpoint', '?')}` at {int(props['training_steps']):,} steps"
+
+
 def write_card(
-    run_dir: Path, onnx_path: Path, out_dir: Path, episodes: int = 100, teacher: str | None = None, workers: int = 1
+    run_dir: Path,
+    onnx_path: Path,
+    out_dir: Path,
+    episodes: int = 100,
+    teacher: str | None = None,
+    workers: int = 1,
+    evaluation: dict | None = None,
 ) -> Path:
     """Evaluate the policy, the baseline (and the imitation teacher, by name) everywhere, `workers`
-    evaluations at a time, and write the card, its curves, its evaluation and training config."""
+    evaluations at a time, and write the card, its curves, its evaluation and training config. With
+    `evaluation` (a card's evaluation.json) nothing flies: the card is written from it."""
     out_dir.mkdir(parents=True, exist_ok=True)
     shipped = out_dir / onnx_path.name
     if onnx_path.resolve() != shipped.resolve():
@@ -190,11 +207,17 @@ def write_card(
     config = json.loads((run_dir / "config.json").read_text())
     state = json.loads((run_dir / "checkpoints" / "state.json").read_text())
     plot_curves(run_dir, out_dir / "training_curves.png")
-    flown = [str(shipped), "baseline"] + ([teacher] if teacher else [])
-    policy_results, baseline_results, *teacher_results = evaluate_all(flown, episodes, workers)
-    evaluation = {"policy": policy_results, "baseline": baseline_results, "episodes": episodes, "seed": EVAL_SEED}
-    if teacher:
-        evaluation["teacher"] = {"name": teacher, "results": teacher_results[0]}
+    if evaluation is None:
+        flown = [str(shipped), "baseline"] + ([teacher] if teacher else [])
+        policy_results, baseline_results, *teacher_results = evaluate_all(flown, episodes, workers)
+        evaluation = {"policy": policy_results, "baseline": baseline_results, "episodes": episodes, "seed": EVAL_SEED}
+        if teacher:
+            evaluation["teacher"] = {"name": teacher, "results": teacher_results[0]}
+    else:
+        policy_results, baseline_results = evaluation["policy"], evaluation["baseline"]
+        episodes = evaluation["episodes"]
+        teacher = evaluation.get("teacher", {}).get("name")
+        teacher_results = [evaluation["teacher"]["results"]] if teacher else []
     (out_dir / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
     shutil.copyfile(run_dir / "config.yaml", out_dir / "training_config.yaml")
     best = state.get("best", {})
@@ -233,7 +256,7 @@ def write_card(
   (Stable-Baselines3), one network shared by every drone of {config["areas"]} training areas,
   encoder `{config["policy"]["encoder"]}`, net {config["policy"]["net_arch"]}
 - **Steps**: the run trained {state["steps"]:,} agent steps in {state["wall_s"] / 60:.0f} min of PPO wall time on this
-  2-core machine; the shipped policy is the best evaluation kept{pretrain_line}
+  2-core machine; {shipped_checkpoint(shipped)}{pretrain_line}
 - **Best evaluations kept** (in-training, {config["eval_episodes"]} episodes per scenario): {best_lines}
 - **Curriculum**: {curriculum_line}
 - **Evaluation**: {episodes} episodes per row, sensor noise on, seeds from {EVAL_SEED} (never used in training);

@@ -178,3 +178,26 @@ def test_a_deepset_policy_exports_with_parity(tmp_path: Path) -> None:
     obs = fresh_observations(str(tmp_path / "formation_3.yaml"), model, steps=5)
     (got,) = session(tmp_path / "deepset.onnx").run(None, {"observation": obs})
     np.testing.assert_allclose(got, model.predict(obs, deterministic=True)[0], rtol=0, atol=1e-5)
+
+
+def test_a_card_is_written_from_a_saved_evaluation_and_names_the_exported_checkpoint(
+    exported: dict[str, Any], tmp_path: Path
+) -> None:
+    from sim_bullet.model_card import write_card
+
+    def row(value: float) -> dict:
+        return {"formation_success": {"mean": value, "ci95": [value, value], "n": 3}}
+
+    evaluation = {
+        "policy": {"formation": row(0.5)},
+        "baseline": {"formation": row(0.25)},
+        "teacher": {"name": "chain", "results": {"formation": row(0.75)}},
+        "episodes": 3,
+        "seed": 7,
+    }
+    card = write_card(exported["run"], exported["onnx"], tmp_path / "card", evaluation=evaluation).read_text()
+    steps = exported["model"].num_timesteps
+    assert f"the shipped policy is `final.zip` at {steps:,} steps" in card
+    assert "| formation | PPO | 0.50" in card and "| formation | teacher `chain` | 0.75" in card
+    assert "3 episodes per row" in card
+    assert json.loads((tmp_path / "card" / "evaluation.json").read_text()) == evaluation
