@@ -265,8 +265,10 @@ class FlockingBaseline:
 
     def _behind_leader(self, blocks: dict[str, np.ndarray], velocity: np.ndarray) -> np.ndarray:
         """velocity less its component along the leader's course (leader to waypoint) as a follower comes
-        level with the leader: all of it level or ahead, none a desired spacing behind. A follower that
-        overtook the leader at a gap would enter first and hold the leader up in it."""
+        level with the leader: all of it level or ahead, none a desired spacing behind; only near
+        obstacles (fully with a ray inside the obstacle margin, not at all beyond twice it), where a
+        follower that overtook the leader at a gap would enter first and hold the leader up in it. In the
+        open, holding back followers level with the leader would leave them in its way at its turns."""
         sense_m = self.obs_spec.sense_m
         to_leader = blocks["leader_vector"] * sense_m
         course = blocks["waypoint_vector"] * sense_m - to_leader
