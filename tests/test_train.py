@@ -352,9 +352,10 @@ def test_sigterm_ends_a_run_with_its_final_policy_saved(tmp_path: Path) -> None:
     run = tmp_path / "run"
     command = [sys.executable, "-m", "sim_bullet.cli", "train", "--config", str(config), "--out", str(run)]
     process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 300  # imports and environments take minutes on a loaded machine
     while not (run / "progress.jsonl").exists() and time.monotonic() < deadline:  # PPO is stepping
         time.sleep(0.2)
+    assert (run / "progress.jsonl").exists(), "PPO never started within 300 s"
     process.send_signal(signal.SIGTERM)
     _, stderr = process.communicate(timeout=60)
     assert process.returncode == 130, stderr
