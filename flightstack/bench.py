@@ -452,7 +452,10 @@ async def link_drone(
     state stamped with the publish time, (aligned schedule: wait use_offset_s,) then use every neighbour's
     newest state (read it from the link, as the tracks would be fed). No filters, observation or policy,
     which do not change the age and would not fit 16 drones into one interpreter."""
+    from .loop import await_tick_states
+
     record = LoopRecord()
+    clock = WallClock()
     period = 1.0 / RATE_HZ
     seq = k = 0
     while True:
@@ -465,9 +468,7 @@ async def link_drone(
         seq += 1
         published = time.monotonic()
         if use_offset_s > 0.0:  # as DroneLoop's aligned ticks: until this tick's states are in, at most the offset
-            tick, silent = deadline - 1e-9, deadline - 2.0 * period
-            while link.awaited_peers(tick, silent) and time.monotonic() < deadline + use_offset_s:
-                await asyncio.sleep(0.0002)
+            await await_tick_states(link, clock, deadline, period, use_offset_s)
         use_s = time.monotonic()
         for peer_id, (state, arrived_s) in link.peers().items():
             if recording and use_s - state.stamp_s <= timeout_s:

@@ -190,6 +190,19 @@ class LoopStats:
         return out
 
 
+async def await_tick_states(peers, clock, deadline_s: float, period_s: float, read_offset_s: float) -> None:
+    """Aligned ticks: wait until every live neighbour still publishing has sent its state of the tick at
+    `deadline_s`, at most until `read_offset_s` after it (a neighbour silent for two periods is not
+    awaited). `peers` has `awaited_peers` (PeerLink), `clock` has `now` and `sleep_until`."""
+    latest_s = deadline_s + read_offset_s
+    tick_s, silent_s = deadline_s - _EPS_S, deadline_s - 2.0 * period_s
+    while peers.awaited_peers(tick_s, silent_s):
+        now = clock.now()
+        if now >= latest_s:
+            return
+        await clock.sleep_until(min(latest_s, now + PEER_POLL_S))
+
+
 class DroneLoop:
     """One drone's loop, composed of its parts (see the module docstring)."""
 
@@ -335,7 +348,7 @@ class DroneLoop:
         if cfg.tick_grid:  # publish first, then give the other drones' states of this tick time to arrive
             self._publish(now, self.estimator.position, self.estimator.velocity, self.safety.state)
             waiting = time.perf_counter()
-            await self._await_tick_states(deadline_s)
+            await await_tick_states(self.peers, self.clock, deadline_s, self.period_s, cfg.read_offset_s)
             waited_s = time.perf_counter() - waiting
         positions, velocities, present, heard, claims = self._neighbours(now)
         self._lead(now, dt, positions, present, heard, claims)
@@ -442,17 +455,6 @@ class DroneLoop:
                 self.stats.sync_timeouts += 1
                 return
             await asyncio.sleep(PEER_POLL_S)
-
-    async def _await_tick_states(self, deadline_s: float) -> None:
-        """Aligned ticks: until every live neighbour still publishing has sent its state of this tick, at
-        most until `read_offset_s` after the deadline (a neighbour silent for two periods is not awaited)."""
-        latest_s = deadline_s + self.config.read_offset_s
-        tick_s, silent_s = deadline_s - _EPS_S, deadline_s - 2.0 * self.period_s
-        while self.peers.awaited_peers(tick_s, silent_s):
-            now = self.clock.now()
-            if now >= latest_s:
-                return
-            await self.clock.sleep_until(min(latest_s, now + PEER_POLL_S))
 
     def _estimate(self, telemetry, now: float) -> float:
         """Own state to now from the telemetry; returns the time since the last tick."""

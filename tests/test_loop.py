@@ -17,7 +17,7 @@ import pytest
 from flightstack.action import ActionSpec, action_to_velocity
 from flightstack.flightlog import FlightLog, read_log
 from flightstack.guidance import GuidanceConfig
-from flightstack.loop import PEER_POLL_S, DroneLoop, LoopConfig, LoopStats, MissionConfig
+from flightstack.loop import PEER_POLL_S, DroneLoop, LoopConfig, LoopStats, MissionConfig, await_tick_states
 from flightstack.peer import PeerState, awaited_peers
 from flightstack.safety import Geofence, SafetyConfig, SafetyMonitor
 from flightstack.vehicle import HOVER, LAND, Setpoint, SetpointKind, Telemetry, VehicleError
@@ -400,13 +400,13 @@ def test_aligned_ticks_lie_on_the_clock_grid_publish_first_and_use_the_same_tick
 
 def test_aligned_ticks_wait_for_a_late_neighbour_up_to_the_offset_and_not_for_a_silent_one():
     offset = 0.004
-    loop, clock, _, peers = make_loop(replace(make_config(), tick_grid=True, read_offset_s=offset))
+    _, clock, _, peers = make_loop(replace(make_config(), tick_grid=True, read_offset_s=offset))
     deadline = 1.0
     for silent_for, waits in ((1, offset), (3, 0.0), (0, 0.0)):  # last heard this many periods before
         clock.t_s = deadline - silent_for * PERIOD_S
         peers.hear(0, (1.0, 0.0, 1.0))
         clock.t_s = deadline
-        asyncio.run(loop._await_tick_states(deadline))
+        asyncio.run(await_tick_states(peers, clock, deadline, PERIOD_S, offset))
         assert clock.now() == pytest.approx(deadline + waits), silent_for
         deadline += 1.0
 
