@@ -110,6 +110,13 @@ class FlockingGains:
     search_ring_m: float = 1.2
     """Distance from the nearest geofence side at which a searching drone circles; below the sensing
     radius (where the boundary block saturates)."""
+    rendezvous_corner_m: float = 0.0
+    """When > 0, drones without a leader (alone or in a group) meet at the point this far inside the
+    geofence's north-east corner instead of at its centre, with the search speed: the corner can be found
+    from anywhere (the middle reads saturated, so the way out of it is north-east), and every group flows
+    to the same fixed point, where a ring search keeps lone drones apart forever (two drones circling at
+    one speed never close their gap) and groups resting in the middle more than a sensing radius apart
+    never merge. Must stay below the sensing radius. 0: the centre and the ring search."""
     chain: bool = False
     """Leader-follower chain (off in the baseline; the imitation teacher's option): a follower is pulled
     to its predecessor, the nearest neighbour closer to the leader than itself, instead of to the leader,
@@ -156,6 +163,10 @@ class FlockingBaseline:
         if not gains.boundary_margin_m < obs_spec.sense_m:
             raise ValueError(
                 f"boundary_margin_m {gains.boundary_margin_m} must be below the sensing radius {obs_spec.sense_m}"
+            )
+        if not gains.rendezvous_corner_m < obs_spec.sense_m:
+            raise ValueError(
+                f"rendezvous_corner_m {gains.rendezvous_corner_m} must be below the sensing radius {obs_spec.sense_m}"
             )
         if not gains.search_ring_m < obs_spec.sense_m:
             raise ValueError(f"search_ring_m {gains.search_ring_m} must be below the sensing radius {obs_spec.sense_m}")
@@ -350,10 +361,29 @@ class FlockingBaseline:
         world = 0.5 * np.stack([east - west, north - south], axis=-1) * self.gains.rendezvous_gain_per_s
         heading_frame = _world_to_heading(blocks, world)
         leaderless = blocks["leader_known"] < 0.5
+        if self.gains.rendezvous_corner_m > 0.0:
+            return self._planar(np.where(leaderless[:, None], self._corner(blocks), 0.0))
         alone = (blocks["neighbour_mask"] < 0.5).all(axis=-1)
         search = self.gains.search_speed_m_s > 0.0
         toward = np.where((search & alone)[:, None], self._search(blocks), heading_frame)
         return self._planar(np.where(leaderless[:, None], toward, 0.0))
+
+    def _corner(self, blocks: dict[str, np.ndarray]) -> np.ndarray:
+        """(M, 2) heading-frame velocity that brings the centroid of the drone and the neighbours it senses
+        to the point `rendezvous_corner_m` inside the north-east corner, at the search speed, slowing
+        within the waypoint fade of it. Steering the centroid, not each drone, moves a group as a whole
+        instead of squeezing it onto the point against the separation term."""
+        gains = self.gains
+        east, _, north, _ = np.moveaxis(blocks["boundary"] * self.obs_spec.sense_m, -1, 0)
+        to_point = _world_to_heading(blocks, np.stack([east, north], axis=-1) - gains.rendezvous_corner_m)
+        filled, offset, _ = self._neighbours(blocks)
+        centroid = offset[..., :2].sum(axis=1) / (1.0 + filled.sum(axis=-1, keepdims=True))
+        error = to_point - centroid
+        length = np.linalg.norm(error, axis=-1, keepdims=True)
+        alone = ~filled.any(axis=-1, keepdims=True)
+        grouped = np.minimum(gains.rendezvous_gain_per_s * length, gains.search_speed_m_s)
+        speed = np.where(alone, gains.search_speed_m_s, grouped)
+        return speed * error / np.maximum(length, np.where(alone, gains.waypoint_fade_m, 1e-9))
 
     def _search(self, blocks: dict[str, np.ndarray]) -> np.ndarray:
         """(M, 2) heading-frame velocity of a drone that senses nobody: east out of the middle (where every
@@ -412,5 +442,5 @@ def _world_to_heading(blocks: dict[str, np.ndarray], world: np.ndarray) -> np.nd
 # other gains passed 0.65 and crashed 18 % of the followers; the baseline passes 0.39.
 FLOCKING_VARIANTS = {
     "baseline": FlockingGains(),
-    "chain": FlockingGains(chain=True, cautious_share=0.3, obstacle_gain_m_s=0.8, yield_m=0.7),
+    "chain": FlockingGains(chain=True, cautious_share=0.3, obstacle_gain_m_s=0.8, yield_m=0.7, rendezvous_corner_m=1.5),
 }

@@ -349,6 +349,35 @@ def test_a_drone_with_a_neighbour_or_a_leader_does_not_search() -> None:
     np.testing.assert_allclose(SEARCH(obs), still(obs), atol=1e-6)
 
 
+CORNER_GAINS = {"search_speed_m_s": 0.6, "rendezvous_corner_m": 1.5, "rendezvous_gain_per_s": 0.25, "yield_m": 0.0}
+CORNER = FlockingBaseline.from_zones(SPEC, ACTION, ZONES, FlockingGains(**{**vars(GAINS), **CORNER_GAINS}))
+
+
+def test_without_a_leader_drones_meet_inside_the_north_east_corner() -> None:
+    # The point 1.5 m inside the north-east corner of the 6 m arena is (1.5, 1.5).
+    yaw = -1.1  # world axes, whatever the heading
+    obs, yaws = observe([[0.3, -0.2]], yaw=yaw, geofence=ARENA)  # the middle reads saturated: 0.5 m east and north
+    np.testing.assert_allclose(world_velocity(CORNER, obs, yaws)[0], 0.6 * np.array([1.0, 1.0]) / np.sqrt(2), atol=1e-5)
+    obs, yaws = observe([[1.5, 1.3]], yaw=yaw, geofence=ARENA)  # 0.2 m short: within the 0.5 m fade, 0.6 * 0.2 / 0.5
+    np.testing.assert_allclose(world_velocity(CORNER, obs, yaws)[0], [0.0, 0.24], atol=1e-5)
+    obs, yaws = observe([[1.5, 1.5]], yaw=yaw, geofence=ARENA)
+    np.testing.assert_allclose(world_velocity(CORNER, obs, yaws)[0], [0.0, 0.0], atol=1e-5)
+    # A pair steers its centroid (1.5, 1.5 + 0.225) with 0.25 /s per metre: both drones move south together,
+    # 0.056 m/s, instead of both being squeezed onto the point.
+    obs, yaws = observe([[1.5, 1.5], [1.5, 1.95]], yaw=yaw, geofence=ARENA)
+    np.testing.assert_allclose(world_velocity(CORNER, obs, yaws), [[0.0, -0.05625]] * 2, atol=1e-5)
+    # A follower of a leader ignores the corner (the leader flies its waypoints, not the policy).
+    leader = dict(leader=1, waypoint=(1.5, 1.95, 1.0), geofence=ARENA)
+    obs, _ = observe([[1.5, 1.5], [1.5, 1.95]], **leader)
+    no_yield = FlockingBaseline.from_zones(SPEC, ACTION, ZONES, FlockingGains(**{**vars(GAINS), "yield_m": 0.0}))
+    np.testing.assert_allclose(CORNER(obs)[0], no_yield(obs)[0], atol=1e-6)
+
+
+def test_the_corner_must_lie_within_the_sensing_radius() -> None:
+    with pytest.raises(ValueError, match=r"rendezvous_corner_m 2\.5 must be below the sensing radius"):
+        FlockingBaseline.from_zones(SPEC, ACTION, ZONES, FlockingGains(rendezvous_corner_m=2.5))
+
+
 CHAIN_GAINS = FlockingGains(**{**vars(GAINS), "cohesion_gain_per_s": 0.0, "alignment_gain": 0.0, "chain": True})
 
 
