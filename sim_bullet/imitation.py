@@ -41,6 +41,8 @@ class PretrainConfig:
     rounds: int = 4  # DAgger rounds; round r flies the teacher on a share 0.5**r of the ticks
     steps_per_round: int = 50_000  # follower decisions collected per scenario per round
     epochs: int = 6  # passes over the aggregate dataset after each round
+    final_epochs: int = 0  # after the last round, passes over the aggregate with the rate falling to zero (cosine)
+    holdout: float = 0.05  # share of each round's decisions kept out of fitting, to measure the held-out MSE
     batch_size: int = 2048
     learning_rate: float = 1e-3
     log_std: float = -1.2  # the Gaussian's log standard deviation PPO starts from (std 0.30)
@@ -80,16 +82,28 @@ def _collect(core: SwarmEnvCore, teacher, student, teacher_share: float, decisio
     return np.concatenate(observations), np.concatenate(labels)
 
 
-def _fit(policy, optimizer, observations: np.ndarray, labels: np.ndarray, epochs: int, batch_size: int, rng):
+def fit_action_mean(
+    policy, optimizer, observations: np.ndarray, labels: np.ndarray, epochs: int, batch_size: int, rng, decay=False
+):
+    """`epochs` passes of least squares on the action mean; the mean batch loss of each pass. decay: the
+    optimizer's learning rate falls from its value to zero over the passes (half a cosine), and is restored."""
     import torch
 
     obs_t = torch.as_tensor(observations)
     lab_t = torch.as_tensor(labels)
     losses = []
+    batches_per_epoch = -(-len(obs_t) // batch_size)
+    total_batches = max(epochs * batches_per_epoch, 1)
+    rates = [group["lr"] for group in optimizer.param_groups]
+    done = 0
     for _ in range(epochs):
         order = torch.as_tensor(rng.permutation(len(obs_t)))
         total, batches = 0.0, 0
         for start in range(0, len(order), batch_size):
+            if decay:
+                share = 0.5 * (1.0 + np.cos(np.pi * done / total_batches))
+                for group, rate in zip(optimizer.param_groups, rates, strict=True):
+                    group["lr"] = rate * share
             index = order[start : start + batch_size]
             mean = policy.get_distribution(obs_t[index]).distribution.mean
             loss = torch.mean((mean - lab_t[index]) ** 2)
@@ -98,8 +112,25 @@ def _fit(policy, optimizer, observations: np.ndarray, labels: np.ndarray, epochs
             optimizer.step()
             total += float(loss.detach())
             batches += 1
+            done += 1
         losses.append(total / max(batches, 1))
+    for group, rate in zip(optimizer.param_groups, rates, strict=True):
+        group["lr"] = rate
     return losses
+
+
+def _mse(policy, observations: np.ndarray, labels: np.ndarray, batch_size: int = 65536) -> float | None:
+    import torch
+
+    if len(observations) == 0:
+        return None
+    total = 0.0
+    with torch.no_grad():
+        for start in range(0, len(observations), batch_size):
+            obs = torch.as_tensor(observations[start : start + batch_size])
+            mean = policy.get_distribution(obs).distribution.mean.numpy()
+            total += float(np.sum((mean - labels[start : start + batch_size]) ** 2))
+    return total / labels.size
 
 
 def pretrain(policy, config: PretrainConfig, scenarios: list[Scenario], areas: int, seed: int, progress=None) -> dict:
@@ -114,42 +145,67 @@ def pretrain(policy, config: PretrainConfig, scenarios: list[Scenario], areas: i
     cores = [SwarmEnvCore(sc, seed=seed + 7919 * i, auto_reset=True, areas=areas) for i, sc in enumerate(scenarios)]
     teachers = [baseline_policy(core, TEACHERS[config.teacher]) for core in cores]
 
+    with torch.no_grad():  # the student flies with the action noise PPO will start from, not the initial std 1
+        policy.log_std.fill_(config.log_std)
+
     def student(obs: np.ndarray) -> np.ndarray:
         return policy.predict(obs.astype(np.float32), deterministic=False)[0]
 
     data_obs: list[np.ndarray] = []
     data_labels: list[np.ndarray] = []
+    held_obs: list[np.ndarray] = []
+    held_labels: list[np.ndarray] = []
     rounds = []
     started = time.perf_counter()
+
+    def fit(epochs: int, decay: bool) -> tuple[float, float | None]:
+        all_obs, all_labels = np.concatenate(data_obs), np.concatenate(data_labels)
+        policy.set_training_mode(True)
+        losses = fit_action_mean(policy, optimizer, all_obs, all_labels, epochs, config.batch_size, rng, decay=decay)
+        policy.set_training_mode(False)
+        held = _mse(policy, np.concatenate(held_obs), np.concatenate(held_labels))
+        return losses[-1], held
+
     try:
         for r in range(config.rounds):
             share = 0.5**r
             for core, teacher in zip(cores, teachers, strict=True):
                 obs, labels = _collect(core, teacher, student, share, config.steps_per_round, rng)
-                data_obs.append(obs)
-                data_labels.append(labels)
-            all_obs, all_labels = np.concatenate(data_obs), np.concatenate(data_labels)
-            policy.set_training_mode(True)
-            losses = _fit(policy, optimizer, all_obs, all_labels, config.epochs, config.batch_size, rng)
-            policy.set_training_mode(False)
-            rounds.append({"round": r, "teacher_share": share, "dataset": len(all_obs), "mse": losses[-1]})
+                out = rng.random(len(obs)) < config.holdout
+                data_obs.append(obs[~out])
+                data_labels.append(labels[~out])
+                held_obs.append(obs[out])
+                held_labels.append(labels[out])
+            mse, held = fit(config.epochs, decay=False)
+            dataset = sum(len(o) for o in data_obs)
+            rounds.append({"round": r, "teacher_share": share, "dataset": dataset, "mse": mse, "held_out_mse": held})
             wall = time.perf_counter() - started
             eta = wall / (r + 1) * (config.rounds - r - 1)
-            print(f"[pretrain] round {r + 1}/{config.rounds}: teacher share {share:.3f}, {len(all_obs):,} "
-                  f"labelled decisions, action MSE {losses[-1]:.4f}, {wall:.0f} s, ETA {eta:.0f} s",
+            print(f"[pretrain] round {r + 1}/{config.rounds}: teacher share {share:.3f}, {dataset:,} "
+                  f"labelled decisions, action MSE {mse:.4f} (held out {_text(held)}), {wall:.0f} s, ETA {eta:.0f} s",
                   file=progress, flush=True)  # fmt: skip
+        final = None
+        if config.final_epochs > 0:
+            mse, held = fit(config.final_epochs, decay=True)
+            final = {"epochs": config.final_epochs, "mse": mse, "held_out_mse": held}
+            print(f"[pretrain] final fit, {config.final_epochs} epochs: action MSE {mse:.4f} (held out {_text(held)}), "
+                  f"{time.perf_counter() - started:.0f} s", file=progress, flush=True)  # fmt: skip
     finally:
         for core in cores:
             core.close()
-    with torch.no_grad():
-        policy.log_std.fill_(config.log_std)
     return {
         "teacher": config.teacher,
         "scenarios": [sc.name for sc in scenarios],
         "rounds": rounds,
+        "final_fit": final,
+        "held_out_decisions": sum(len(o) for o in held_obs),
         "wall_s": round(time.perf_counter() - started, 1),
         "log_std": config.log_std,
     }
+
+
+def _text(value: float | None) -> str:
+    return "-" if value is None else f"{value:.4f}"
 
 
 class TeacherPull:
@@ -188,9 +244,9 @@ class TeacherPull:
         for group in self.optimizer.param_groups:
             group["lr"] = self.config.learning_rate * weight
         self.policy.set_training_mode(True)
-        losses = _fit(self.policy, self.optimizer, obs, labels, 1, self.config.batch_size, self.rng)
+        losses = fit_action_mean(self.policy, self.optimizer, obs, labels, 1, self.config.batch_size, self.rng)
         self.policy.set_training_mode(False)
         return losses[0]
 
 
-__all__ = ["TEACHERS", "PretrainConfig", "TeacherPull", "freeze_all_but_critic", "pretrain"]
+__all__ = ["TEACHERS", "PretrainConfig", "TeacherPull", "fit_action_mean", "freeze_all_but_critic", "pretrain"]

@@ -47,7 +47,8 @@ class PPOConfig:
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    encoder: str = "mlp"  # "mlp" on the flat observation, or "deepset": permutation-invariant neighbour encoder
+    encoder: str = "mlp"  # "mlp" on the flat observation, or a permutation-invariant neighbour encoder:
+    # "deepset" (slots alone, mean and max pooled) or "attention" (slots with the drone's context, + softmax heads)
     net_arch: tuple[int, ...] = (128, 128)
     deepset_width: int = 64
 
@@ -99,7 +100,7 @@ def load_train_config(path: str | Path, **overrides) -> TrainConfig:
     if not isinstance(arch, list) or not arch or not all(isinstance(w, int) and w > 0 for w in arch):
         raise pol_s.error("net_arch", f"must be a list of positive layer widths, got {arch!r}")
     policy = PolicyConfig(
-        encoder=pol_s.string("encoder", "mlp", choices=("mlp", "deepset")),
+        encoder=pol_s.string("encoder", "mlp", choices=("mlp", "deepset", "attention")),
         net_arch=tuple(arch),
         deepset_width=pol_s.number("deepset_width", 64, lo=4, integer=True),
     )
@@ -110,6 +111,8 @@ def load_train_config(path: str | Path, **overrides) -> TrainConfig:
         rounds=pre_s.number("rounds", 4, lo=1, hi=20, integer=True),
         steps_per_round=pre_s.number("steps_per_round", 50_000, lo=100, integer=True),
         epochs=pre_s.number("epochs", 6, lo=1, integer=True),
+        final_epochs=pre_s.number("final_epochs", 0, lo=0, integer=True),
+        holdout=pre_s.number("holdout", 0.05, lo=0, hi=0.5),
         batch_size=pre_s.number("batch_size", 2048, lo=8, integer=True),
         learning_rate=pre_s.number("learning_rate", 1e-3, lo=0, lo_open=True),
         log_std=pre_s.number("log_std", -1.2, lo=-5, hi=1),

@@ -8,6 +8,7 @@ from __future__ import annotations
 import io
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ from stable_baselines3 import PPO
 from flightstack.config import ConfigError
 from sim_bullet.env import FOLLOWER, SwarmEnvCore
 from sim_bullet.eval import baseline_policy
-from sim_bullet.imitation import PretrainConfig, TeacherPull, freeze_all_but_critic, pretrain
+from sim_bullet.imitation import PretrainConfig, TeacherPull, fit_action_mean, freeze_all_but_critic, pretrain
 from sim_bullet.scenario import load_scenario
 from sim_bullet.train import load_train_config, train
 from sim_bullet.vec_env import SwarmVecEnv
@@ -63,7 +64,10 @@ def test_dagger_fits_the_baseline_on_observations_it_never_saw(scenario) -> None
     env.close()
     assert after < 0.3 * before, (before, after)
     assert [r["teacher_share"] for r in summary["rounds"]] == [1.0, 0.5]
-    assert summary["rounds"][1]["dataset"] > summary["rounds"][0]["dataset"] >= 3000
+    # 5 % of each round's decisions are kept out of the fit; their error is the fit's honest measure
+    assert summary["rounds"][1]["dataset"] > summary["rounds"][0]["dataset"] >= 0.9 * 3000
+    assert summary["held_out_decisions"] >= 0.02 * summary["rounds"][1]["dataset"]
+    assert summary["rounds"][1]["held_out_mse"] < 0.3 * before
     assert np.allclose(model.policy.log_std.detach().numpy(), config.log_std)
 
 
@@ -109,14 +113,15 @@ def test_a_warm_started_run_records_its_pretraining(tmp_path: Path) -> None:
         total_steps=3 * ROLLOUT,
         pretrain={
             "teacher": "chain", "rounds": 1, "steps_per_round": 500, "critic_warmup_steps": ROLLOUT,
-            "teacher_weight": 0.5,
+            "teacher_weight": 0.5, "final_epochs": 2,
         },
         eval={"every_steps": 10 * ROLLOUT, "episodes": 2},
     )  # fmt: skip
     progress = io.StringIO()
     run = train(load_train_config(write_yaml(tmp_path / "train.yaml", data)), tmp_path / "run", progress=progress)
     summary = json.loads((run / "pretrain.json").read_text())
-    assert summary["teacher"] == "chain" and summary["rounds"][0]["dataset"] >= 500
+    assert summary["teacher"] == "chain" and summary["rounds"][0]["dataset"] >= 0.9 * 500
+    assert summary["final_fit"]["epochs"] == 2 and summary["final_fit"]["held_out_mse"] is not None
     assert (run / "checkpoints" / "pretrained.zip").exists()
     text = progress.getvalue()
     assert "critic warm-up: only the value function trains" in text
@@ -148,3 +153,30 @@ def test_a_bad_pretrain_section_names_the_key(tmp_path: Path, pretrain_section: 
 def test_without_a_pretrain_section_there_is_no_teacher(tmp_path: Path) -> None:
     config = load_train_config(write_yaml(tmp_path / "train.yaml", tiny_config(tmp_path)))
     assert config.pretrain.teacher is None
+
+
+def test_a_decaying_fit_follows_half_a_cosine_and_restores_the_rate() -> None:
+    class Recorder(torch.optim.SGD):
+        def __init__(self, params) -> None:
+            super().__init__(params, lr=0.1)
+            self.rates: list[float] = []
+
+        def step(self, closure=None):
+            self.rates.append(self.param_groups[0]["lr"])
+            return super().step(closure)
+
+    class Line(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.linear = torch.nn.Linear(3, 2)
+
+        def get_distribution(self, obs):
+            return SimpleNamespace(distribution=SimpleNamespace(mean=self.linear(obs)))
+
+    line = Line()
+    optimizer = Recorder(line.parameters())
+    obs = np.random.default_rng(0).normal(size=(40, 3)).astype(np.float32)
+    losses = fit_action_mean(line, optimizer, obs, obs[:, :2] * 2.0, 2, 10, np.random.default_rng(1), decay=True)
+    expected = [0.1 * 0.5 * (1 + np.cos(np.pi * i / 8)) for i in range(8)]  # 2 epochs of 4 batches
+    np.testing.assert_allclose(optimizer.rates, expected, atol=1e-12)
+    assert optimizer.param_groups[0]["lr"] == 0.1 and losses[1] < losses[0]
