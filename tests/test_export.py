@@ -170,13 +170,14 @@ def test_a_run_trained_with_overrides_exports_for_the_scenario_it_trained_on(tmp
     assert result["metadata"]["observation.spec_id"] == env_specs(four)[0].spec_id
 
 
-def test_a_deepset_policy_exports_with_parity(tmp_path: Path) -> None:
-    run = tiny_run(tmp_path, policy={"encoder": "deepset", "deepset_width": 8, "net_arch": [16]})
-    result = export.export(run / "final.zip", tmp_path / "deepset.onnx", parity_observations=QUICK_PARITY)
+@pytest.mark.parametrize("encoder", ["deepset", "attention"])
+def test_a_neighbour_encoder_policy_exports_with_parity(tmp_path: Path, encoder: str) -> None:
+    run = tiny_run(tmp_path, policy={"encoder": encoder, "deepset_width": 8, "net_arch": [16]})
+    result = export.export(run / "final.zip", tmp_path / f"{encoder}.onnx", parity_observations=QUICK_PARITY)
     assert result["parity_max_abs_diff"] <= export.TOLERANCE
     model = PPO.load(run / "final.zip", device="cpu")
     obs = fresh_observations(str(tmp_path / "formation_3.yaml"), model, steps=5)
-    (got,) = session(tmp_path / "deepset.onnx").run(None, {"observation": obs})
+    (got,) = session(tmp_path / f"{encoder}.onnx").run(None, {"observation": obs})
     np.testing.assert_allclose(got, model.predict(obs, deterministic=True)[0], rtol=0, atol=1e-5)
 
 
