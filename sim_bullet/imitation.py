@@ -51,7 +51,7 @@ class PretrainConfig:
     teacher_decay_steps: int = 0  # the pull falls linearly to zero over these PPO steps (0: it stays constant)
 
 
-def _actor_parameters(policy) -> list:
+def actor_parameters(policy) -> list:
     return [p for name, p in policy.named_parameters() if not name.startswith((*VALUE_PARAMETERS, "log_std"))]
 
 
@@ -61,7 +61,7 @@ def freeze_all_but_critic(policy, frozen: bool) -> None:
         parameter.requires_grad_(not frozen or name.startswith(VALUE_PARAMETERS))
 
 
-def _collect(core: SwarmEnvCore, teacher, student, teacher_share: float, decisions: int, rng) -> tuple:
+def collect(core: SwarmEnvCore, teacher, student, teacher_share: float, decisions: int, rng) -> tuple:
     """Fly `core` with a per-area mixture of teacher and student; every live follower's observation, labelled."""
     observations, labels = [], []
     collected = 0
@@ -119,7 +119,7 @@ def fit_action_mean(
     return losses
 
 
-def _mse(policy, observations: np.ndarray, labels: np.ndarray, batch_size: int = 65536) -> float | None:
+def mean_squared_error(policy, observations: np.ndarray, labels: np.ndarray, batch_size: int = 65536) -> float | None:
     import torch
 
     if len(observations) == 0:
@@ -141,7 +141,7 @@ def pretrain(policy, config: PretrainConfig, scenarios: list[Scenario], areas: i
         raise ValueError(f"unknown teacher {config.teacher!r}: choose one of {sorted(TEACHERS)}")
     progress = progress or sys.stderr
     rng = np.random.default_rng(seed)
-    optimizer = torch.optim.Adam(_actor_parameters(policy), lr=config.learning_rate)
+    optimizer = torch.optim.Adam(actor_parameters(policy), lr=config.learning_rate)
     cores = [SwarmEnvCore(sc, seed=seed + 7919 * i, auto_reset=True, areas=areas) for i, sc in enumerate(scenarios)]
     teachers = [baseline_policy(core, TEACHERS[config.teacher]) for core in cores]
 
@@ -163,14 +163,14 @@ def pretrain(policy, config: PretrainConfig, scenarios: list[Scenario], areas: i
         policy.set_training_mode(True)
         losses = fit_action_mean(policy, optimizer, all_obs, all_labels, epochs, config.batch_size, rng, decay=decay)
         policy.set_training_mode(False)
-        held = _mse(policy, np.concatenate(held_obs), np.concatenate(held_labels))
+        held = mean_squared_error(policy, np.concatenate(held_obs), np.concatenate(held_labels))
         return losses[-1], held
 
     try:
         for r in range(config.rounds):
             share = 0.5**r
             for core, teacher in zip(cores, teachers, strict=True):
-                obs, labels = _collect(core, teacher, student, share, config.steps_per_round, rng)
+                obs, labels = collect(core, teacher, student, share, config.steps_per_round, rng)
                 out = rng.random(len(obs)) < config.holdout
                 data_obs.append(obs[~out])
                 data_labels.append(labels[~out])
@@ -223,7 +223,7 @@ class TeacherPull:
         self.policy, self.config = policy, config
         self.teacher = baseline_policy(core, TEACHERS[config.teacher])
         self.follower = core.obs_spec.slices()["role"].start  # role block: (follower, leader) one-hot
-        self.optimizer = torch.optim.Adam(_actor_parameters(policy), lr=config.learning_rate)
+        self.optimizer = torch.optim.Adam(actor_parameters(policy), lr=config.learning_rate)
         self.rng = np.random.default_rng(seed)
 
     def weight(self, steps: int) -> float:
@@ -249,4 +249,14 @@ class TeacherPull:
         return losses[0]
 
 
-__all__ = ["TEACHERS", "PretrainConfig", "TeacherPull", "fit_action_mean", "freeze_all_but_critic", "pretrain"]
+__all__ = [
+    "TEACHERS",
+    "PretrainConfig",
+    "TeacherPull",
+    "actor_parameters",
+    "collect",
+    "fit_action_mean",
+    "freeze_all_but_critic",
+    "mean_squared_error",
+    "pretrain",
+]
