@@ -232,10 +232,19 @@ def write_card(
         pre = json.loads((run_dir / "pretrain.json").read_text())
         last = pre["rounds"][-1]
         scenarios = ", ".join(dict.fromkeys(pre["scenarios"]))
+        fit = f"action MSE {last['mse']:.4f}"
+        if last.get("held_out_mse") is not None:
+            fit += f" (held out {last['held_out_mse']:.4f})"
+        final = pre.get("final_fit")
+        if final:
+            fit += (
+                f", then {final['epochs']} cosine-decayed epochs: {final['mse']:.4f} "
+                f"(held out {final['held_out_mse']:.4f}, {pre['held_out_decisions']:,} decisions)"
+            )
         pretrain_line = (
             f"\n- **Warm start**: DAgger from the `{pre['teacher']}` teacher on {scenarios}: "
-            f"{len(pre['rounds'])} rounds, {last['dataset']:,} labelled follower decisions, action MSE "
-            f"{last['mse']:.4f}, {pre['wall_s'] / 60:.1f} min before PPO; then a critic-only warm-up of "
+            f"{len(pre['rounds'])} rounds, {last['dataset']:,} labelled follower decisions, {fit}, "
+            f"{pre['wall_s'] / 60:.1f} min before PPO; then a critic-only warm-up of "
             f"{config['pretrain']['critic_warmup_steps']:,} steps"
         )
         if config["pretrain"].get("teacher_weight", 0.0) > 0:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -202,3 +203,29 @@ def test_a_card_is_written_from_a_saved_evaluation_and_names_the_exported_checkp
     assert "| formation | PPO | 0.50" in card and "| formation | teacher `chain` | 0.75" in card
     assert "3 episodes per row" in card
     assert json.loads((tmp_path / "card" / "evaluation.json").read_text()) == evaluation
+
+
+def test_a_card_reports_the_warm_starts_held_out_error_and_final_fit(exported: dict[str, Any], tmp_path: Path) -> None:
+    from sim_bullet.model_card import write_card
+
+    run = tmp_path / "run"
+    shutil.copytree(exported["run"], run)
+    config = json.loads((run / "config.json").read_text())
+    config["pretrain"] = {**config["pretrain"], "teacher": "chain", "critic_warmup_steps": 1000}
+    (run / "config.json").write_text(json.dumps(config))
+    pretrain = {
+        "teacher": "chain",
+        "scenarios": ["formation", "narrow_alley"],
+        "rounds": [{"round": 0, "teacher_share": 1.0, "dataset": 9500, "mse": 0.0065, "held_out_mse": 0.0058}],
+        "final_fit": {"epochs": 10, "mse": 0.0011, "held_out_mse": 0.0012},
+        "held_out_decisions": 500,
+        "wall_s": 120.0,
+        "log_std": -1.4,
+    }
+    (run / "pretrain.json").write_text(json.dumps(pretrain))
+    row = {"formation_success": {"mean": 0.5, "ci95": [0.5, 0.5], "n": 3}}
+    evaluation = {"policy": {"formation": row}, "baseline": {"formation": row}, "episodes": 3, "seed": 7}
+    card = write_card(run, exported["onnx"], tmp_path / "card", evaluation=evaluation).read_text()
+    assert "DAgger from the `chain` teacher on formation, narrow_alley: 1 rounds, 9,500 labelled" in card
+    assert "action MSE 0.0065 (held out 0.0058), then 10 cosine-decayed epochs: 0.0011 (held out 0.0012" in card
+    assert "500 decisions), 2.0 min before PPO; then a critic-only warm-up of 1,000 steps" in card
