@@ -36,43 +36,19 @@ def inverse(distance: torch.Tensor) -> torch.Tensor:
     return INVERSE_SCALE / distance.clamp(min=INVERSE_FLOOR)
 
 
-class DeepSetExtractor(BaseFeaturesExtractor):
-    def __init__(self, observation_space, spec_metadata: dict[str, str], width: int = 64) -> None:
-        spec = ObservationSpec.from_metadata(spec_metadata)
+def _rest_size(spec: ObservationSpec) -> int:
+    """Entries of the observation outside the neighbour slots and their mask."""
+    return spec.size - 2 * spec.neighbour_slots * spec.dims - spec.neighbour_slots
+
+
+class _SlotEncoder(BaseFeaturesExtractor):
+    """What both encoders share: the slot layout of the spec, splitting an observation into its slots and
+    the rest, and the masked mean and max over filled slots."""
+
+    def __init__(self, observation_space, spec: ObservationSpec, features_dim: int) -> None:
+        super().__init__(observation_space, features_dim=features_dim)
         slices = spec.slices()
-        rest = spec.size - 2 * spec.neighbour_slots * spec.dims - spec.neighbour_slots
-        super().__init__(observation_space, features_dim=rest + 2 * width)
         self.k, self.dims = spec.neighbour_slots, spec.dims
-        self.position = slices["neighbour_position"]
-        self.velocity = slices["neighbour_velocity"]
-        self.mask = slices["neighbour_mask"]
-        keep = torch.ones(spec.size, dtype=torch.bool)
-        for block in (self.position, self.velocity, self.mask):
-            keep[block] = False
-        self.register_buffer("rest_index", torch.nonzero(keep).squeeze(1), persistent=False)
-        self.phi = nn.Sequential(nn.Linear(2 * spec.dims, width), nn.Tanh(), nn.Linear(width, width), nn.Tanh())
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        batch = obs.shape[0]
-        position = obs[:, self.position].reshape(batch, self.k, self.dims)
-        velocity = obs[:, self.velocity].reshape(batch, self.k, self.dims)
-        mask = obs[:, self.mask].unsqueeze(-1)  # (B, K, 1), 1 for a filled slot
-        encoded = self.phi(torch.cat([position, velocity], dim=-1)) * mask
-        count = mask.sum(dim=1).clamp(min=1.0)
-        mean = encoded.sum(dim=1) / count
-        # masked max: empty slots cannot win (their encoding is pushed to -1, tanh's floor)
-        maximum = torch.where(mask > 0.5, encoded, torch.full_like(encoded, -1.0)).amax(dim=1)
-        maximum = maximum * (mask.sum(dim=1) > 0)
-        return torch.cat([obs.index_select(1, self.rest_index), mean, maximum], dim=1)
-
-
-class AttentionExtractor(BaseFeaturesExtractor):
-    def __init__(self, observation_space, spec_metadata: dict[str, str], width: int = 64, heads: int = 2) -> None:
-        spec = ObservationSpec.from_metadata(spec_metadata)
-        slices = spec.slices()
-        context = spec.size - 2 * spec.neighbour_slots * spec.dims - spec.neighbour_slots + spec.rays
-        super().__init__(observation_space, features_dim=context + (2 + heads) * width)
-        self.k, self.dims, self.heads, self.width = spec.neighbour_slots, spec.dims, heads, width
         self.position = slices["neighbour_position"]
         self.velocity = slices["neighbour_velocity"]
         self.mask = slices["neighbour_mask"]
@@ -81,25 +57,54 @@ class AttentionExtractor(BaseFeaturesExtractor):
         for block in (self.position, self.velocity, self.mask):
             keep[block] = False
         self.register_buffer("rest_index", torch.nonzero(keep).squeeze(1), persistent=False)
+
+    def split(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(position (B, K, dims), velocity (B, K, dims), mask (B, K, 1) 1 for a filled slot, rest (B, R))."""
+        batch = obs.shape[0]
+        position = obs[:, self.position].reshape(batch, self.k, self.dims)
+        velocity = obs[:, self.velocity].reshape(batch, self.k, self.dims)
+        return position, velocity, obs[:, self.mask].unsqueeze(-1), obs.index_select(1, self.rest_index)
+
+    @staticmethod
+    def pool(encoded: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Masked mean and max of slot encodings (B, K, W) already multiplied by the mask; zeros when no
+        slot is filled. Empty slots cannot win the max (pushed to -1, tanh's floor)."""
+        mean = encoded.sum(dim=1) / mask.sum(dim=1).clamp(min=1.0)
+        maximum = torch.where(mask > 0.5, encoded, torch.full_like(encoded, -1.0)).amax(dim=1)
+        return mean, maximum * (mask.sum(dim=1) > 0)
+
+
+class DeepSetExtractor(_SlotEncoder):
+    def __init__(self, observation_space, spec_metadata: dict[str, str], width: int = 64) -> None:
+        spec = ObservationSpec.from_metadata(spec_metadata)
+        super().__init__(observation_space, spec, features_dim=_rest_size(spec) + 2 * width)
+        self.phi = nn.Sequential(nn.Linear(2 * spec.dims, width), nn.Tanh(), nn.Linear(width, width), nn.Tanh())
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        position, velocity, mask, rest = self.split(obs)
+        mean, maximum = self.pool(self.phi(torch.cat([position, velocity], dim=-1)) * mask, mask)
+        return torch.cat([rest, mean, maximum], dim=1)
+
+
+class AttentionExtractor(_SlotEncoder):
+    def __init__(self, observation_space, spec_metadata: dict[str, str], width: int = 64, heads: int = 2) -> None:
+        spec = ObservationSpec.from_metadata(spec_metadata)
+        context = _rest_size(spec) + spec.rays
+        super().__init__(observation_space, spec, features_dim=context + (2 + heads) * width)
+        self.heads, self.width = heads, width
         slot = 2 * spec.dims + 2  # relative position and velocity, distance, inverse distance
         self.phi = nn.Sequential(nn.Linear(slot + context, width), nn.Tanh(), nn.Linear(width, width), nn.Tanh())
         self.score = nn.Linear(width, heads)
         self.value = nn.Linear(width, heads * width)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        position, velocity, mask, rest = self.split(obs)
         batch = obs.shape[0]
-        position = obs[:, self.position].reshape(batch, self.k, self.dims)
-        velocity = obs[:, self.velocity].reshape(batch, self.k, self.dims)
-        mask = obs[:, self.mask].unsqueeze(-1)  # (B, K, 1)
         distance = torch.linalg.vector_norm(position, dim=-1, keepdim=True)
-        own = torch.cat([obs.index_select(1, self.rest_index), inverse(obs[:, self.rays])], dim=1)
+        own = torch.cat([rest, inverse(obs[:, self.rays])], dim=1)
         context = own.unsqueeze(1).expand(batch, self.k, own.shape[1])
-        slots = torch.cat([position, velocity, distance, inverse(distance), context], dim=-1)
-        encoded = self.phi(slots) * mask
-        count = mask.sum(dim=1).clamp(min=1.0)
-        mean = encoded.sum(dim=1) / count
-        maximum = torch.where(mask > 0.5, encoded, torch.full_like(encoded, -1.0)).amax(dim=1)
-        maximum = maximum * (mask.sum(dim=1) > 0)
+        encoded = self.phi(torch.cat([position, velocity, distance, inverse(distance), context], dim=-1)) * mask
+        mean, maximum = self.pool(encoded, mask)
         # softmax over the filled slots per head; with none filled every weight is zero, not NaN
         scores = self.score(encoded).masked_fill(mask < 0.5, -1e9)  # (B, K, H)
         weights = torch.softmax(scores, dim=1) * mask
