@@ -161,11 +161,14 @@ def evaluate_all(policies: list[str], episodes: int, workers: int = 1) -> list[d
         return list(pool.map(evaluate_everywhere, policies, [episodes] * len(policies)))
 
 
-def results_table(policy_results: dict, baseline_results: dict, teacher: tuple[str, dict] | None = None) -> str:
-    """Rows PPO and baseline per scenario, and the imitation teacher's `(name, results)` when given."""
+def results_table(
+    policy_results: dict, baseline_results: dict, teacher: tuple[str, dict] | None = None, label: str = "policy"
+) -> str:
+    """Rows of the policy (named `label`) and the baseline per scenario, and the imitation teacher's
+    `(name, results)` when given."""
     header = "| scenario | policy | " + " | ".join(label for _, label in TABLE_METRICS) + " |"
     rows = [header, "|" + "---|" * (len(TABLE_METRICS) + 2)]
-    flown = [("PPO", policy_results), ("baseline", baseline_results)]
+    flown = [(label, policy_results), ("baseline", baseline_results)]
     if teacher is not None:
         flown.append((f"teacher `{teacher[0]}`", teacher[1]))
     for scenario in policy_results:
@@ -279,7 +282,7 @@ def write_card(
 
 ## Evaluation
 
-{results_table(policy_results, baseline_results, (teacher, teacher_results[0]) if teacher else None)}
+{results_table(policy_results, baseline_results, (teacher, teacher_results[0]) if teacher else None, shipped.stem)}
 """
     (out_dir / "model_card.md").write_text(card)
     return out_dir / "model_card.md"

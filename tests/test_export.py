@@ -200,7 +200,7 @@ def test_a_card_is_written_from_a_saved_evaluation_and_names_the_exported_checkp
     card = write_card(exported["run"], exported["onnx"], tmp_path / "card", evaluation=evaluation).read_text()
     steps = exported["model"].num_timesteps
     assert f"the shipped policy is `final.zip` at {steps:,} steps" in card
-    assert "| formation | PPO | 0.50" in card and "| formation | teacher `chain` | 0.75" in card
+    assert f"| formation | {exported['onnx'].stem} | 0.50" in card and "| formation | teacher `chain` | 0.75" in card
     assert "3 episodes per row" in card
     assert json.loads((tmp_path / "card" / "evaluation.json").read_text()) == evaluation
 

@@ -29,7 +29,7 @@ def test_results_table_has_one_row_per_scenario_and_policy() -> None:
     table = results_table({"formation": summary}, {"formation": {}})
     lines = table.splitlines()
     assert len(lines) == 4
-    assert lines[2].startswith("| formation | PPO | 0.95 [0.90, 1.00]")
+    assert lines[2].startswith("| formation | policy | 0.95 [0.90, 1.00]")
     assert lines[3].startswith("| formation | baseline | - ")
     with_teacher = results_table({"formation": summary}, {"formation": {}}, ("chain", {"formation": summary}))
     assert with_teacher.splitlines()[4].startswith("| formation | teacher `chain` | 0.95 [0.90, 1.00]")
