@@ -183,7 +183,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="runs/demo", help="run directory (its earlier demo files are replaced)")
     demo.add_argument("--short", action="store_true", help="CI form: 3 drones, a shorter route (under 90 s)")
     demo.add_argument("--scenario", default="demo", help="shipped scenario name or YAML path")
-    demo.add_argument("--policy", default="baseline", help=POLICY_HELP)
+    demo.add_argument(
+        "--policy",
+        help=f"{POLICY_HELP} (default: the shipped policies/swarm-v3; the baseline with --short)",
+    )
     demo.add_argument("--seed", type=int, help="scenario seed (default: the scenario's); draws the failure time")
     demo.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
     demo.add_argument("--limit-s", type=_seconds, default=170.0, help="wall-clock limit of the whole run")

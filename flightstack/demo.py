@@ -54,6 +54,9 @@ from .ports import free_ports, free_udp_range
 
 DEMO_SCENARIO = "demo"
 DEFAULT_OUT = "runs/demo"
+# The trained policy the demo flies by default (issue 4's, shipped with its model card). It observes 5
+# neighbour slots, the demo's 6 drones; the short form's 3 drones fly the baseline unless told otherwise.
+DEMO_POLICY = Path(__file__).resolve().parents[1] / "policies" / "swarm-v3" / "swarm-v3.onnx"
 DEFAULT_LIMIT_S = 170.0
 SWARM = "demo"
 SETTLE_S = 3.0  # after the mission's end, before the landing
@@ -92,8 +95,9 @@ class DemoOptions:
     short: bool = False
     """CI form: 3 drones, a shorter route (SHORT_OVERRIDES)."""
     scenario: str = DEMO_SCENARIO
-    policy: str = "baseline"
-    """'baseline' or an exported .onnx policy."""
+    policy: str | None = None
+    """'baseline' (or another of FLOCKING_VARIANTS) or an exported .onnx policy; None: DEMO_POLICY, or the
+    baseline for the short form."""
     seed: int | None = None
     """Scenario seed (default: the scenario's); it draws the failure time."""
     overrides: dict[str, Any] = field(default_factory=dict)
@@ -119,6 +123,13 @@ class DemoPlan:
     config_paths: list[Path]
 
 
+def demo_policy(options: DemoOptions) -> str:
+    """The policy the demo flies: the one asked for, else DEMO_POLICY (the baseline in the short form)."""
+    if options.policy is not None:
+        return options.policy
+    return "baseline" if options.short else str(DEMO_POLICY)
+
+
 def make_plan(options: DemoOptions) -> DemoPlan:
     """Resolve the scenario, derive each drone's loop and safety config as the simulator backend does, choose
     ports and write scenario.yaml and drone_<i>.json into the run directory."""
@@ -131,10 +142,11 @@ def make_plan(options: DemoOptions) -> DemoPlan:
     scenario = load_scenario(options.scenario, **overrides)
     if not scenario.leader.enabled:
         raise ConfigError(scenario.source, "leader.enabled", "the demo flies a leader's mission")
-    if options.policy not in FLOCKING_VARIANTS and not Path(options.policy).is_file():
+    policy = demo_policy(options)
+    if policy not in FLOCKING_VARIANTS and not Path(policy).is_file():
         raise ConfigError(
             "--policy",
-            options.policy,
+            policy,
             f"no such file (expected one of {sorted(FLOCKING_VARIANTS)} or an exported .onnx)",
         )
     seed = scenario.seed if options.seed is None else options.seed
@@ -170,7 +182,7 @@ def make_plan(options: DemoOptions) -> DemoPlan:
             listen=(mesh[i],),
             connect=tuple(mesh[:i]),
             control=control,
-            policy=options.policy if options.policy in FLOCKING_VARIANTS else str(Path(options.policy).resolve()),
+            policy=policy if policy in FLOCKING_VARIANTS else str(Path(policy).resolve()),
             zones=zones,
             takeoff_altitude_m=scenario.swarm.spawn.altitude_m,
             duration_s=scenario.episode_s,
@@ -399,7 +411,7 @@ class Demo:
         self._clear(out)
         self.plan = plan = make_plan(self.options)
         self.say(
-            f"flightstack demo: {plan.scenario_name}, {plan.drones} drones, policy {self.options.policy}, "
+            f"flightstack demo: {plan.scenario_name}, {plan.drones} drones, policy {demo_policy(self.options)}, "
             f"leader failure at {plan.fail_at_s:.2f} s, episode {plan.episode_s:g} s; run directory {out}"
             if plan.fail_at_s is not None
             else f"flightstack demo: {plan.scenario_name}, {plan.drones} drones, no leader failure; {out}"

@@ -85,6 +85,23 @@ def test_each_drone_config_reads_back_exactly(tmp_path):
     assert len({c.address for c in plan.configs} | {c.listen[0] for c in plan.configs}) == 6
 
 
+def test_the_full_demo_flies_the_shipped_policy_and_the_short_form_the_baseline(tmp_path):
+    from flightstack.demo import DEMO_POLICY
+    from flightstack.policy_runtime import OnnxPolicy
+    from sim_bullet.env import SwarmEnvCore
+
+    plan = make_plan(DemoOptions(out=tmp_path / "full"))
+    assert plan.drones == 6 and {c.policy for c in plan.configs} == {str(DEMO_POLICY)}
+    # the shipped policy's specs are the demo swarm's (OnnxPolicy refuses a mismatch, naming the field)
+    core = SwarmEnvCore(plan.scenario_path, seed=0)
+    OnnxPolicy(DEMO_POLICY, core.obs_spec, core.action_spec)
+    core.close()
+    short = make_plan(DemoOptions(out=tmp_path / "short", short=True))
+    assert {c.policy for c in short.configs} == {"baseline"}
+    chosen = make_plan(DemoOptions(out=tmp_path / "chain", policy="chain"))
+    assert {c.policy for c in chosen.configs} == {"chain"}
+
+
 def test_setup_errors_exit_2(tmp_path):
     result = subprocess.run(
         demo_command(tmp_path / "demo", "--policy", str(tmp_path / "missing.onnx")),

@@ -3,8 +3,8 @@ description: >
   The main job's mission: the swarm follows its leader from the west through a 2.4 m long, 0.5 m wide
   alley; the leader's motors cut out once it is through, a follower takes over and flies the remaining
   waypoints. Used by `flightstack demo` (SITL vehicles, one onboard process per drone) and by evaluation.
-  Four drones: with six, the classical baseline loses one or two followers at the alley's mouth (two
-  drones arriving side by side), which is what a trained policy has to do better.
+  Six drones: the classical baseline loses followers at the alley's mouth (two drones arriving side by
+  side); the trained policy (policies/swarm-v3) files through.
 seed: 0
 profile: cf21
 areas: 1
@@ -18,7 +18,7 @@ arena:
   alleys:
     - {center_m: [0.0, 0.0], gap_m: 0.5, length_m: 2.4, wall_thickness_m: 0.05, block_sides: true}
 swarm:
-  drones: 4
+  drones: 6
   spawn: {center_m: [-3.6, 0.0], size_m: [1.6, 2.4], altitude_m: 1.0, min_separation_m: 0.45}
   zones: {too_close_m: 0.15, good_inner_m: 0.3, good_outer_m: 0.6, sense_m: 2.0}
 mission:
