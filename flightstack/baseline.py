@@ -112,11 +112,12 @@ class FlockingGains:
     radius (where the boundary block saturates)."""
     rendezvous_corner_m: float = 0.0
     """When > 0, drones without a leader (alone or in a group) meet at the point this far inside the
-    geofence's north-east corner instead of at its centre, with the search speed: the corner can be found
-    from anywhere (the middle reads saturated, so the way out of it is north-east), and every group flows
-    to the same fixed point, where a ring search keeps lone drones apart forever (two drones circling at
-    one speed never close their gap) and groups resting in the middle more than a sensing radius apart
-    never merge. Must stay below the sensing radius. 0: the centre and the ring search."""
+    geofence's north-east corner instead of at its centre (a lone drone at the search speed, a group
+    steering its centroid with the rendezvous gain): the corner can be found from anywhere (the middle
+    reads saturated, so the way out of it is north-east), and every group flows to the same fixed point,
+    where a ring search keeps lone drones apart forever (two drones circling at one speed never close
+    their gap) and groups resting in the middle more than a sensing radius apart never merge. Must stay
+    below the sensing radius. 0: the centre and the ring search."""
     chain: bool = False
     """Leader-follower chain (off in the baseline; the imitation teacher's option): a follower is pulled
     to its predecessor, the nearest neighbour closer to the leader than itself, instead of to the leader,
@@ -439,7 +440,9 @@ def _world_to_heading(blocks: dict[str, np.ndarray], world: np.ndarray) -> np.nd
 # the flocking baseline every results table carries, and the chain the imitation teacher flies, which also
 # slows down near walls, pushes away from them harder and yields earlier. On 64 narrow_alley episodes
 # (seeds from 1000003) the chain passed 0.95 of the drones with no crash; the chain with the baseline's
-# other gains passed 0.65 and crashed 18 % of the followers; the baseline passes 0.39.
+# other gains passed 0.65 and crashed 18 % of the followers; the baseline passes 0.39. Without a leader the
+# chain meets at the north-east corner: formation success on 100 episodes 0.98 / 1.00 / 0.96 with 3 / 6 / 12
+# drones, against 0.93 / 0.94 / 1.00 with the baseline's centre and ring search.
 FLOCKING_VARIANTS = {
     "baseline": FlockingGains(),
     "chain": FlockingGains(chain=True, cautious_share=0.3, obstacle_gain_m_s=0.8, yield_m=0.7, rendezvous_corner_m=1.5),

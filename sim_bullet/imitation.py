@@ -120,6 +120,7 @@ def fit_action_mean(
 
 
 def mean_squared_error(policy, observations: np.ndarray, labels: np.ndarray, batch_size: int = 65536) -> float | None:
+    """Mean squared error of the policy's action mean against `labels`, per action entry; None for no data."""
     import torch
 
     if len(observations) == 0:
