@@ -1,4 +1,4 @@
-"""The model card's experiments, each a set of training runs on the same budget (issue 4):
+"""The model card's experiments (issue 4): training runs on one budget per arm, and an imitation comparison:
 
 - areas:   the report's figure 3 claim, 1 training area against 8 (success against wall time);
 - slots:   neighbour-slot policies random-slots (the report's), zero-fill, nearest-first, and the
