@@ -162,13 +162,13 @@ def evaluate_all(policies: list[str], episodes: int, workers: int = 1) -> list[d
 
 
 def results_table(
-    policy_results: dict, baseline_results: dict, teacher: tuple[str, dict] | None = None, label: str = "policy"
+    policy_results: dict, baseline_results: dict, teacher: tuple[str, dict] | None = None, policy_name: str = "policy"
 ) -> str:
-    """Rows of the policy (named `label`) and the baseline per scenario, and the imitation teacher's
+    """Rows of the policy (named `policy_name`) and the baseline per scenario, and the imitation teacher's
     `(name, results)` when given."""
-    header = "| scenario | policy | " + " | ".join(label for _, label in TABLE_METRICS) + " |"
+    header = "| scenario | policy | " + " | ".join(title for _, title in TABLE_METRICS) + " |"
     rows = [header, "|" + "---|" * (len(TABLE_METRICS) + 2)]
-    flown = [(label, policy_results), ("baseline", baseline_results)]
+    flown = [(policy_name, policy_results), ("baseline", baseline_results)]
     if teacher is not None:
         flown.append((f"teacher `{teacher[0]}`", teacher[1]))
     for scenario in policy_results:
