@@ -41,6 +41,7 @@ than drones measure the machine as much as the design (see the load and CPU pres
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import gc
 import math
 import os
@@ -48,7 +49,7 @@ import platform
 import queue
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
@@ -63,9 +64,10 @@ from .estimation import (
     OwnStateEstimator,
     PeerMessage,
 )
+from .hostprobe import PauseProbe, overlapping
 from .observation import ObservationInputs, build_own_observation, update_sensed_counts
 from .peer import PeerLink, PeerState, zenoh_config
-from .policy_runtime import OnnxPolicy
+from .policy_runtime import SHIPPED_POLICY, OnnxPolicy
 from .ports import free_ports
 from .profile import DEFAULT_PROFILE, VehicleProfile, load_profile
 from .vehicle import Setpoint, Telemetry, WallClock
@@ -78,7 +80,7 @@ TICKS = ("full", "link")
 ALIGNED_USE_OFFSET_S = 0.005
 """Aligned schedule: how long after the common tick start a drone uses its neighbours' states. Assumption:
 room for every drone's estimator and publish (well under 1 ms each) and the loopback transport."""
-DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "policies" / "swarm-ppo-v0" / "swarm-ppo-v0.onnx"
+DEFAULT_POLICY = SHIPPED_POLICY
 QUICK_SECONDS = 1.0
 FULL_SECONDS = 10.0
 WARMUP_S = 0.5  # swarm runs: ticks before this are not recorded (routes, tracks and caches settle)
@@ -118,6 +120,19 @@ def percentiles_ms(samples_s: Sequence[float]) -> dict[str, float | int | None]:
         "max_ms": round(float(values.max()), 4),
         "mean_ms": round(float(values.mean()), 4),
     }
+
+
+Pauses = Callable[[], np.ndarray]
+"""The host pauses recorded so far, (n, 2) [start, end] rows on time.monotonic (`PauseProbe.pauses`)."""
+
+
+def outside_pauses(values_s, starts_s, ends_s, pauses_s: np.ndarray) -> dict:
+    """`percentiles_ms` of the samples whose interval [start, end] no host pause overlaps, and the share of
+    samples left out."""
+    hit = overlapping(pauses_s, starts_s, ends_s)
+    stats = percentiles_ms(np.asarray(values_s, dtype=float)[~hit])
+    stats["excluded_share"] = round(float(hit.mean()), 4) if hit.size else 0.0
+    return stats
 
 
 class Formation:
@@ -309,11 +324,17 @@ class DroneTick:
 
 
 def run_compute(
-    policy_path: str | Path, neighbours: int, seconds: float, profile: VehicleProfile, seed: int = 0
+    policy_path: str | Path,
+    neighbours: int,
+    seconds: float,
+    profile: VehicleProfile,
+    seed: int = 0,
+    pauses: Pauses | None = None,
 ) -> dict:
     """Ticks back to back on a simulated 50 Hz clock for `seconds` of wall time. Per tick and part: wall
     time (what the loop waits for); per tick also the thread's CPU time, which leaves out the time the
-    process was preempted, what the tick would take on a machine of its own."""
+    process was preempted by others of the machine (not the time the machine itself stood still). With
+    `pauses`, also the ticks no host pause overlapped."""
     formation = Formation(neighbours + 1)
     rng = np.random.default_rng(seed)
     drone = DroneTick(policy_path, profile, formation.state(0.0, 0)[0], seed)
@@ -322,6 +343,7 @@ def run_compute(
     dt = 1.0 / RATE_HZ
     times: list[TickTimes] = []
     cpu: list[float] = []
+    spans: list[tuple[float, float]] = []  # each recorded tick's start and end on time.monotonic
     observed: list[int] = []
     tick = 0
     wall_end = None
@@ -329,22 +351,24 @@ def run_compute(
         t = (tick + 1) * dt
         accel, fixes, range_m = sensors.accel(t, dt), sensors.fixes(t), sensors.range_down(t)
         messages, yaw, rays = peers.arrived(t), sensors.yaw(t), sensors.rays(drone.spec.rays)
-        cpu_started = time.thread_time()
+        cpu_started, span_started = time.thread_time(), time.monotonic()
         started = time.perf_counter()
         drone.estimate(dt, accel, fixes, range_m, t)
         estimated = time.perf_counter()
         tracks_s, observation_s = drone.decide(messages, t, yaw, rays)
         cpu_s = time.thread_time() - cpu_started
+        span = (span_started, time.monotonic())
         tick += 1
         if tick == COMPUTE_WARMUP_TICKS:
             wall_end = time.perf_counter() + seconds
         elif tick > COMPUTE_WARMUP_TICKS:
             times.append(TickTimes(estimated - started, tracks_s, observation_s, drone.policy_s))
             cpu.append(cpu_s)
+            spans.append(span)
             observed.append(drone.neighbours_observed)
             if time.perf_counter() >= wall_end:
                 break
-    return {
+    row = {
         "neighbours": neighbours,
         "policy_neighbour_slots": drone.spec.neighbour_slots,
         "neighbours_observed_median": int(np.median(observed)),
@@ -360,6 +384,10 @@ def run_compute(
         "observation": percentiles_ms([t.observation for t in times]),
         "policy": percentiles_ms([t.policy for t in times]),
     }
+    if pauses is not None:
+        starts, ends = zip(*spans, strict=True)
+        row["outside_host_pauses"] = {"tick": outside_pauses([t.total for t in times], starts, ends, pauses())}
+    return row
 
 
 # ----------------------------------------------------------------------------------------------- swarm
@@ -395,21 +423,27 @@ def close_mesh(links: list[PeerLink]) -> None:
 
 @dataclass
 class LoopRecord:
-    """What one drone's loop measured over the recorded window."""
+    """What one drone's loop measured over the recorded window; per tick also its deadline and end, per
+    neighbour-state use the state's publish time (time.monotonic), to place them against host pauses."""
 
     lateness_s: list[float] = field(default_factory=list)
     ages_s: list[float] = field(default_factory=list)
     transport_s: list[float] = field(default_factory=list)
     compute_s: list[float] = field(default_factory=list)
+    deadlines_s: list[float] = field(default_factory=list)
+    tick_ends_s: list[float] = field(default_factory=list)
+    sent_s: list[float] = field(default_factory=list)
     missed_deadlines: int = 0
     reused_states: int = 0  # uses of a neighbour state an earlier tick had already used
     last_used_seq: dict[int, int] = field(default_factory=dict)
 
-    def use(self, peer_id: int, seq: int, age_s: float, transport_s: float) -> bool:
-        """Record one use of a neighbour's newest state; True where no earlier tick had used it."""
+    def use(self, peer_id: int, seq: int, age_s: float, transport_s: float, sent_s: float) -> bool:
+        """Record one use of a neighbour's newest state (published at sent_s); True where no earlier tick
+        had used it."""
         fresh = self.last_used_seq.get(peer_id) != seq
         self.last_used_seq[peer_id] = seq
         self.ages_s.append(age_s)
+        self.sent_s.append(sent_s)
         if fresh:
             self.transport_s.append(transport_s)
         else:
@@ -464,7 +498,7 @@ async def link_drone(
             return record
         recording = deadline >= record_from_s
         position, velocity, _ = formation.state(woke - start_s, index)
-        link.publish(PeerState(index, time.monotonic(), seq, position, velocity))
+        link.publish(PeerState(index, time.monotonic(), seq, tuple(position.tolist()), tuple(velocity.tolist())))
         seq += 1
         published = time.monotonic()
         if use_offset_s > 0.0:  # as DroneLoop's aligned ticks: until this tick's states are in, at most the offset
@@ -472,10 +506,13 @@ async def link_drone(
         use_s = time.monotonic()
         for peer_id, (state, arrived_s) in link.peers().items():
             if recording and use_s - state.stamp_s <= timeout_s:
-                record.use(peer_id, state.seq, use_s - state.stamp_s, arrived_s - state.stamp_s)
+                record.use(peer_id, state.seq, use_s - state.stamp_s, arrived_s - state.stamp_s, state.stamp_s)
         if recording:
+            ended = time.monotonic()
             record.lateness_s.append(woke - deadline)
-            record.compute_s.append(published - woke + time.monotonic() - use_s)
+            record.compute_s.append(published - woke + ended - use_s)
+            record.deadlines_s.append(deadline)
+            record.tick_ends_s.append(ended)
             record.missed_deadlines += skipped
         k += 1
 
@@ -521,7 +558,7 @@ def resolve_uses(uses: list[tuple[int, int, float, float]], published: dict[tupl
     for peer_id, seq, use_s, arrived_s in uses:
         sent_s = published.get((peer_id, seq))
         if sent_s is not None:
-            record.use(peer_id, seq, use_s - sent_s, arrived_s - sent_s)
+            record.use(peer_id, seq, use_s - sent_s, arrived_s - sent_s, sent_s)
     return record
 
 
@@ -630,11 +667,13 @@ async def _run_drone_loops(loops: list, peers: list[RecordingPeers], starts: lis
     )
     out = []
     for stat, peer in zip(stats, peers, strict=True):
-        recorded = peer.recorded_ticks
+        first = max(stat.ticks - peer.recorded_ticks, 0)
         out.append(
             {
-                "lateness_s": stat.lateness_s[max(len(stat.lateness_s) - recorded, 0) :],
-                "compute_s": stat.compute_s[max(len(stat.compute_s) - recorded, 0) :],
+                "lateness_s": stat.lateness_s[first:],
+                "compute_s": stat.compute_s[first:],
+                "deadline_s": stat.deadline_s[first:],
+                "ended_s": stat.ended_s[first:],
                 "missed_deadlines": stat.missed_ticks,
                 "uses": peer.uses,
             }
@@ -647,6 +686,7 @@ def _records(loops: list[dict], published: dict[tuple[int, int], float]) -> list
     for loop in loops:
         record = resolve_uses(loop["uses"], published)
         record.lateness_s, record.compute_s = loop["lateness_s"], loop["compute_s"]
+        record.deadlines_s, record.tick_ends_s = loop["deadline_s"], loop["ended_s"]
         record.missed_deadlines = loop["missed_deadlines"]
         records.append(record)
     return records
@@ -660,8 +700,10 @@ def _drops(links: list[PeerLink]) -> dict[str, int]:
     return drops
 
 
-def _swarm_row(drones: int, schedule: str, tick: str, processes: int, seconds: float, records, drops) -> dict:
-    return {
+def _swarm_row(
+    drones: int, schedule: str, tick: str, processes: int, seconds: float, records, drops, pauses: Pauses | None
+) -> dict:
+    row = {
         "drones": drones,
         "schedule": schedule,
         "tick": tick,
@@ -680,6 +722,25 @@ def _swarm_row(drones: int, schedule: str, tick: str, processes: int, seconds: f
         "jitter": percentiles_ms([x for r in records for x in r.lateness_s]),
         "tick_compute": percentiles_ms([x for r in records for x in r.compute_s]),
     }
+    if pauses is not None:
+        row["outside_host_pauses"] = _swarm_outside_pauses(records, pauses())
+    return row
+
+
+def _swarm_outside_pauses(records: list[LoopRecord], pauses_s: np.ndarray) -> dict:
+    """Age (publish to use), jitter (deadline to wake-up) and tick compute (wake-up to end) over the samples
+    no host pause overlapped."""
+
+    def joined(name: str) -> np.ndarray:
+        return np.asarray([x for r in records for x in getattr(r, name)], dtype=float)
+
+    ages, sent = joined("ages_s"), joined("sent_s")
+    lateness, deadlines, ends = joined("lateness_s"), joined("deadlines_s"), joined("tick_ends_s")
+    return {
+        "age": outside_pauses(ages, sent, sent + ages, pauses_s),
+        "jitter": outside_pauses(lateness, deadlines, deadlines + lateness, pauses_s),
+        "tick_compute": outside_pauses(joined("compute_s"), deadlines + lateness, ends, pauses_s),
+    }
 
 
 def run_swarm(
@@ -690,9 +751,11 @@ def run_swarm(
     tick: str,
     profile: VehicleProfile,
     processes: int = 1,
+    pauses: Pauses | None = None,
 ) -> dict:
     """`drones` drones with their own Zenoh PeerLink and 50 Hz loop, in one asyncio event loop (processes
-    1) or spread over `processes` processes (`run_swarm_processes`, full ticks only).
+    1) or spread over `processes` processes (`run_swarm_processes`). With `pauses`, the row also has the
+    numbers over the samples no host pause overlapped.
 
     schedule: "independent" or "aligned" (module docstring). tick: "full", the project's `DroneLoop`
     (aligned: `LoopConfig.tick_grid`), or "link", this module's link-only loop (`link_drone`)."""
@@ -701,7 +764,7 @@ def run_swarm(
     if tick not in TICKS:
         raise ValueError(f"tick must be one of {TICKS}, got {tick!r}")
     if processes > 1:
-        return run_swarm_processes(policy_path, drones, seconds, schedule, tick, profile, processes)
+        return run_swarm_processes(policy_path, drones, seconds, schedule, tick, profile, processes, pauses=pauses)
     formation = Formation(drones)
     period = 1.0 / RATE_HZ
     aligned = schedule == "aligned"
@@ -737,7 +800,7 @@ def run_swarm(
         drops = _drops(links)
     finally:
         close_mesh(links)
-    return _swarm_row(drones, schedule, tick, 1, seconds, records, drops)
+    return _swarm_row(drones, schedule, tick, 1, seconds, records, drops, pauses)
 
 
 def _swarm_process(
@@ -824,6 +887,7 @@ def run_swarm_processes(
     profile: VehicleProfile,
     processes: int,
     gc_off: bool = True,
+    pauses: Pauses | None = None,
 ) -> dict:
     """`drones` drones spread over `processes` spawned processes (one per drone when equal), each drone with
     its own Zenoh session on loopback (full mesh, explicit endpoints) and its own loop (tick "full": a
@@ -893,7 +957,7 @@ def run_swarm_processes(
     for result in results.values():
         for reason, count in result["drops"].items():
             drops[reason] = drops.get(reason, 0) + count
-    row = _swarm_row(drones, schedule, tick, len(groups), seconds, records, drops)
+    row = _swarm_row(drones, schedule, tick, len(groups), seconds, records, drops, pauses)
     row["gc"] = "frozen after start-up, " + ("disabled" if gc_off else "enabled") + " during the loops"
     return row
 
@@ -941,16 +1005,23 @@ def cpu_pressure() -> float | None:
         return None
 
 
-def _target(name: str, what: str, measured: float, **extra) -> dict:
+def _target(name: str, what: str, measured: dict, outside: dict | None, **extra) -> dict:
+    """One target row: `measured` is the p99's percentiles, `outside` the same over the samples no host
+    pause overlapped (None without the probe). `met` is judged on everything."""
     target = TARGETS_MS[name]
-    return {
+    row = {
         "target": name,
         "what": what,
         "target_ms": target,
-        "measured_ms": measured,
-        "met": measured <= target,
-        **extra,
+        "measured_ms": measured["p99_ms"],
+        "met": measured["p99_ms"] is not None and measured["p99_ms"] <= target,
     }
+    if outside is not None:
+        p99 = outside["p99_ms"]
+        row["measured_outside_host_pauses_ms"] = p99
+        row["met_outside_host_pauses"] = p99 is not None and p99 <= target
+        row["excluded_share"] = outside["excluded_share"]
+    return row | extra
 
 
 def _targets(compute: list[dict], swarm: list[dict], floor: dict) -> list[dict]:
@@ -964,10 +1035,9 @@ def _targets(compute: list[dict], swarm: list[dict], floor: dict) -> list[dict]:
                     f"the policy has {c['policy_neighbour_slots']} neighbour slots: 15 neighbours are tracked and "
                     "the nearest fill the slots; pass --policy with a 15-slot export for the full case"
                 )
+            outside = c.get("outside_host_pauses", {}).get("tick")
             rows.append(
-                _target(
-                    "compute_p99_15_neighbours", "per-tick compute p99, 15 neighbours", c["tick"]["p99_ms"], **extra
-                )
+                _target("compute_p99_15_neighbours", "per-tick compute p99, 15 neighbours", c["tick"], outside, **extra)
             )
     for s in swarm:
         if s["drones"] == 16:
@@ -975,7 +1045,8 @@ def _targets(compute: list[dict], swarm: list[dict], floor: dict) -> list[dict]:
                 _target(
                     "age_p99_16_drones",
                     f"neighbour-state age p99, 16 drones, {s['schedule']} {s['tick']} ticks, {_placement(s)}",
-                    s["age"]["p99_ms"],
+                    s["age"],
+                    s.get("outside_host_pauses", {}).get("age"),
                     schedule=s["schedule"],
                     tick=s["tick"],
                     processes=s["processes"],
@@ -987,7 +1058,8 @@ def _targets(compute: list[dict], swarm: list[dict], floor: dict) -> list[dict]:
                 _target(
                     "jitter_p99_6_loops",
                     f"loop wake-up lateness p99, {JITTER_DRONES} DroneLoops, {s['schedule']} ticks, {_placement(s)}",
-                    s["jitter"]["p99_ms"],
+                    s["jitter"],
+                    s.get("outside_host_pauses", {}).get("jitter"),
                     schedule=s["schedule"],
                     processes=s["processes"],
                     scheduler_floor_p99_ms=floor["lateness"]["p99_ms"],
@@ -1004,10 +1076,11 @@ def _placement(row: dict) -> str:
     return f"{row['processes']} processes"
 
 
-def run_floor(loops: int, seconds: float) -> dict:
+def run_floor(loops: int, seconds: float, pauses: Pauses | None = None) -> dict:
     """The same loops and scheduler with empty ticks: how punctually this machine wakes a process at all."""
     period = 1.0 / RATE_HZ
     lateness: list[float] = []
+    deadlines: list[float] = []
     missed = 0
 
     async def idle(phase_s: float, start_s: float, record_from_s: float, stop_s: float) -> None:
@@ -1019,6 +1092,7 @@ def run_floor(loops: int, seconds: float) -> dict:
                 return
             if deadline >= record_from_s:
                 lateness.append(woke - deadline)
+                deadlines.append(deadline)
                 missed += skipped
             k += 1
 
@@ -1029,13 +1103,17 @@ def run_floor(loops: int, seconds: float) -> dict:
         )
 
     asyncio.run(run_all())
-    return {
+    row = {
         "loops": loops,
         "rate_hz": RATE_HZ,
         "seconds": seconds,
         "missed_deadlines": missed,
         "lateness": percentiles_ms(lateness),
     }
+    if pauses is not None:
+        ends = np.add(deadlines, lateness)
+        row["outside_host_pauses"] = {"lateness": outside_pauses(lateness, deadlines, ends, pauses())}
+    return row
 
 
 # (drones, schedule, tick, processes) of the swarm runs: the DroneLoops in one process with independent
@@ -1057,9 +1135,11 @@ def run_bench(
     duration_s: float | None = None,
     profile: str | Path = DEFAULT_PROFILE,
     progress: TextIO | None = None,
+    host_probe: bool = True,
 ) -> dict:
     """Every measurement of the module docstring, `duration_s` each (QUICK_SECONDS with quick, else
-    FULL_SECONDS); progress lines go to `progress` (stderr)."""
+    FULL_SECONDS); progress lines go to `progress` (stderr). host_probe: run a `PauseProbe` throughout, and
+    give every timing also over the samples no host pause overlapped."""
     progress = progress or sys.stderr
     seconds = duration_s if duration_s is not None else (QUICK_SECONDS if quick else FULL_SECONDS)
     if not (math.isfinite(seconds) and seconds > 0):
@@ -1069,32 +1149,24 @@ def run_bench(
     vehicle = load_profile(profile)
     info = machine()
     steps = len(NEIGHBOUR_COUNTS) + 1 + len(SWARM_PLAN)
-    step = 0
 
-    def say(text: str) -> None:
+    def say(step: int, text: str) -> None:
         print(f"[bench {step}/{steps}] {text}", file=progress, flush=True)
 
-    compute = []
-    for n in NEIGHBOUR_COUNTS:
-        step += 1
-        say(f"compute, {n} neighbours, {seconds:g} s ...")
-        row = run_compute(policy_path, n, seconds, vehicle, seed=step)
-        compute.append(row)
-        say(f"tick p50 {row['tick']['p50_ms']:.3f} ms, p99 {row['tick']['p99_ms']:.3f} ms ({row['ticks']} ticks)")
-    step += 1
-    say(f"scheduler floor, {JITTER_DRONES} empty loops, {seconds:g} s ...")
-    floor = run_floor(JITTER_DRONES, seconds)
-    say(f"lateness p50 {floor['lateness']['p50_ms']:.2f} ms, p99 {floor['lateness']['p99_ms']:.2f} ms")
-    swarm = []
-    for drones, schedule, tick, processes in SWARM_PLAN:
-        step += 1
-        say(f"swarm, {drones} drones over Zenoh, {schedule} {tick} ticks, {processes} processes, {seconds:g} s ...")
-        gc.collect()
-        row = run_swarm(policy_path, drones, seconds, schedule, tick, vehicle, processes)
-        swarm.append(row)
+    probe = PauseProbe().start() if host_probe else None
+    try:
+        compute, floor, swarm = _measure_all(policy_path, seconds, vehicle, say, probe.pauses if probe else None)
+    except BaseException:
+        if probe is not None:
+            with contextlib.suppress(Exception):  # the measurement's error is the one to see
+                probe.stop()
+        raise
+    host = probe.stop().summary() if probe is not None else None
+    if host is not None:
         say(
-            f"age p50 {row['age']['p50_ms']:.2f} ms, p99 {row['age']['p99_ms']:.2f} ms; "
-            f"jitter p99 {row['jitter']['p99_ms']:.2f} ms, {row['missed_deadlines']} deadlines missed"
+            steps,
+            f"host pauses ({host['priority']} probe): {host['pauses']} pauses, {100 * host['paused_share']:.1f} % "
+            f"of {host['window_s']:.0f} s, longest {host['pause_max_ms'] or 0:.1f} ms",
         )
     info["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     info["cpu_pressure_end"] = cpu_pressure()
@@ -1108,11 +1180,44 @@ def run_bench(
         "scheduler": "absolute-deadline asyncio loops: flightstack.loop.DroneLoop (full ticks), flightstack.bench "
         "(link ticks, scheduler floor)",
         "machine": info,
+        "host_pauses": host,
         "compute": compute,
         "scheduler_floor": floor,
         "swarm": swarm,
         "targets": _targets(compute, swarm, floor),
     }
+
+
+def _measure_all(
+    policy_path: Path, seconds: float, vehicle: VehicleProfile, say: Callable[[int, str], None], pauses: Pauses | None
+) -> tuple[list[dict], dict, list[dict]]:
+    """The compute rows, the scheduler floor and the swarm rows of `run_bench`; say(step, text) reports."""
+    step = 0
+    compute = []
+    for n in NEIGHBOUR_COUNTS:
+        step += 1
+        say(step, f"compute, {n} neighbours, {seconds:g} s ...")
+        row = run_compute(policy_path, n, seconds, vehicle, seed=step, pauses=pauses)
+        compute.append(row)
+        say(step, f"tick p50 {row['tick']['p50_ms']:.3f} ms, p99 {row['tick']['p99_ms']:.3f} ms ({row['ticks']} ticks)")
+    step += 1
+    say(step, f"scheduler floor, {JITTER_DRONES} empty loops, {seconds:g} s ...")
+    floor = run_floor(JITTER_DRONES, seconds, pauses=pauses)
+    say(step, f"lateness p50 {floor['lateness']['p50_ms']:.2f} ms, p99 {floor['lateness']['p99_ms']:.2f} ms")
+    swarm = []
+    for drones, schedule, tick, processes in SWARM_PLAN:
+        step += 1
+        placement = f"{schedule} {tick} ticks, {processes} processes"
+        say(step, f"swarm, {drones} drones over Zenoh, {placement}, {seconds:g} s ...")
+        gc.collect()
+        row = run_swarm(policy_path, drones, seconds, schedule, tick, vehicle, processes, pauses=pauses)
+        swarm.append(row)
+        say(
+            step,
+            f"age p50 {row['age']['p50_ms']:.2f} ms, p99 {row['age']['p99_ms']:.2f} ms; "
+            f"jitter p99 {row['jitter']['p99_ms']:.2f} ms, {row['missed_deadlines']} deadlines missed",
+        )
+    return compute, floor, swarm
 
 
 def table(result: dict) -> str:
@@ -1134,6 +1239,12 @@ def table(result: dict) -> str:
         f"scheduler floor, empty loops: lateness p50 {f['p50_ms']:.2f} ms, p99 {f['p99_ms']:.2f} ms, "
         f"{result['scheduler_floor']['missed_deadlines']} deadlines missed"
     )
+    host = result.get("host_pauses")
+    if host is not None:
+        lines.append(
+            f"host pauses ({host['priority']} probe): {host['pauses']} pauses, {100 * host['paused_share']:.1f} % of "
+            f"the run, median {host['pause_median_ms'] or 0:.1f} ms, longest {host['pause_max_ms'] or 0:.1f} ms"
+        )
     lines.append("swarm over Zenoh (ms)           age p50  age p99  jit p50  jit p99  cmp p50  missed")
     for s in result["swarm"]:
         a, j, c = s["age"], s["jitter"], s["tick_compute"]
@@ -1146,6 +1257,14 @@ def table(result: dict) -> str:
     for row in result["targets"]:
         verdict = "met" if row["met"] else "NOT met"
         lines.append(f"  {row['what']}: {row['measured_ms']:.3f} ms (<= {row['target_ms']:g} ms) {verdict}")
+        if "measured_outside_host_pauses_ms" in row:
+            outside = row["measured_outside_host_pauses_ms"]
+            lines.append(
+                f"    outside host pauses ({100 * row['excluded_share']:.1f} % of samples left out): "
+                + (f"{outside:.3f} ms, " + ("met" if row["met_outside_host_pauses"] else "NOT met"))
+                if outside is not None
+                else "no sample left"
+            )
         if "note" in row:
             lines.append(f"    {row['note']}")
     return "\n".join(lines)

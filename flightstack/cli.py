@@ -64,7 +64,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from .policy_runtime import PolicyFileError
 
     try:
-        result = run_bench(policy=args.policy, quick=args.quick, duration_s=args.duration, profile=args.profile)
+        result = run_bench(
+            policy=args.policy,
+            quick=args.quick,
+            duration_s=args.duration,
+            profile=args.profile,
+            host_probe=args.host_probe,
+        )
     except PolicyFileError as exc:
         print(f"flightstack: policy refused: {exc}", file=sys.stderr)
         return 2
@@ -168,11 +174,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="per-tick compute with 5 and 15 neighbours, neighbour-state age over Zenoh at 6 and 16 drones, "
         "loop jitter at 50 Hz",
     )
-    bench.add_argument("--policy", help="exported ONNX policy (default: the shipped policies/swarm-ppo-v0)")
+    bench.add_argument("--policy", help="exported ONNX policy (default: the shipped policies/swarm-v3)")
     bench.add_argument("--profile", default=DEFAULT_PROFILE, help="vehicle profile for the simulated sensor noise")
     bench.add_argument("--quick", action="store_true", help="1 s per measurement instead of 10 s")
     bench.add_argument("--duration", type=_seconds, help="seconds per measurement (overrides --quick)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument(
+        "--no-host-probe",
+        dest="host_probe",
+        action="store_false",
+        help="no host pause probe (flightstack.hostprobe; by default every timing is also given without the "
+        "samples a pause of the machine itself overlapped)",
+    )
     bench.add_argument("--out", help="also write the JSON to this file")
     bench.set_defaults(func=_cmd_bench)
     demo = sub.add_parser(

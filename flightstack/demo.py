@@ -50,13 +50,14 @@ from .baseline import FLOCKING_VARIANTS
 from .config import ConfigError
 from .onboard import OnboardConfig
 from .peer import go_key, progress_selector, ready_selector, stop_key
+from .policy_runtime import SHIPPED_POLICY
 from .ports import free_ports, free_udp_range
 
 DEMO_SCENARIO = "demo"
 DEFAULT_OUT = "runs/demo"
-# The trained policy the demo flies by default (issue 4's, shipped with its model card). It observes 5
-# neighbour slots, the demo's 6 drones; the short form's 3 drones fly the baseline unless told otherwise.
-DEMO_POLICY = Path(__file__).resolve().parents[1] / "policies" / "swarm-v3" / "swarm-v3.onnx"
+# The demo flies the shipped policy by default. It observes 5 neighbour slots, the demo's 6 drones; the
+# short form's 3 drones fly the baseline unless told otherwise.
+DEMO_POLICY = SHIPPED_POLICY
 DEFAULT_LIMIT_S = 170.0
 SWARM = "demo"
 SETTLE_S = 3.0  # after the mission's end, before the landing

@@ -142,11 +142,14 @@ class LoopConfig:
 
 @dataclass
 class LoopStats:
-    """Per-tick timing of one loop (seconds): lateness on the loop's clock, compute on the wall clock."""
+    """Per-tick timing of one loop (seconds): lateness on the loop's clock, compute on the wall clock; each
+    tick's deadline and the time it ended, on the loop's clock (to place a tick against other timelines)."""
 
     drone_id: int
     lateness_s: list[float] = field(default_factory=list)
     compute_s: list[float] = field(default_factory=list)
+    deadline_s: list[float] = field(default_factory=list)
+    ended_s: list[float] = field(default_factory=list)
     missed_ticks: int = 0
     sync_timeouts: int = 0
     stop_reason: str = ""
@@ -185,6 +188,8 @@ class LoopStats:
         for s in stats:
             out.lateness_s += s.lateness_s
             out.compute_s += s.compute_s
+            out.deadline_s += s.deadline_s
+            out.ended_s += s.ended_s
             out.missed_ticks += s.missed_ticks
             out.sync_timeouts += s.sync_timeouts
         return out
@@ -399,6 +404,8 @@ class DroneLoop:
         compute_s = time.perf_counter() - started - waited_s
         self.stats.lateness_s.append(lateness_s)
         self.stats.compute_s.append(compute_s)
+        self.stats.deadline_s.append(deadline_s)
+        self.stats.ended_s.append(self.clock.now())
         if self.log is not None:
             self.log.write(
                 {
@@ -603,8 +610,8 @@ class DroneLoop:
                 self.drone_id,
                 max(now, 0.0),
                 self._seq,
-                tuple(position),
-                tuple(velocity),
+                tuple(np.asarray(position, dtype=float).tolist()),  # Python floats: PeerState's fast check
+                tuple(np.asarray(velocity, dtype=float).tolist()),
                 "leader" if self.is_leader else "follower",
                 HEALTH_OF_STATE[safety_state],
             )

@@ -82,6 +82,14 @@ class PeerMessageError(ValueError):
 
 
 def _vector(name: str, value: Any, limit: float) -> tuple[float, float, float]:
+    if type(value) is tuple and len(value) == 3 and all(type(x) is float for x in value):
+        # What decode unpacks and loops send: three Python floats, checked without numpy (a Zenoh callback
+        # builds one state per message; the numpy path below costs about four times as much).
+        if all(abs(x) <= limit for x in value):  # False for NaN as for anything beyond the limit
+            return value
+        if not all(math.isfinite(x) for x in value):
+            raise PeerMessageError(DropReason.NON_FINITE, f"{name} not finite: {list(value)}")
+        raise PeerMessageError(DropReason.OUT_OF_RANGE, f"{name} {list(value)} beyond +-{limit}")
     try:
         array = np.asarray(value, dtype=float).reshape(-1)
     except (TypeError, ValueError) as exc:

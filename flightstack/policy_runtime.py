@@ -14,6 +14,8 @@ from .action import ActionSpec, ActionSpecError
 from .observation import ObservationSpec, ObservationSpecError
 
 POLICY_FORMAT = "swarm-policy-onnx-v1"
+SHIPPED_POLICY = Path(__file__).resolve().parents[1] / "policies" / "swarm-v3" / "swarm-v3.onnx"
+"""The trained policy this release flies by default (issue 4's, shipped with its model card)."""
 
 
 class PolicyFileError(ValueError):

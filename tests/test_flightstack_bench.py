@@ -151,10 +151,29 @@ def test_targets_compare_the_right_numbers(result):
     assert "one process per drone" in rows[4]["what"] and "one process per drone" in rows[6]["what"]
 
 
+def test_host_pauses_and_the_numbers_outside_them(result):
+    host = result["host_pauses"]
+    assert host["priority"] in ("normal", "SCHED_FIFO 99") and host["window_s"] > 5
+    assert host["pauses"] >= 0 and 0 <= host["paused_share"] < 1 and 0 < host["probe_cpu_share"] < 1
+    placed = [(row["tick"], row["outside_host_pauses"]["tick"]) for row in result["compute"]]
+    placed.append((result["scheduler_floor"]["lateness"], result["scheduler_floor"]["outside_host_pauses"]["lateness"]))
+    for row in result["swarm"]:
+        placed += [(row[name], row["outside_host_pauses"][name]) for name in ("age", "jitter", "tick_compute")]
+    for everything, outside in placed:
+        # a subset: no more samples, no larger maximum, and the share left out says how many
+        assert 0 <= outside["excluded_share"] <= 1 and outside["count"] <= everything["count"]
+        assert outside["count"] == pytest.approx(everything["count"] * (1 - outside["excluded_share"]), abs=1)
+        if outside["count"]:
+            assert outside["max_ms"] <= everything["max_ms"]
+    for row in result["targets"]:
+        assert row["met_outside_host_pauses"] is (row["measured_outside_host_pauses_ms"] <= row["target_ms"])
+
+
 def test_human_table(result):
     text = table(result)
     assert "15 neighbours" in text and "16 aligned link x1" in text and "16 aligned full x16" in text
     assert text.count(" met") + text.count("NOT met") >= len(result["targets"])
+    assert "host pauses (" in text and text.count("outside host pauses") == len(result["targets"])
 
 
 def test_foreign_policy_is_refused(tmp_path, capsys):

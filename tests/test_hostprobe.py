@@ -1,0 +1,105 @@
+"""The host pause probe: its overlap test on known intervals, and the real probe process catching a stop
+made on purpose (SIGSTOP for a known time: to the probe, a machine that stood still)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from flightstack.bench import _swarm_outside_pauses, _target, outside_pauses
+from flightstack.hostprobe import PauseProbe, overlapping
+
+
+def test_overlapping_marks_exactly_the_samples_a_pause_touches() -> None:
+    pauses = np.array([[10.0, 12.0], [20.0, 20.5], [30.0, 40.0]])
+    starts = np.array([0.0, 9.0, 11.0, 12.0, 13.0, 19.0, 20.2, 25.0, 29.0, 31.0, 41.0, 5.0, 12.0])
+    ends = np.array([1.0, 10.5, 11.5, 13.0, 19.9, 21.0, 20.3, 29.0, 30.5, 32.0, 42.0, 50.0, 20.0])
+    expected = [False, True, True, False, False, True, True, False, True, True, False, True, False]
+    # [12, 13] only touches the first pause's end, [25, 29] ends on the third's start: neither overlaps
+    assert overlapping(pauses, starts, ends).tolist() == expected
+    assert not overlapping(np.zeros((0, 2)), starts, ends).any()
+
+
+def test_outside_pauses_leaves_out_the_overlapped_samples() -> None:
+    values = np.array([0.001, 0.002, 0.050, 0.003])
+    starts = np.array([0.0, 1.0, 2.0, 3.0])
+    stats = outside_pauses(values, starts, starts + values, np.array([[2.01, 2.04]]))
+    assert stats["count"] == 3 and stats["max_ms"] == pytest.approx(3.0)
+    assert stats["excluded_share"] == 0.25
+    none_left = outside_pauses(values, starts, starts + values, np.array([[-1.0, 10.0]]))
+    assert none_left["count"] == 0 and none_left["p99_ms"] is None and none_left["excluded_share"] == 1.0
+
+
+def test_swarm_rows_place_ages_from_publish_to_use_and_ticks_from_deadline() -> None:
+    from flightstack.bench import LoopRecord
+
+    record = LoopRecord()
+    record.use(1, 0, 0.004, 0.001, sent_s=100.000)  # used at 100.004
+    record.use(2, 0, 0.030, 0.001, sent_s=100.100)  # used at 100.130
+    # tick 2: deadline 100.1, woke 100.12 (20 ms late), computed until 100.121
+    record.lateness_s, record.deadlines_s, record.tick_ends_s = [0.0005, 0.02], [100.0, 100.1], [100.001, 100.121]
+    record.compute_s = [0.0005, 0.001]
+    # a pause after tick 2 woke: its compute and the second age are left out, its lateness is not
+    out = _swarm_outside_pauses([record], np.array([[100.1202, 100.1207]]))
+    assert out["age"]["count"] == 1 and out["age"]["max_ms"] == pytest.approx(4.0)
+    assert out["jitter"]["count"] == 2 and out["jitter"]["max_ms"] == pytest.approx(20.0)
+    assert out["tick_compute"]["count"] == 1 and out["tick_compute"]["max_ms"] == pytest.approx(0.5)
+    # a pause before it woke: its lateness is left out
+    late = _swarm_outside_pauses([record], np.array([[100.105, 100.118]]))
+    assert late["jitter"]["count"] == 1 and late["jitter"]["max_ms"] == pytest.approx(0.5)
+    assert late["tick_compute"]["count"] == 2
+
+
+def test_targets_are_met_on_everything_and_say_the_share_left_out() -> None:
+    measured = {"p99_ms": 14.0}
+    row = _target("jitter_p99_6_loops", "jitter", measured, {"p99_ms": 1.5, "excluded_share": 0.04})
+    assert row["met"] is False and row["met_outside_host_pauses"] is True
+    assert row["measured_ms"] == 14.0 and row["measured_outside_host_pauses_ms"] == 1.5
+    assert row["excluded_share"] == 0.04
+    assert "met_outside_host_pauses" not in _target("jitter_p99_6_loops", "jitter", measured, None)
+
+
+def test_the_probe_records_a_stop_of_known_length() -> None:
+    with PauseProbe() as probe:
+        time.sleep(0.3)  # the probe is up and waking every millisecond
+        pid = probe._process.pid
+        os.kill(pid, signal.SIGSTOP)
+        stopped = time.monotonic()
+        time.sleep(0.15)
+        resumed = time.monotonic()
+        os.kill(pid, signal.SIGCONT)
+        time.sleep(0.05)
+        so_far = probe.pauses()
+    result = probe.result
+    assert result is not None and not probe._process.is_alive()
+    lengths = so_far[:, 1] - so_far[:, 0]
+    longest = so_far[np.argmax(lengths)]
+    # the pause holds the stop (the probe slept up to 1 ms before it and woke after it)
+    assert longest[0] <= stopped + 1e-3 and longest[1] >= resumed - 1e-3
+    assert 0.14 <= lengths.max() <= 1.0
+    assert len(result.pauses_s) >= len(so_far)  # stop() returns everything, what pauses() had included
+    summary = result.summary()
+    assert summary["pauses"] == len(result.pauses_s) and summary["pause_max_ms"] >= 140
+    assert 0 < summary["paused_share"] < 1 and result.wakes > 100
+    assert summary["priority"] in ("normal", "SCHED_FIFO 99")
+
+
+def test_the_probe_exits_with_its_parent_gone() -> None:
+    probe = PauseProbe().start()
+    process = probe._process
+    probe._conn.close()  # what the parent's death does to the pipe
+    process.join(timeout=5.0)
+    assert not process.is_alive()
+
+
+def test_bad_probe_settings_are_refused() -> None:
+    with pytest.raises(ValueError, match="sleep_s"):
+        PauseProbe(sleep_s=0)
+    with pytest.raises(ValueError, match="threshold_s"):
+        PauseProbe(threshold_s=float("nan"))
+    with pytest.raises(RuntimeError, match="not started"):
+        PauseProbe().stop()
