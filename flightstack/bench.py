@@ -124,6 +124,9 @@ def percentiles_ms(samples_s: Sequence[float]) -> dict[str, float | int | None]:
 
 Pauses = Callable[[], np.ndarray]
 """The host pauses recorded so far, (n, 2) [start, end] rows on time.monotonic (`PauseProbe.pauses`)."""
+Timelines = dict[str, np.ndarray]
+"""Where a measurement leaves its samples for the plot: name -> (n, 2) rows [end, length] of each sample's
+interval (a wake-up and its lateness, a use and the state's age), seconds on time.monotonic."""
 
 
 def outside_pauses(values_s, starts_s, ends_s, pauses_s: np.ndarray) -> dict:
@@ -701,8 +704,22 @@ def _drops(links: list[PeerLink]) -> dict[str, int]:
 
 
 def _swarm_row(
-    drones: int, schedule: str, tick: str, processes: int, seconds: float, records, drops, pauses: Pauses | None
+    drones: int,
+    schedule: str,
+    tick: str,
+    processes: int,
+    seconds: float,
+    records,
+    drops,
+    pauses: Pauses | None,
+    timelines: Timelines | None,
 ) -> dict:
+    if timelines is not None:
+        name = f"{drones} {schedule} {tick} x{processes}"
+        deadlines, lateness = _joined(records, "deadlines_s"), _joined(records, "lateness_s")
+        sent, ages = _joined(records, "sent_s"), _joined(records, "ages_s")
+        timelines[f"{name} jitter"] = np.stack([deadlines + lateness, lateness], axis=-1)
+        timelines[f"{name} age"] = np.stack([sent + ages, ages], axis=-1)
     row = {
         "drones": drones,
         "schedule": schedule,
@@ -727,19 +744,21 @@ def _swarm_row(
     return row
 
 
+def _joined(records: list[LoopRecord], name: str) -> np.ndarray:
+    """Every record's list `name`, one after the other."""
+    return np.asarray([x for r in records for x in getattr(r, name)], dtype=float)
+
+
 def _swarm_outside_pauses(records: list[LoopRecord], pauses_s: np.ndarray) -> dict:
     """Age (publish to use), jitter (deadline to wake-up) and tick compute (wake-up to end) over the samples
     no host pause overlapped."""
-
-    def joined(name: str) -> np.ndarray:
-        return np.asarray([x for r in records for x in getattr(r, name)], dtype=float)
-
-    ages, sent = joined("ages_s"), joined("sent_s")
-    lateness, deadlines, ends = joined("lateness_s"), joined("deadlines_s"), joined("tick_ends_s")
+    ages, sent = _joined(records, "ages_s"), _joined(records, "sent_s")
+    lateness, deadlines = _joined(records, "lateness_s"), _joined(records, "deadlines_s")
+    woke, ends = deadlines + lateness, _joined(records, "tick_ends_s")
     return {
         "age": outside_pauses(ages, sent, sent + ages, pauses_s),
-        "jitter": outside_pauses(lateness, deadlines, deadlines + lateness, pauses_s),
-        "tick_compute": outside_pauses(joined("compute_s"), deadlines + lateness, ends, pauses_s),
+        "jitter": outside_pauses(lateness, deadlines, woke, pauses_s),
+        "tick_compute": outside_pauses(_joined(records, "compute_s"), woke, ends, pauses_s),
     }
 
 
@@ -752,10 +771,11 @@ def run_swarm(
     profile: VehicleProfile,
     processes: int = 1,
     pauses: Pauses | None = None,
+    timelines: Timelines | None = None,
 ) -> dict:
     """`drones` drones with their own Zenoh PeerLink and 50 Hz loop, in one asyncio event loop (processes
     1) or spread over `processes` processes (`run_swarm_processes`). With `pauses`, the row also has the
-    numbers over the samples no host pause overlapped.
+    numbers over the samples no host pause overlapped; with `timelines`, the jitter and age samples go there.
 
     schedule: "independent" or "aligned" (module docstring). tick: "full", the project's `DroneLoop`
     (aligned: `LoopConfig.tick_grid`), or "link", this module's link-only loop (`link_drone`)."""
@@ -764,7 +784,9 @@ def run_swarm(
     if tick not in TICKS:
         raise ValueError(f"tick must be one of {TICKS}, got {tick!r}")
     if processes > 1:
-        return run_swarm_processes(policy_path, drones, seconds, schedule, tick, profile, processes, pauses=pauses)
+        return run_swarm_processes(
+            policy_path, drones, seconds, schedule, tick, profile, processes, pauses=pauses, timelines=timelines
+        )
     formation = Formation(drones)
     period = 1.0 / RATE_HZ
     aligned = schedule == "aligned"
@@ -800,7 +822,7 @@ def run_swarm(
         drops = _drops(links)
     finally:
         close_mesh(links)
-    return _swarm_row(drones, schedule, tick, 1, seconds, records, drops, pauses)
+    return _swarm_row(drones, schedule, tick, 1, seconds, records, drops, pauses, timelines)
 
 
 def _swarm_process(
@@ -888,6 +910,7 @@ def run_swarm_processes(
     processes: int,
     gc_off: bool = True,
     pauses: Pauses | None = None,
+    timelines: Timelines | None = None,
 ) -> dict:
     """`drones` drones spread over `processes` spawned processes (one per drone when equal), each drone with
     its own Zenoh session on loopback (full mesh, explicit endpoints) and its own loop (tick "full": a
@@ -957,7 +980,7 @@ def run_swarm_processes(
     for result in results.values():
         for reason, count in result["drops"].items():
             drops[reason] = drops.get(reason, 0) + count
-    row = _swarm_row(drones, schedule, tick, len(groups), seconds, records, drops, pauses)
+    row = _swarm_row(drones, schedule, tick, len(groups), seconds, records, drops, pauses, timelines)
     row["gc"] = "frozen after start-up, " + ("disabled" if gc_off else "enabled") + " during the loops"
     return row
 
@@ -1076,7 +1099,7 @@ def _placement(row: dict) -> str:
     return f"{row['processes']} processes"
 
 
-def run_floor(loops: int, seconds: float, pauses: Pauses | None = None) -> dict:
+def run_floor(loops: int, seconds: float, pauses: Pauses | None = None, timelines: Timelines | None = None) -> dict:
     """The same loops and scheduler with empty ticks: how punctually this machine wakes a process at all."""
     period = 1.0 / RATE_HZ
     lateness: list[float] = []
@@ -1110,9 +1133,11 @@ def run_floor(loops: int, seconds: float, pauses: Pauses | None = None) -> dict:
         "missed_deadlines": missed,
         "lateness": percentiles_ms(lateness),
     }
+    ends = np.add(deadlines, lateness)
     if pauses is not None:
-        ends = np.add(deadlines, lateness)
         row["outside_host_pauses"] = {"lateness": outside_pauses(lateness, deadlines, ends, pauses())}
+    if timelines is not None:
+        timelines["floor lateness"] = np.stack([ends, np.asarray(lateness)], axis=-1)
     return row
 
 
@@ -1136,10 +1161,11 @@ def run_bench(
     profile: str | Path = DEFAULT_PROFILE,
     progress: TextIO | None = None,
     host_probe: bool = True,
+    plot: str | Path | None = None,
 ) -> dict:
     """Every measurement of the module docstring, `duration_s` each (QUICK_SECONDS with quick, else
     FULL_SECONDS); progress lines go to `progress` (stderr). host_probe: run a `PauseProbe` throughout, and
-    give every timing also over the samples no host pause overlapped."""
+    give every timing also over the samples no host pause overlapped. plot: write `plot_timelines` there."""
     progress = progress or sys.stderr
     seconds = duration_s if duration_s is not None else (QUICK_SECONDS if quick else FULL_SECONDS)
     if not (math.isfinite(seconds) and seconds > 0):
@@ -1154,23 +1180,31 @@ def run_bench(
         print(f"[bench {step}/{steps}] {text}", file=progress, flush=True)
 
     probe = PauseProbe().start() if host_probe else None
+    timelines: Timelines | None = {} if plot is not None else None
     try:
-        compute, floor, swarm = _measure_all(policy_path, seconds, vehicle, say, probe.pauses if probe else None)
+        compute, floor, swarm = _measure_all(
+            policy_path, seconds, vehicle, say, probe.pauses if probe else None, timelines
+        )
     except BaseException:
         if probe is not None:
             with contextlib.suppress(Exception):  # the measurement's error is the one to see
                 probe.stop()
         raise
-    host = probe.stop().summary() if probe is not None else None
+    probed = probe.stop() if probe is not None else None
+    host = probed.summary() if probed is not None else None
+    if plot is not None and timelines is not None:
+        plot_timelines(timelines, probed.pauses_s if probed is not None else None, plot)
+        say(steps, f"timelines plotted to {plot}")
     if host is not None:
         say(
             steps,
-            f"host pauses ({host['priority']} probe): {host['pauses']} pauses, {100 * host['paused_share']:.1f} % "
-            f"of {host['window_s']:.0f} s, longest {host['pause_max_ms'] or 0:.1f} ms",
+            f"host pauses (every CPU stopped; {host['priority']} probes): {host['pauses']} pauses, "
+            f"{100 * host['paused_share']:.1f} % of {host['window_s']:.0f} s, "
+            f"longest {host['pause_max_ms'] or 0:.1f} ms",
         )
     info["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     info["cpu_pressure_end"] = cpu_pressure()
-    return {
+    result = {
         "benchmark": "flightstack.tick",
         "quick": quick,
         "seconds_per_config": seconds,
@@ -1186,10 +1220,16 @@ def run_bench(
         "swarm": swarm,
         "targets": _targets(compute, swarm, floor),
     }
+    return result
 
 
 def _measure_all(
-    policy_path: Path, seconds: float, vehicle: VehicleProfile, say: Callable[[int, str], None], pauses: Pauses | None
+    policy_path: Path,
+    seconds: float,
+    vehicle: VehicleProfile,
+    say: Callable[[int, str], None],
+    pauses: Pauses | None,
+    timelines: Timelines | None,
 ) -> tuple[list[dict], dict, list[dict]]:
     """The compute rows, the scheduler floor and the swarm rows of `run_bench`; say(step, text) reports."""
     step = 0
@@ -1202,7 +1242,7 @@ def _measure_all(
         say(step, f"tick p50 {row['tick']['p50_ms']:.3f} ms, p99 {row['tick']['p99_ms']:.3f} ms ({row['ticks']} ticks)")
     step += 1
     say(step, f"scheduler floor, {JITTER_DRONES} empty loops, {seconds:g} s ...")
-    floor = run_floor(JITTER_DRONES, seconds, pauses=pauses)
+    floor = run_floor(JITTER_DRONES, seconds, pauses=pauses, timelines=timelines)
     say(step, f"lateness p50 {floor['lateness']['p50_ms']:.2f} ms, p99 {floor['lateness']['p99_ms']:.2f} ms")
     swarm = []
     for drones, schedule, tick, processes in SWARM_PLAN:
@@ -1210,7 +1250,9 @@ def _measure_all(
         placement = f"{schedule} {tick} ticks, {processes} processes"
         say(step, f"swarm, {drones} drones over Zenoh, {placement}, {seconds:g} s ...")
         gc.collect()
-        row = run_swarm(policy_path, drones, seconds, schedule, tick, vehicle, processes, pauses=pauses)
+        row = run_swarm(
+            policy_path, drones, seconds, schedule, tick, vehicle, processes, pauses=pauses, timelines=timelines
+        )
         swarm.append(row)
         say(
             step,
@@ -1218,6 +1260,60 @@ def _measure_all(
             f"jitter p99 {row['jitter']['p99_ms']:.2f} ms, {row['missed_deadlines']} deadlines missed",
         )
     return compute, floor, swarm
+
+
+# The panels of `plot_timelines`: (timeline name, target in ms, what it shows).
+PLOT_PANELS = (
+    ("floor lateness", TARGETS_MS["jitter_p99_6_loops"], f"{JITTER_DRONES} empty loops: wake-up lateness"),
+    (
+        f"{JITTER_DRONES} independent full x1 jitter",
+        TARGETS_MS["jitter_p99_6_loops"],
+        f"{JITTER_DRONES} DroneLoops, one process: wake-up lateness",
+    ),
+    (
+        f"{JITTER_DRONES} aligned full x{JITTER_DRONES} jitter",
+        TARGETS_MS["jitter_p99_6_loops"],
+        f"{JITTER_DRONES} DroneLoops, one process each: wake-up lateness",
+    ),
+    ("16 aligned link x16 age", TARGETS_MS["age_p99_16_drones"], "16 drones, one process each: neighbour-state age"),
+)
+
+
+def plot_timelines(timelines: Timelines, pauses_s: np.ndarray | None, out_png: str | Path) -> Path:
+    """One panel per `PLOT_PANELS` entry present in `timelines`: each sample (ms, log scale) over the
+    seconds of its run, the host pauses shaded, the target dashed, p99 with and without the paused samples
+    in the title. A PNG at out_png."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    panels = [panel for panel in PLOT_PANELS if panel[0] in timelines and len(timelines[panel[0]])]
+    figure = Figure(figsize=(10, 2.4 * max(len(panels), 1)), constrained_layout=True)
+    FigureCanvasAgg(figure)
+    pauses = np.zeros((0, 2)) if pauses_s is None else np.asarray(pauses_s, dtype=float).reshape(-1, 2)
+    for i, (name, target_ms, what) in enumerate(panels):
+        ax = figure.add_subplot(len(panels), 1, i + 1)
+        samples = timelines[name]
+        t0, t1 = float(samples[:, 0].min()), float(samples[:, 0].max())
+        values_ms = np.maximum(samples[:, 1] * 1e3, 1e-3)
+        ax.scatter(samples[:, 0] - t0, values_ms, s=3, color="tab:blue", label="sample")
+        for start, end in pauses[(pauses[:, 1] > t0) & (pauses[:, 0] < t1)]:
+            ax.axvspan(start - t0, end - t0, color="tab:red", alpha=0.25, lw=0)
+        ax.axhline(target_ms, color="k", ls="--", lw=1, label=f"target {target_ms:g} ms")
+        ax.set_yscale("log")
+        ax.set_ylabel("ms")
+        hit = overlapping(pauses, samples[:, 0] - samples[:, 1], samples[:, 0]) if len(pauses) else None
+        p99 = np.percentile(values_ms, 99)
+        title = f"{what}: p99 {p99:.2f} ms"
+        if hit is not None and (~hit).any():
+            title += f", {np.percentile(values_ms[~hit], 99):.2f} ms outside host pauses (shaded)"
+        ax.set_title(title, fontsize=9)
+        ax.legend(loc="upper right", fontsize=7)
+    if panels:
+        figure.axes[-1].set_xlabel("seconds into the run")
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(out, dpi=110)
+    return out
 
 
 def table(result: dict) -> str:
@@ -1242,8 +1338,10 @@ def table(result: dict) -> str:
     host = result.get("host_pauses")
     if host is not None:
         lines.append(
-            f"host pauses ({host['priority']} probe): {host['pauses']} pauses, {100 * host['paused_share']:.1f} % of "
-            f"the run, median {host['pause_median_ms'] or 0:.1f} ms, longest {host['pause_max_ms'] or 0:.1f} ms"
+            f"host pauses (every CPU stopped; {host['priority']} probes): {host['pauses']} pauses, "
+            f"{100 * host['paused_share']:.1f} % of the run, median {host['pause_median_ms'] or 0:.1f} ms, longest "
+            f"{host['pause_max_ms'] or 0:.1f} ms; each CPU stopped "
+            + ", ".join(f"{100 * share:.1f} %" for share in host["cpu_stopped_share"])
         )
     lines.append("swarm over Zenoh (ms)           age p50  age p99  jit p50  jit p99  cmp p50  missed")
     for s in result["swarm"]:

@@ -70,6 +70,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             profile=args.profile,
             host_probe=args.host_probe,
+            plot=args.plot,
         )
     except PolicyFileError as exc:
         print(f"flightstack: policy refused: {exc}", file=sys.stderr)
@@ -179,6 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--quick", action="store_true", help="1 s per measurement instead of 10 s")
     bench.add_argument("--duration", type=_seconds, help="seconds per measurement (overrides --quick)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument("--plot", help="also draw the wake-up lateness and age samples over time, with the host pauses")
     bench.add_argument(
         "--no-host-probe",
         dest="host_probe",

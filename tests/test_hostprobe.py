@@ -1,5 +1,5 @@
-"""The host pause probe: its overlap test on known intervals, and the real probe process catching a stop
-made on purpose (SIGSTOP for a known time: to the probe, a machine that stood still)."""
+"""The host pause probe: its interval arithmetic on known intervals, and the real probe processes catching
+a stop made on purpose (SIGSTOP for a known time: to a probe, a CPU that stood still)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from flightstack.bench import _swarm_outside_pauses, _target, outside_pauses
-from flightstack.hostprobe import PauseProbe, overlapping
+from flightstack.hostprobe import PauseProbe, intersect, overlapping, probe_cpus
 
 
 def test_overlapping_marks_exactly_the_samples_a_pause_touches() -> None:
@@ -22,6 +22,14 @@ def test_overlapping_marks_exactly_the_samples_a_pause_touches() -> None:
     # [12, 13] only touches the first pause's end, [25, 29] ends on the third's start: neither overlaps
     assert overlapping(pauses, starts, ends).tolist() == expected
     assert not overlapping(np.zeros((0, 2)), starts, ends).any()
+
+
+def test_a_host_pause_is_a_time_every_cpu_stopped() -> None:
+    cpu0 = np.array([[0.0, 1.0], [2.0, 5.0], [6.0, 7.0]])
+    cpu1 = np.array([[0.5, 2.5], [3.0, 4.0], [4.5, 6.5], [8.0, 9.0]])
+    assert intersect(cpu0, cpu1).tolist() == [[0.5, 1.0], [2.0, 2.5], [3.0, 4.0], [4.5, 5.0], [6.0, 6.5]]
+    assert intersect(cpu0, np.zeros((0, 2))).shape == (0, 2)
+    assert intersect(cpu0, cpu0).tolist() == cpu0.tolist()
 
 
 def test_outside_pauses_leaves_out_the_overlapped_samples() -> None:
@@ -63,37 +71,63 @@ def test_targets_are_met_on_everything_and_say_the_share_left_out() -> None:
     assert "met_outside_host_pauses" not in _target("jitter_p99_6_loops", "jitter", measured, None)
 
 
+def _stop_for(processes, seconds: float) -> tuple[float, float]:
+    for process in processes:
+        os.kill(process.pid, signal.SIGSTOP)
+    stopped = time.monotonic()
+    time.sleep(seconds)
+    resumed = time.monotonic()
+    for process in processes:
+        os.kill(process.pid, signal.SIGCONT)
+    return stopped, resumed
+
+
 def test_the_probe_records_a_stop_of_known_length() -> None:
     with PauseProbe() as probe:
-        time.sleep(0.3)  # the probe is up and waking every millisecond
-        pid = probe._process.pid
-        os.kill(pid, signal.SIGSTOP)
-        stopped = time.monotonic()
-        time.sleep(0.15)
-        resumed = time.monotonic()
-        os.kill(pid, signal.SIGCONT)
+        assert len(probe.processes) == len(probe_cpus()) >= 1
+        time.sleep(0.3)  # the probes are up and waking every millisecond
+        # every probe stopped: to the probe, the whole machine stood still
+        stopped, resumed = _stop_for(probe.processes, 0.15)
         time.sleep(0.05)
         so_far = probe.pauses()
     result = probe.result
-    assert result is not None and not probe._process.is_alive()
+    assert result is not None and not any(p.is_alive() for p in probe.processes)
     lengths = so_far[:, 1] - so_far[:, 0]
     longest = so_far[np.argmax(lengths)]
-    # the pause holds the stop (the probe slept up to 1 ms before it and woke after it)
+    # the pause holds the stop (each probe slept up to 1 ms before it and woke after it)
     assert longest[0] <= stopped + 1e-3 and longest[1] >= resumed - 1e-3
     assert 0.14 <= lengths.max() <= 1.0
     assert len(result.pauses_s) >= len(so_far)  # stop() returns everything, what pauses() had included
     summary = result.summary()
     assert summary["pauses"] == len(result.pauses_s) and summary["pause_max_ms"] >= 140
     assert 0 < summary["paused_share"] < 1 and result.wakes > 100
+    assert len(summary["cpu_stopped_share"]) == len(probe.processes)
+    assert all(share >= summary["paused_share"] for share in summary["cpu_stopped_share"])
     assert summary["priority"] in ("normal", "SCHED_FIFO 99")
 
 
-def test_the_probe_exits_with_its_parent_gone() -> None:
+@pytest.mark.skipif(len(probe_cpus()) < 2, reason="needs two CPUs to stop one alone")
+def test_one_cpu_stopping_is_no_host_pause() -> None:
+    with PauseProbe(cpus=probe_cpus()[:2]) as probe:
+        time.sleep(0.3)
+        stopped, resumed = _stop_for(probe.processes[:1], 0.15)
+        time.sleep(0.05)
+    result = probe.result
+    first_cpu = result.cpu_stops_s[0]
+    assert ((first_cpu[:, 0] <= stopped + 1e-3) & (first_cpu[:, 1] >= resumed - 1e-3)).any()
+    # the other CPU ran on: of the stop's 150 ms, at most what the machine itself paused counts (this VM
+    # pauses 4 to 12 % of the time), not the whole stop
+    paused = intersect(result.pauses_s, np.array([[stopped, resumed]]))
+    assert (paused[:, 1] - paused[:, 0]).sum() < 0.075
+
+
+def test_the_probes_exit_with_their_parent_gone() -> None:
     probe = PauseProbe().start()
-    process = probe._process
-    probe._conn.close()  # what the parent's death does to the pipe
-    process.join(timeout=5.0)
-    assert not process.is_alive()
+    for cpu_probe in probe._probes:
+        cpu_probe.conn.close()  # what the parent's death does to the pipe
+    for process in probe.processes:
+        process.join(timeout=5.0)
+        assert not process.is_alive()
 
 
 def test_bad_probe_settings_are_refused() -> None:
