@@ -32,6 +32,15 @@ Zenoh sessions.
   `LoopConfig(tick_grid=True)` for DroneLoops). Each spawned process freezes its start-up objects
   out of the garbage collector (`gc.freeze()`) and switches the collector off while its loops run.
 
+- **host pauses** (`flightstack.hostprobe`, on unless `host_probe=False`): one real-time probe process
+  per CPU runs through the whole bench and records when every CPU stood still (a virtual machine whose
+  host deschedules it, firmware). Each row then also gives its numbers over the samples no host pause
+  overlapped (`outside_host_pauses`, with the share left out: a tick whose wake-up or compute, a state
+  whose way from publish to use, a pause overlapped); each target row says whether it is met on all
+  samples (`met`, what the targets are judged on) and outside the pauses. A late tick just after a pause
+  (the loops catching up) stays in: the pause caused it, but it is the design's catching up that shows.
+  `--plot` draws the samples over time with the pauses shaded (`plot_timelines`).
+
 In one process, everything shares one interpreter and one GIL: the numbers include the other drones'
 ticks and every Zenoh callback of the process. Spread over processes, every drone still shares this
 machine's cores with the others and with whatever else runs: 16 drones on a machine with fewer cores
@@ -720,6 +729,7 @@ def _swarm_row(
         sent, ages = _joined(records, "sent_s"), _joined(records, "ages_s")
         timelines[f"{name} jitter"] = np.stack([deadlines + lateness, lateness], axis=-1)
         timelines[f"{name} age"] = np.stack([sent + ages, ages], axis=-1)
+        timelines[f"{name} compute"] = np.stack([_joined(records, "tick_ends_s"), _joined(records, "compute_s")], -1)
     row = {
         "drones": drones,
         "schedule": schedule,
@@ -1016,7 +1026,43 @@ def machine() -> dict:
         "zenoh": installed("eclipse-zenoh"),
         "load_average_start": [round(x, 2) for x in os.getloadavg()],
         "cpu_pressure_start": cpu_pressure(),
+        "memory_monitor": memory_monitor(),
     }
+
+
+DAMON_ADMIN = Path("/sys/kernel/mm/damon/admin/kdamonds")
+
+
+def memory_monitor(root: Path = DAMON_ADMIN) -> list[dict] | None:
+    """The kernel's DAMON memory monitors that are on (Linux), None where the kernel has none: on the
+    development VM a physical-memory monitor sampling every 500 ms with a pageout scheme, and the long host
+    pauses fall on that 500 ms grid. Each: its operations, sampling and aggregation intervals, actions."""
+
+    def read(path: Path) -> str:
+        try:
+            return path.read_text().strip()
+        except OSError:
+            return ""
+
+    if not root.is_dir():
+        return None
+    monitors = []
+    for kdamond in sorted(p for p in root.iterdir() if p.name.isdigit()):
+        if read(kdamond / "state") != "on":
+            continue
+        for context in sorted(p for p in (kdamond / "contexts").glob("[0-9]*")):
+            intervals = context / "monitoring_attrs" / "intervals"
+            sample, aggregate = read(intervals / "sample_us"), read(intervals / "aggr_us")
+            monitors.append(
+                {
+                    "kdamond": int(kdamond.name),
+                    "operations": read(context / "operations"),
+                    "sample_ms": int(sample) / 1e3 if sample.isdigit() else None,
+                    "aggregation_ms": int(aggregate) / 1e3 if aggregate.isdigit() else None,
+                    "actions": [read(scheme / "action") for scheme in sorted(context.glob("schemes/[0-9]*"))],
+                }
+            )
+    return monitors
 
 
 def cpu_pressure() -> float | None:
@@ -1335,6 +1381,11 @@ def table(result: dict) -> str:
         f"scheduler floor, empty loops: lateness p50 {f['p50_ms']:.2f} ms, p99 {f['p99_ms']:.2f} ms, "
         f"{result['scheduler_floor']['missed_deadlines']} deadlines missed"
     )
+    for monitor in result["machine"].get("memory_monitor") or []:
+        lines.append(
+            f"kernel memory monitor: DAMON {monitor['operations']}, sampling every {monitor['sample_ms']:g} ms, "
+            f"actions {', '.join(monitor['actions']) or 'none'}"
+        )
     host = result.get("host_pauses")
     if host is not None:
         lines.append(

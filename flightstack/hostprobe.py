@@ -16,7 +16,9 @@ Measured on the 2-core development VM: two busy loops pinned to its two CPUs saw
 7 to 53 ms. No scheduling inside the machine can hide such stops; the benchmark reports its numbers with
 and without the samples a pause overlaps (`overlapping`).
 
-Each probe costs about 60 us of CPU per wake-up on that VM (about 6 % of its CPU at 1 ms).
+Each probe costs about 60 us of CPU per wake-up on that VM, and preempts whatever runs on its CPU: at
+`PROBE_SLEEP_S` 3 ms that is about 2.5 % of each CPU, and the bench's compute p50 rises by about a tenth
+(at 1 ms it rose by a quarter). `flightstack bench --no-host-probe` measures without.
 """
 
 from __future__ import annotations
@@ -29,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-PROBE_SLEEP_S = 1.0e-3
-PAUSE_THRESHOLD_S = 1.0e-3  # a wake-up this much later than asked is a pause
+PROBE_SLEEP_S = 3.0e-3  # a pause's interval is its probe's sleep and the delay: the pause lies within it
+PAUSE_THRESHOLD_S = 1.0e-3  # a wake-up this much later than asked is a stop
 START_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 10.0
 REALTIME_PRIORITY = 99

@@ -15,6 +15,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 
@@ -48,12 +49,18 @@ def policy_15(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def result(policy_15: Path) -> dict[str, Any]:
+def plot_png(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("bench-plot") / "timelines.png"
+
+
+@pytest.fixture(scope="module")
+def result(policy_15: Path, plot_png: Path) -> dict[str, Any]:
     printed, progress = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(printed), contextlib.redirect_stderr(progress):
-        code = cli.main(["bench", "--quick", "--json", "--policy", str(policy_15)])
+        code = cli.main(["bench", "--quick", "--json", "--policy", str(policy_15), "--plot", str(plot_png)])
     assert code == 0
     assert "[bench 1/" in progress.getvalue()  # progress goes to stderr, the JSON alone to stdout
+    assert "timelines plotted to" in progress.getvalue()
     return json.loads(printed.getvalue())
 
 
@@ -167,6 +174,19 @@ def test_host_pauses_and_the_numbers_outside_them(result):
             assert outside["max_ms"] <= everything["max_ms"]
     for row in result["targets"]:
         assert row["met_outside_host_pauses"] is (row["measured_outside_host_pauses_ms"] <= row["target_ms"])
+
+
+def test_the_plot_has_one_panel_per_timeline(result, plot_png):
+    from PIL import Image
+
+    from flightstack.bench import PLOT_PANELS
+
+    with Image.open(plot_png) as image:
+        width, height = image.size
+        pixels = np.asarray(image.convert("L"))
+    # one 2.4-inch panel per PLOT_PANELS entry at 110 dpi, every panel drawn (the quick run has them all)
+    assert width == 1100 and height == pytest.approx(len(PLOT_PANELS) * 2.4 * 110, abs=2)
+    assert (pixels < 128).mean() > 0.01  # samples, axes and text, not a blank page
 
 
 def test_human_table(result):

@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
 import pytest
 
-from flightstack.bench import _swarm_outside_pauses, _target, outside_pauses
-from flightstack.hostprobe import PauseProbe, intersect, overlapping, probe_cpus
+from flightstack.bench import _swarm_outside_pauses, _target, memory_monitor, outside_pauses
+from flightstack.hostprobe import PROBE_SLEEP_S, PauseProbe, intersect, overlapping, probe_cpus
 
 
 def test_overlapping_marks_exactly_the_samples_a_pause_touches() -> None:
@@ -85,7 +87,7 @@ def _stop_for(processes, seconds: float) -> tuple[float, float]:
 def test_the_probe_records_a_stop_of_known_length() -> None:
     with PauseProbe() as probe:
         assert len(probe.processes) == len(probe_cpus()) >= 1
-        time.sleep(0.3)  # the probes are up and waking every millisecond
+        time.sleep(0.3)  # the probes are up and waking every PROBE_SLEEP_S
         # every probe stopped: to the probe, the whole machine stood still
         stopped, resumed = _stop_for(probe.processes, 0.15)
         time.sleep(0.05)
@@ -94,13 +96,14 @@ def test_the_probe_records_a_stop_of_known_length() -> None:
     assert result is not None and not any(p.is_alive() for p in probe.processes)
     lengths = so_far[:, 1] - so_far[:, 0]
     longest = so_far[np.argmax(lengths)]
-    # the pause holds the stop (each probe slept up to 1 ms before it and woke after it)
+    # the pause holds the stop (each probe slept up to PROBE_SLEEP_S before it and woke after it)
     assert longest[0] <= stopped + 1e-3 and longest[1] >= resumed - 1e-3
+    assert longest[0] >= stopped - PROBE_SLEEP_S - 0.05
     assert 0.14 <= lengths.max() <= 1.0
     assert len(result.pauses_s) >= len(so_far)  # stop() returns everything, what pauses() had included
     summary = result.summary()
     assert summary["pauses"] == len(result.pauses_s) and summary["pause_max_ms"] >= 140
-    assert 0 < summary["paused_share"] < 1 and result.wakes > 100
+    assert 0 < summary["paused_share"] < 1 and result.wakes > 50
     assert len(summary["cpu_stopped_share"]) == len(probe.processes)
     assert all(share >= summary["paused_share"] for share in summary["cpu_stopped_share"])
     assert summary["priority"] in ("normal", "SCHED_FIFO 99")
@@ -108,17 +111,27 @@ def test_the_probe_records_a_stop_of_known_length() -> None:
 
 @pytest.mark.skipif(len(probe_cpus()) < 2, reason="needs two CPUs to stop one alone")
 def test_one_cpu_stopping_is_no_host_pause() -> None:
-    with PauseProbe(cpus=probe_cpus()[:2]) as probe:
-        time.sleep(0.3)
-        stopped, resumed = _stop_for(probe.processes[:1], 0.15)
-        time.sleep(0.05)
+    cpus = probe_cpus()[:2]
+    # Keep the second CPU busy: a virtual CPU left idle halts, and its host may take milliseconds to run
+    # it again on a timer (itself a stop, and a real one); a busy CPU runs its probe on time.
+    spinner = subprocess.Popen(
+        [sys.executable, "-c", "while True: pass"], preexec_fn=lambda: os.sched_setaffinity(0, {cpus[1]})
+    )
+    try:
+        with PauseProbe(cpus=cpus) as probe:
+            time.sleep(0.3)
+            stopped, resumed = _stop_for(probe.processes[:1], 0.15)
+            time.sleep(0.05)
+    finally:
+        spinner.kill()
+        spinner.wait()
     result = probe.result
     first_cpu = result.cpu_stops_s[0]
     assert ((first_cpu[:, 0] <= stopped + 1e-3) & (first_cpu[:, 1] >= resumed - 1e-3)).any()
-    # the other CPU ran on: of the stop's 150 ms, at most what the machine itself paused counts (this VM
-    # pauses 4 to 12 % of the time), not the whole stop
+    # the other CPU ran on: of the stop's 150 ms only what the machine itself paused counts, not the whole
+    # stop (this VM pauses 4 to 12 % of the time, once in a while for up to about 100 ms at a stretch)
     paused = intersect(result.pauses_s, np.array([[stopped, resumed]]))
-    assert (paused[:, 1] - paused[:, 0]).sum() < 0.075
+    assert (paused[:, 1] - paused[:, 0]).sum() < 0.12
 
 
 def test_the_probes_exit_with_their_parent_gone() -> None:
@@ -137,3 +150,20 @@ def test_bad_probe_settings_are_refused() -> None:
         PauseProbe(threshold_s=float("nan"))
     with pytest.raises(RuntimeError, match="not started"):
         PauseProbe().stop()
+
+
+def test_the_kernel_memory_monitor_is_read_from_sysfs(tmp_path) -> None:
+    context = tmp_path / "0" / "contexts" / "0"
+    (context / "monitoring_attrs" / "intervals").mkdir(parents=True)
+    (context / "schemes" / "0").mkdir(parents=True)
+    (tmp_path / "0" / "state").write_text("on\n")
+    (context / "operations").write_text("paddr\n")
+    (context / "monitoring_attrs" / "intervals" / "sample_us").write_text("500000\n")
+    (context / "monitoring_attrs" / "intervals" / "aggr_us").write_text("5000000\n")
+    (context / "schemes" / "0" / "action").write_text("pageout\n")
+    (tmp_path / "1" / "contexts").mkdir(parents=True)
+    (tmp_path / "1" / "state").write_text("off\n")  # a monitor that is off is not reported
+    assert memory_monitor(tmp_path) == [
+        {"kdamond": 0, "operations": "paddr", "sample_ms": 500.0, "aggregation_ms": 5000.0, "actions": ["pageout"]}
+    ]
+    assert memory_monitor(tmp_path / "absent") is None
