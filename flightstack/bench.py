@@ -34,10 +34,12 @@ Zenoh sessions.
 
 - **host pauses** (`flightstack.hostprobe`, on unless `host_probe=False`): one real-time probe process
   per CPU runs through the whole bench and records when every CPU stood still (a virtual machine whose
-  host deschedules it, firmware). Each row then also gives its numbers over the samples no host pause
-  overlapped (`outside_host_pauses`, with the share left out: a tick whose wake-up or compute, a state
-  whose way from publish to use, a pause overlapped); each target row says whether it is met on all
-  samples (`met`, what the targets are judged on) and outside the pauses. A late tick just after a pause
+  host deschedules it, a long non-preemptible kernel section; on the development VM the long ones fall
+  on the 500 ms grid of the kernel's DAMON memory monitor, `machine.memory_monitor`). Each row then also
+  gives its numbers over the samples no host pause overlapped (`outside_host_pauses`, with the share
+  left out: a tick whose wake-up or compute, a state whose way from publish to use, a pause overlapped);
+  each target row says whether it is met on all samples (`met`, what the targets are judged on) and
+  outside the pauses. A late tick just after a pause
   (the loops catching up) stays in: the pause caused it, but it is the design's catching up that shows.
   `--plot` draws the samples over time with the pauses shaded (`plot_timelines`).
 
@@ -729,7 +731,6 @@ def _swarm_row(
         sent, ages = _joined(records, "sent_s"), _joined(records, "ages_s")
         timelines[f"{name} jitter"] = np.stack([deadlines + lateness, lateness], axis=-1)
         timelines[f"{name} age"] = np.stack([sent + ages, ages], axis=-1)
-        timelines[f"{name} compute"] = np.stack([_joined(records, "tick_ends_s"), _joined(records, "compute_s")], -1)
     row = {
         "drones": drones,
         "schedule": schedule,
@@ -1075,8 +1076,8 @@ def cpu_pressure() -> float | None:
 
 
 def _target(name: str, what: str, measured: dict, outside: dict | None, **extra) -> dict:
-    """One target row: `measured` is the p99's percentiles, `outside` the same over the samples no host
-    pause overlapped (None without the probe). `met` is judged on everything."""
+    """One target row: `measured` the percentiles of all samples, `outside` those of the samples no host
+    pause overlapped (None without the probe); `met` is judged on all samples."""
     target = TARGETS_MS[name]
     row = {
         "target": name,
@@ -1250,7 +1251,7 @@ def run_bench(
         )
     info["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     info["cpu_pressure_end"] = cpu_pressure()
-    result = {
+    return {
         "benchmark": "flightstack.tick",
         "quick": quick,
         "seconds_per_config": seconds,
@@ -1266,7 +1267,6 @@ def run_bench(
         "swarm": swarm,
         "targets": _targets(compute, swarm, floor),
     }
-    return result
 
 
 def _measure_all(
@@ -1340,8 +1340,9 @@ def plot_timelines(timelines: Timelines, pauses_s: np.ndarray | None, out_png: s
         ax = figure.add_subplot(len(panels), 1, i + 1)
         samples = timelines[name]
         t0, t1 = float(samples[:, 0].min()), float(samples[:, 0].max())
-        values_ms = np.maximum(samples[:, 1] * 1e3, 1e-3)
-        ax.scatter(samples[:, 0] - t0, values_ms, s=3, color="tab:blue", label="sample")
+        values_ms = samples[:, 1] * 1e3
+        shown = np.maximum(values_ms, 1e-3)  # a log axis: a zero lateness drawn at 1 us
+        ax.scatter(samples[:, 0] - t0, shown, s=3, color="tab:blue", label="sample")
         for start, end in pauses[(pauses[:, 1] > t0) & (pauses[:, 0] < t1)]:
             ax.axvspan(start - t0, end - t0, color="tab:red", alpha=0.25, lw=0)
         ax.axhline(target_ms, color="k", ls="--", lw=1, label=f"target {target_ms:g} ms")
@@ -1383,7 +1384,7 @@ def table(result: dict) -> str:
     )
     for monitor in result["machine"].get("memory_monitor") or []:
         lines.append(
-            f"kernel memory monitor: DAMON {monitor['operations']}, sampling every {monitor['sample_ms']:g} ms, "
+            f"kernel memory monitor: DAMON {monitor['operations']}, sampling every {monitor['sample_ms']} ms, "
             f"actions {', '.join(monitor['actions']) or 'none'}"
         )
     host = result.get("host_pauses")

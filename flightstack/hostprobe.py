@@ -13,8 +13,11 @@ At normal priority the stops also hold the machine's own load.
 
 Measured on the 2-core development VM: two busy loops pinned to its two CPUs saw both stopped at once for
 4 to 9 % of the wall time, in stops of 5 to 100 ms; an empty 50 Hz sleep loop there has a p99 lateness of
-7 to 53 ms. No scheduling inside the machine can hide such stops; the benchmark reports its numbers with
-and without the samples a pause overlaps (`overlapping`).
+7 to 53 ms. The long pauses fall on the 500 ms sampling grid of the kernel's DAMON memory monitor there
+(physical memory, pageout scheme; 19 of 23 pauses over 10 ms in one 50 ms phase bin), and a CPU left idle
+often wakes milliseconds late (its host runs a halted virtual CPU again when it gets to it). No
+scheduling inside the machine can hide such stops; the benchmark reports its numbers with and without the
+samples a pause overlaps (`overlapping`).
 
 Each probe costs about 60 us of CPU per wake-up on that VM, and preempts whatever runs on its CPU: at
 `PROBE_SLEEP_S` 3 ms that is about 2.5 % of each CPU, and the bench's compute p50 rises by about a tenth
