@@ -196,6 +196,21 @@ def test_human_table(result):
     assert "host pauses (" in text and text.count("outside host pauses") == len(result["targets"])
 
 
+def test_the_table_without_the_probe(result):
+    import copy
+
+    bare = copy.deepcopy(result)  # what --no-host-probe gives: no pauses, no outside numbers
+    bare["host_pauses"] = None
+    for row in [*bare["compute"], bare["scheduler_floor"], *bare["swarm"]]:
+        row.pop("outside_host_pauses")
+    for row in bare["targets"]:
+        for key in ("measured_outside_host_pauses_ms", "met_outside_host_pauses", "excluded_share"):
+            row.pop(key)
+    text = table(bare)
+    assert "host pauses (" not in text and "outside host pauses" not in text
+    assert text.count(" met") + text.count("NOT met") >= len(bare["targets"])
+
+
 def test_foreign_policy_is_refused(tmp_path, capsys):
     bogus = tmp_path / "bogus.onnx"
     bogus.write_bytes(b"not an onnx model")
