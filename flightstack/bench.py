@@ -76,6 +76,7 @@ from .estimation import (
     PeerMessage,
 )
 from .hostprobe import PauseProbe, overlapping
+from .loop import settle_heap
 from .observation import ObservationInputs, build_own_observation, update_sensed_counts
 from .peer import PeerLink, PeerState, zenoh_config
 from .policy_runtime import SHIPPED_POLICY, OnnxPolicy
@@ -827,6 +828,7 @@ def run_swarm(
             loops = [loop for loop, _ in made]
             peers = [peer for _, peer in made]
             starts = [start + phase for phase in phases]
+            settle_heap()  # as the runners do before the first tick (within the warm-up)
             return _records(await _run_drone_loops(loops, peers, starts, seconds), published)
 
         records = asyncio.run(fly_all())
@@ -896,8 +898,7 @@ def _swarm_process(
             )
             return {"records": await asyncio.gather(*flights)}
 
-        gc.collect()
-        gc.freeze()  # the start-up objects are never collected again, so a collection has little to walk
+        settle_heap()  # the start-up objects are never walked again, so a collection has little to walk
         if gc_off:
             gc.disable()
         try:

@@ -35,11 +35,15 @@ them), and the neighbours are read `read_offset_s` after the deadline, by when t
 the same tick have arrived, or earlier, as soon as every live neighbour's state of this tick is in. A
 neighbour's state is then a few milliseconds old when used, instead of half a period on average (up to a
 whole one) with independent tick phases.
+
+Before the first tick a runner calls `settle_heap()` once per process: the objects of start-up leave the
+garbage collector's view, so that it never stalls a tick walking them.
 """
 
 from __future__ import annotations
 
 import asyncio
+import gc
 import math
 import time
 from dataclasses import dataclass, field
@@ -193,6 +197,22 @@ class LoopStats:
             out.missed_ticks += s.missed_ticks
             out.sync_timeouts += s.sync_timeouts
         return out
+
+
+def settle_heap() -> float:
+    """Collect once, then freeze every surviving object out of the garbage collector (`gc.freeze()`); a
+    runner calls it after start-up (imports, policy, links, filters) and before the first tick. Returns
+    the seconds it took.
+
+    Why: a full collection walks every tracked object, and an onboard process holds about 80 000 of them
+    after start-up (onnxruntime, Zenoh, MAVSDK, numpy, the parts); one full collection of those took 15-22
+    ms on the development VM, a whole tick lost whenever the collector picks one in flight, and the first
+    young collection after start-up took up to 16 ms in a bench run. Frozen objects are never walked again
+    (a full collection then takes well under 1 ms); the collector stays on for what the flight allocates."""
+    started = time.perf_counter()
+    gc.collect()
+    gc.freeze()
+    return time.perf_counter() - started
 
 
 async def await_tick_states(peers, clock, deadline_s: float, period_s: float, read_offset_s: float) -> None:

@@ -44,7 +44,7 @@ from .action import ActionSpec
 from .estimation import NeighbourConfig, NeighbourTracks, OwnStateConfig, OwnStateEstimator
 from .flightlog import FlightLog
 from .guidance import GuidanceConfig
-from .loop import DroneLoop, LoopConfig, MissionConfig, Policy
+from .loop import DroneLoop, LoopConfig, MissionConfig, Policy, settle_heap
 from .observation import ObservationSpec
 from .peer import PeerLink, go_key, progress_key, ready_key, stop_key, zenoh_config
 from .profile import load_profile
@@ -342,6 +342,7 @@ class Onboard:
             await self.vehicle.takeoff(self.config.takeoff_altitude_m, timeout_s=TAKEOFF_TIMEOUT_S)
             self.airborne_at_s = self.clock.now()
             await self._wait_for_mesh()
+            settle_heap()  # start-up is over: nothing of it is walked by the collector in flight
             self.phase = "ready"
             start_s = await self._wait_for_go()
             self.phase = "flying"

@@ -39,7 +39,7 @@ from flightstack.config import ConfigError
 from flightstack.estimation import NeighbourConfig, NeighbourTracks, OwnStateConfig, OwnStateEstimator
 from flightstack.flightlog import FlightLog
 from flightstack.guidance import GuidanceConfig
-from flightstack.loop import DroneLoop, LoopConfig, LoopStats, MissionConfig, Policy
+from flightstack.loop import DroneLoop, LoopConfig, LoopStats, MissionConfig, Policy, settle_heap
 from flightstack.peer import PeerLink, zenoh_config
 from flightstack.ports import free_ports
 from flightstack.safety import Geofence, SafetyConfig, SafetyMonitor
@@ -486,6 +486,7 @@ async def fly_swarm(
         world.mission_probe = lambda: consensus(loops)
         for vehicle in world.vehicles:  # all participants of lockstep before the first loop waits
             await vehicle.connect()
+        settle_heap()
         world.restart_clock()
         duration_s = world.episode_ticks * world.tick_s
         for i, loop in enumerate(loops):

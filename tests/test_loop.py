@@ -17,7 +17,15 @@ import pytest
 from flightstack.action import ActionSpec, action_to_velocity
 from flightstack.flightlog import FlightLog, read_log
 from flightstack.guidance import GuidanceConfig
-from flightstack.loop import PEER_POLL_S, DroneLoop, LoopConfig, LoopStats, MissionConfig, await_tick_states
+from flightstack.loop import (
+    PEER_POLL_S,
+    DroneLoop,
+    LoopConfig,
+    LoopStats,
+    MissionConfig,
+    await_tick_states,
+    settle_heap,
+)
 from flightstack.peer import PeerState, awaited_peers
 from flightstack.safety import Geofence, SafetyConfig, SafetyMonitor
 from flightstack.vehicle import HOVER, LAND, Setpoint, SetpointKind, Telemetry, VehicleError
@@ -475,3 +483,20 @@ def test_every_tick_is_in_the_flight_log(tmp_path):
     bad = ticks[-1]
     assert np.isnan(bad["action"][0][0]) and bad["safety"]["causes"] == ["policy"]
     assert bad["setpoint"]["kind"] == "position"
+
+
+def test_settle_heap_freezes_what_start_up_left_and_still_collects_the_flight() -> None:
+    import gc
+
+    gc.unfreeze()
+    try:
+        start_up = [[i] for i in range(5000)]  # tracked containers alive at the end of start-up
+        assert gc.get_freeze_count() == 0
+        settle_heap()
+        assert gc.get_freeze_count() >= len(start_up) and gc.isenabled()
+        cycle: list = []
+        cycle.append(cycle)  # garbage made in flight: still found and freed
+        del cycle
+        assert gc.collect() >= 1
+    finally:
+        gc.unfreeze()
