@@ -1385,7 +1385,7 @@ def table(result: dict) -> str:
     )
     for monitor in result["machine"].get("memory_monitor") or []:
         lines.append(
-            f"kernel memory monitor: DAMON {monitor['operations']}, sampling every {monitor['sample_ms']} ms, "
+            f"kernel memory monitor: DAMON {monitor['operations']}, sampling every {monitor['sample_ms'] or '?':g} ms, "
             f"actions {', '.join(monitor['actions']) or 'none'}"
         )
     host = result.get("host_pauses")
