@@ -1384,8 +1384,9 @@ def table(result: dict) -> str:
         f"{result['scheduler_floor']['missed_deadlines']} deadlines missed"
     )
     for monitor in result["machine"].get("memory_monitor") or []:
+        sample = "?" if monitor["sample_ms"] is None else f"{monitor['sample_ms']:g}"
         lines.append(
-            f"kernel memory monitor: DAMON {monitor['operations']}, sampling every {monitor['sample_ms'] or '?':g} ms, "
+            f"kernel memory monitor: DAMON {monitor['operations']}, sampling every {sample} ms, "
             f"actions {', '.join(monitor['actions']) or 'none'}"
         )
     host = result.get("host_pauses")
