@@ -58,7 +58,7 @@ def _probe_main(conn, cpu: int | None, sleep_s: float, threshold_s: float) -> No
     if cpu is not None:
         os.sched_setaffinity(0, {cpu})
     priority = _raise_priority()
-    pauses: list[tuple[float, float]] = []
+    stops: list[tuple[float, float]] = []
     wakes = 0
     last = first = time.monotonic()
     cpu_start = time.process_time()  # the loop's cost only, not the imports
@@ -69,7 +69,7 @@ def _probe_main(conn, cpu: int | None, sleep_s: float, threshold_s: float) -> No
         now = time.monotonic()
         wakes += 1
         if now - last > limit:
-            pauses.append((last, now))
+            stops.append((last, now))
         last = now
         if conn.poll():
             try:
@@ -78,8 +78,8 @@ def _probe_main(conn, cpu: int | None, sleep_s: float, threshold_s: float) -> No
                 return
             if request != "pauses":
                 break
-            conn.send(pauses)  # answered after a wake-up, so a pause under way at the request is in
-    conn.send(("stopped", pauses, wakes, time.process_time() - cpu_start, first, last))
+            conn.send(stops)  # answered after a wake-up, so a stop under way at the request is in
+    conn.send(("stopped", stops, wakes, time.process_time() - cpu_start, first, last))
     conn.close()
 
 
@@ -130,7 +130,7 @@ class ProbeResult:
 
     def summary(self) -> dict:
         """JSON-ready: the window, the host pauses' count, share of the window, median and longest length,
-        each CPU's stopped share, and the probes' own cost."""
+        each CPU's stopped share, and the probes' own cost (CPU seconds per second, all probes together)."""
         window = max(self.stopped_s - self.started_s, 1e-9)
         lengths = self.pauses_s[:, 1] - self.pauses_s[:, 0]
         return {
