@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from flightstack.bench import _swarm_outside_pauses, _target, memory_monitor, outside_pauses
+from flightstack.bench import LoopRecord, _swarm_outside_pauses, _target, memory_monitor, outside_pauses
 from flightstack.hostprobe import PROBE_SLEEP_S, PauseProbe, intersect, overlapping, probe_cpus
 
 
@@ -45,8 +45,6 @@ def test_outside_pauses_leaves_out_the_overlapped_samples() -> None:
 
 
 def test_swarm_rows_place_ages_from_publish_to_use_and_ticks_from_deadline() -> None:
-    from flightstack.bench import LoopRecord
-
     record = LoopRecord()
     record.use(1, 0, 0.004, 0.001, sent_s=100.000)  # used at 100.004
     record.use(2, 0, 0.030, 0.001, sent_s=100.100)  # used at 100.130
