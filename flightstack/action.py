@@ -122,6 +122,8 @@ def action_to_velocity(spec: ActionSpec, action: np.ndarray, yaw_rad: np.ndarray
     action = np.asarray(action, dtype=float)
     if action.ndim < 1 or action.shape[-1] != spec.dims:
         raise ValueError(f"action: last axis must be {spec.dims}, got shape {action.shape}")
+    if action.ndim == 1 and np.ndim(yaw_rad) == 0:
+        return _one_velocity(spec, action.tolist(), float(yaw_rad))
     _finite_rows("action", action, vector=True)
     yaw = _yaw_for(yaw_rad, action.shape[:-1])
     clipped = np.clip(action, -1.0, 1.0)
@@ -132,6 +134,22 @@ def action_to_velocity(spec: ActionSpec, action: np.ndarray, yaw_rad: np.ndarray
     north = sin * horizontal[..., 0] + cos * horizontal[..., 1]
     up = clipped[..., 2] * spec.max_speed_z_m_s if spec.dims == 3 else np.zeros_like(east)
     return np.stack([east, north, up], axis=-1)
+
+
+def _one_velocity(spec: ActionSpec, action: list[float], yaw: float) -> np.ndarray:
+    """`action_to_velocity` of one drone (the onboard loop's case), the same operations in the same order on
+    Python floats: a tenth of the array path's cost."""
+    if not all(math.isfinite(a) for a in action):
+        raise ValueError("action: 1 of 1 rows are not finite")
+    if not math.isfinite(yaw):
+        raise ValueError("yaw_rad: 1 of 1 rows are not finite")
+    clipped = [min(max(a, -1.0), 1.0) for a in action]
+    norm = max(math.sqrt(clipped[0] * clipped[0] + clipped[1] * clipped[1]), 1.0)
+    forward = clipped[0] / norm * spec.max_speed_xy_m_s
+    left = clipped[1] / norm * spec.max_speed_xy_m_s
+    cos, sin = math.cos(yaw), math.sin(yaw)
+    up = clipped[2] * spec.max_speed_z_m_s if spec.dims == 3 else 0.0
+    return np.array([cos * forward - sin * left, sin * forward + cos * left, up])
 
 
 def velocity_to_action(spec: ActionSpec, velocity_world: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:

@@ -299,6 +299,13 @@ class _RangeTo:
         return _scalar_update(kf, self.range_m - predicted, H, variance, self.gate_sigma)
 
 
+def _shape_text(value) -> str:
+    try:
+        return str(np.shape(value))
+    except ValueError:
+        return "a ragged sequence"
+
+
 def _finite_vector(values: Sequence[float] | np.ndarray, name: str) -> np.ndarray | None:
     """(3,) float array, or None where any entry is not finite; ValueError on a wrong shape."""
     array = np.asarray(values, dtype=float)
@@ -724,9 +731,13 @@ class NeighbourTracks:
     def _admit(self, message: PeerMessage, now_s: float) -> tuple[_Track | None, np.ndarray, float] | None:
         """(track, [position, velocity], stamp) for a message to fuse, track None where it starts a new
         one; None where it is dropped (counted). Removes the id's track if it has gone stale."""
-        z = np.concatenate([np.asarray(message.position, dtype=float), np.asarray(message.velocity, dtype=float)])
-        if z.shape != (_STATE,):
-            raise ValueError(f"position and velocity must have shape (3,) each, got {z.shape[0]} values in all")
+        try:  # one array from both (a third of concatenating two): tuples from the peer link, or arrays
+            z = np.array((*message.position, *message.velocity), dtype=float)
+        except (TypeError, ValueError):
+            z = None
+        if z is None or z.shape != (_STATE,):
+            shapes = f"{_shape_text(message.position)} and {_shape_text(message.velocity)}"
+            raise ValueError(f"position and velocity must have shape (3,) each, got {shapes}")
         stamp_s = message.stamp_s
         if not (all(map(math.isfinite, z.tolist())) and math.isfinite(stamp_s) and math.isfinite(now_s)):
             self.counters.rejected += 1

@@ -226,8 +226,12 @@ def _checked(spec: ObservationSpec, inputs: ObservationInputs) -> dict[str, np.n
         raise ValueError(f"leader: indices must lie in [-1, {drones}), got {leader.tolist()}")
     if np.any(((arrays["role"] != 0) & (arrays["role"] != 1)) & alive):
         raise ValueError("role: must be 0 (follower) or 1 (leader)")
+    all_alive = bool(alive.all())
     for name in ("pos_m", "vel_m_s", "yaw_rad"):
         value = np.asarray(arrays[name], dtype=float)
+        if all_alive and np.isfinite(value).all():  # the common case: nothing to count, nothing to zero
+            arrays[name] = value
+            continue
         finite = np.isfinite(value) if value.ndim == 2 else np.isfinite(value).all(axis=-1)
         bad = int(np.count_nonzero(alive & ~finite))
         if bad:

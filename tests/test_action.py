@@ -114,3 +114,20 @@ def test_non_finite_actions_are_refused_with_the_number_of_bad_rows() -> None:
         action_to_velocity(PLANAR, np.zeros((5, 2)), np.array([0, 0, np.nan, 0, 0]))
     with pytest.raises(ValueError, match="velocity_world: 1 of 1"):
         velocity_to_action(PLANAR, np.array([np.nan, 0.0, 0.0]), 0.0)
+
+
+@pytest.mark.parametrize("spec", [PLANAR, SPATIAL])
+def test_one_drone_maps_exactly_as_a_batch_of_one(spec) -> None:
+    # the onboard loop maps one action with a scalar yaw (a path on Python floats): the same floats
+    rng = np.random.default_rng(7)
+    actions = rng.uniform(-2.0, 2.0, (2000, spec.dims)).astype(np.float32)
+    yaws = rng.uniform(-7.0, 7.0, 2000)
+    batch = action_to_velocity(spec, actions, yaws)
+    for action, yaw, expected in zip(actions, yaws, batch, strict=True):
+        one = action_to_velocity(spec, action, float(yaw))
+        assert one.shape == (3,) and one.dtype == np.float64
+        assert one.tolist() == expected.tolist()
+    with pytest.raises(ValueError, match="action: 1 of 1 rows are not finite"):
+        action_to_velocity(spec, np.full(spec.dims, np.nan), 0.0)
+    with pytest.raises(ValueError, match="yaw_rad: 1 of 1 rows are not finite"):
+        action_to_velocity(spec, np.zeros(spec.dims), math.inf)

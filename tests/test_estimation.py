@@ -343,6 +343,20 @@ def test_duplicate_and_out_of_order_messages_are_dropped(neighbour_config: Neigh
     np.testing.assert_array_equal(after.covariances, before.covariances)
 
 
+def test_a_message_of_the_wrong_shape_is_refused_by_its_shapes(neighbour_config: NeighbourConfig) -> None:
+    tracks = NeighbourTracks(neighbour_config)
+    for position, velocity, shapes in (
+        ([1.0, 0.0], np.zeros(3), r"\(2,\) and \(3,\)"),
+        (np.zeros((1, 3)), np.zeros(3), r"\(1, 3\) and \(3,\)"),
+        ([1.0, [0.0, 1.0], 2.0], np.zeros(3), "a ragged sequence and"),
+    ):
+        with pytest.raises(ValueError, match="must have shape \\(3,\\) each, got " + shapes):
+            tracks.update(7, 1.0, 1, position, velocity, 1.01)
+    assert len(tracks) == 0 and tracks.counters.fused == 0
+    # arrays and tuples both fuse
+    assert tracks.update(7, 1.0, 1, np.array([1.0, 0.0, 1.0]), (0.0, 0.0, 0.0), 1.01)
+
+
 def test_stale_track_is_removed_and_recreated(neighbour_config: NeighbourConfig) -> None:
     timeout = neighbour_config.timeout_s
     tracks = NeighbourTracks(neighbour_config)
