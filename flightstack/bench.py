@@ -1309,6 +1309,60 @@ def _measure_all(
     return compute, floor, swarm
 
 
+def run_hostcheck(seconds: float = 10.0) -> dict:
+    """`flightstack hostcheck`: is this machine punctual enough for 50 Hz loops at all? The host pause probe
+    and the scheduler floor (`JITTER_DRONES` empty loops) for `seconds`, no Zenoh, no policy; a verdict
+    against the jitter target."""
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ValueError(f"seconds must be > 0, got {seconds}")
+    info = machine()
+    with PauseProbe() as probe:
+        floor = run_floor(JITTER_DRONES, seconds, pauses=probe.pauses)
+    host = probe.result.summary()
+    target = TARGETS_MS["jitter_p99_6_loops"]
+    raw, outside = floor["lateness"]["p99_ms"], floor["outside_host_pauses"]["lateness"]["p99_ms"]
+    return {
+        "benchmark": "flightstack.hostcheck",
+        "seconds": seconds,
+        "machine": info,
+        "host_pauses": host,
+        "scheduler_floor": floor,
+        "target_ms": target,
+        "fit": raw <= target,
+        "verdict": hostcheck_verdict(raw, outside, host, target),
+    }
+
+
+def hostcheck_verdict(raw_ms: float, outside_ms: float | None, host: dict, target_ms: float) -> str:
+    """One line: fit (empty loops' p99 lateness within the target), not fit because the machine stops
+    (within the target between its pauses), or not fit even between pauses."""
+    if raw_ms <= target_ms:
+        return f"fit: empty loops wake within {raw_ms:.2f} ms p99 (target {target_ms:g} ms)"
+    if outside_ms is not None and outside_ms <= target_ms:
+        return (
+            f"not fit: the machine itself stops ({100 * host['paused_share']:.1f} % of the time, longest "
+            f"{host['pause_max_ms'] or 0:.0f} ms); between its pauses loops wake within {outside_ms:.2f} ms p99"
+        )
+    late = raw_ms if outside_ms is None else outside_ms
+    return f"not fit: loops wake {late:.2f} ms late p99 even between the machine's pauses (target {target_ms:g} ms)"
+
+
+def hostcheck_text(result: dict) -> str:
+    """`run_hostcheck`'s result as a few lines."""
+    host, floor = result["host_pauses"], result["scheduler_floor"]
+    lines = [
+        f"{floor['loops']} empty {floor['rate_hz']:g} Hz loops for {result['seconds']:g} s: lateness p50 "
+        f"{floor['lateness']['p50_ms']:.2f} ms, p99 {floor['lateness']['p99_ms']:.2f} ms "
+        f"({floor['outside_host_pauses']['lateness']['p99_ms'] or 0:.2f} ms outside host pauses)",
+        f"host pauses ({host['priority']} probes on CPUs {host['cpus']}): {host['pauses']}, "
+        f"{100 * host['paused_share']:.1f} % of the time, longest {host['pause_max_ms'] or 0:.1f} ms",
+    ]
+    for monitor in result["machine"].get("memory_monitor") or []:
+        lines.append(f"kernel memory monitor on: DAMON {monitor['operations']}, actions {monitor['actions']}")
+    lines.append(result["verdict"])
+    return "\n".join(lines)
+
+
 # The panels of `plot_timelines`: (timeline name, target in ms, what it shows).
 PLOT_PANELS = (
     ("floor lateness", TARGETS_MS["jitter_p99_6_loops"], f"{JITTER_DRONES} empty loops: wake-up lateness"),

@@ -81,6 +81,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_hostcheck(args: argparse.Namespace) -> int:
+    from .bench import hostcheck_text, run_hostcheck
+
+    result = run_hostcheck(args.seconds)
+    print(json.dumps(result, indent=2) if args.json else hostcheck_text(result))
+    return 0 if result["fit"] else 1
+
+
 def _cmd_fly(args: argparse.Namespace) -> int:
     if args.backend != "sim":
         raise ConfigError("--backend", args.backend, "only 'sim' flies in this release")
@@ -190,6 +198,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--out", help="also write the JSON to this file")
     bench.set_defaults(func=_cmd_bench)
+    hostcheck = sub.add_parser(
+        "hostcheck",
+        help="is this machine punctual enough for 50 Hz loops: its own pauses and how late empty loops wake "
+        "(exits 1 when not)",
+    )
+    hostcheck.add_argument("--seconds", type=_seconds, default=10.0, help="how long to watch")
+    hostcheck.add_argument("--json", action="store_true", help="print one JSON object")
+    hostcheck.set_defaults(func=_cmd_hostcheck)
     demo = sub.add_parser(
         "demo",
         help="the main job: the demo mission (a narrow alley, a leader failure) on SITL vehicles, one onboard "

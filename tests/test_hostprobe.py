@@ -165,3 +165,29 @@ def test_the_kernel_memory_monitor_is_read_from_sysfs(tmp_path) -> None:
         {"kdamond": 0, "operations": "paddr", "sample_ms": 500.0, "aggregation_ms": 5000.0, "actions": ["pageout"]}
     ]
     assert memory_monitor(tmp_path / "absent") is None
+
+
+def test_hostcheck_reports_the_pauses_the_floor_and_a_verdict(capsys) -> None:
+    import json
+
+    from flightstack import cli
+
+    code = cli.main(["hostcheck", "--seconds", "1", "--json"])
+    result = json.loads(capsys.readouterr().out)
+    floor = result["scheduler_floor"]
+    assert result["benchmark"] == "flightstack.hostcheck" and floor["loops"] == 6 and floor["lateness"]["count"] > 200
+    assert result["fit"] is (floor["lateness"]["p99_ms"] <= result["target_ms"] == 2.0)
+    assert code == (0 if result["fit"] else 1)
+    assert result["verdict"].startswith("fit:" if result["fit"] else "not fit:")
+    assert result["host_pauses"]["window_s"] >= 1.0 and "memory_monitor" in result["machine"]
+
+
+def test_the_hostcheck_verdict_names_the_cause() -> None:
+    from flightstack.bench import hostcheck_verdict
+
+    host = {"paused_share": 0.06, "pause_max_ms": 64.0}
+    assert hostcheck_verdict(1.2, 1.1, host, 2.0).startswith("fit: empty loops wake within 1.20 ms")
+    stops = hostcheck_verdict(12.0, 1.2, host, 2.0)
+    assert stops.startswith("not fit: the machine itself stops (6.0 % of the time, longest 64 ms)")
+    assert hostcheck_verdict(12.0, 5.0, host, 2.0).startswith("not fit: loops wake 5.00 ms late p99 even between")
+    assert "12.00 ms" in hostcheck_verdict(12.0, None, host, 2.0)
