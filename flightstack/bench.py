@@ -1244,12 +1244,7 @@ def run_bench(
         plot_timelines(timelines, probed.pauses_s if probed is not None else None, plot)
         say(steps, f"timelines plotted to {plot}")
     if host is not None:
-        say(
-            steps,
-            f"host pauses (every CPU stopped; {host['priority']} probes): {host['pauses']} pauses, "
-            f"{100 * host['paused_share']:.1f} % of {host['window_s']:.0f} s, "
-            f"longest {host['pause_max_ms'] or 0:.1f} ms",
-        )
+        say(steps, host_pauses_line(host))
     info["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     info["cpu_pressure_end"] = cpu_pressure()
     return {
@@ -1354,13 +1349,28 @@ def hostcheck_text(result: dict) -> str:
         f"{floor['loops']} empty {floor['rate_hz']:g} Hz loops for {result['seconds']:g} s: lateness p50 "
         f"{floor['lateness']['p50_ms']:.2f} ms, p99 {floor['lateness']['p99_ms']:.2f} ms "
         f"({floor['outside_host_pauses']['lateness']['p99_ms'] or 0:.2f} ms outside host pauses)",
-        f"host pauses ({host['priority']} probes on CPUs {host['cpus']}): {host['pauses']}, "
-        f"{100 * host['paused_share']:.1f} % of the time, longest {host['pause_max_ms'] or 0:.1f} ms",
+        host_pauses_line(host),
+        *(memory_monitor_line(monitor) for monitor in result["machine"].get("memory_monitor") or []),
+        result["verdict"],
     ]
-    for monitor in result["machine"].get("memory_monitor") or []:
-        lines.append(f"kernel memory monitor on: DAMON {monitor['operations']}, actions {monitor['actions']}")
-    lines.append(result["verdict"])
     return "\n".join(lines)
+
+
+def host_pauses_line(host: dict) -> str:
+    """A `ProbeResult.summary` as one line."""
+    return (
+        f"host pauses (every CPU stopped; {host['priority']} probes on CPUs {host['cpus']}): {host['pauses']} "
+        f"pauses, {100 * host['paused_share']:.1f} % of {host['window_s']:.0f} s, median "
+        f"{host['pause_median_ms'] or 0:.1f} ms, longest {host['pause_max_ms'] or 0:.1f} ms; each CPU stopped "
+        + ", ".join(f"{100 * share:.1f} %" for share in host["cpu_stopped_share"])
+    )
+
+
+def memory_monitor_line(monitor: dict) -> str:
+    """One of `memory_monitor`'s monitors as one line."""
+    sample = "?" if monitor["sample_ms"] is None else f"{monitor['sample_ms']:g}"
+    actions = ", ".join(monitor["actions"]) or "none"
+    return f"kernel memory monitor: DAMON {monitor['operations']}, sampling every {sample} ms, actions {actions}"
 
 
 # The panels of `plot_timelines`: (timeline name, target in ms, what it shows).
@@ -1437,20 +1447,9 @@ def table(result: dict) -> str:
         f"scheduler floor, empty loops: lateness p50 {f['p50_ms']:.2f} ms, p99 {f['p99_ms']:.2f} ms, "
         f"{result['scheduler_floor']['missed_deadlines']} deadlines missed"
     )
-    for monitor in result["machine"].get("memory_monitor") or []:
-        sample = "?" if monitor["sample_ms"] is None else f"{monitor['sample_ms']:g}"
-        lines.append(
-            f"kernel memory monitor: DAMON {monitor['operations']}, sampling every {sample} ms, "
-            f"actions {', '.join(monitor['actions']) or 'none'}"
-        )
-    host = result.get("host_pauses")
-    if host is not None:
-        lines.append(
-            f"host pauses (every CPU stopped; {host['priority']} probes): {host['pauses']} pauses, "
-            f"{100 * host['paused_share']:.1f} % of the run, median {host['pause_median_ms'] or 0:.1f} ms, longest "
-            f"{host['pause_max_ms'] or 0:.1f} ms; each CPU stopped "
-            + ", ".join(f"{100 * share:.1f} %" for share in host["cpu_stopped_share"])
-        )
+    lines += [memory_monitor_line(monitor) for monitor in result["machine"].get("memory_monitor") or []]
+    if result.get("host_pauses") is not None:
+        lines.append(host_pauses_line(result["host_pauses"]))
     lines.append("swarm over Zenoh (ms)           age p50  age p99  jit p50  jit p99  cmp p50  missed")
     for s in result["swarm"]:
         a, j, c = s["age"], s["jitter"], s["tick_compute"]
