@@ -218,13 +218,14 @@ def _checked(spec: ObservationSpec, inputs: ObservationInputs) -> dict[str, np.n
     if arrays["alive"].dtype != bool:
         raise ValueError(f"alive: must be bool, got {arrays['alive'].dtype}")
     for name in ("sensed_counts", "leader", "role"):
-        if not np.issubdtype(arrays[name].dtype, np.integer):
+        if arrays[name].dtype.kind not in "iu":  # np.issubdtype(..., np.integer), at a tenth of its cost
             raise ValueError(f"{name}: must be integers, got {arrays[name].dtype}")
     alive = arrays["alive"]
     leader = arrays["leader"]
-    if np.any((leader < -1) | (leader >= drones)):
+    if ((leader < -1) | (leader >= drones)).any():
         raise ValueError(f"leader: indices must lie in [-1, {drones}), got {leader.tolist()}")
-    if np.any(((arrays["role"] != 0) & (arrays["role"] != 1)) & alive):
+    role = arrays["role"]
+    if (((role != 0) & (role != 1)) & alive).any():
         raise ValueError("role: must be 0 (follower) or 1 (leader)")
     all_alive = bool(alive.all())
     for name in ("pos_m", "vel_m_s", "yaw_rad"):
@@ -239,7 +240,7 @@ def _checked(spec: ObservationSpec, inputs: ObservationInputs) -> dict[str, np.n
         mask = alive if value.ndim == 2 else alive[..., None]
         arrays[name] = np.where(mask, value, 0.0)
     rays = np.asarray(arrays["rays_m"], dtype=float)
-    if np.any(np.isnan(rays) & alive[..., None]):
+    if (np.isnan(rays) & alive[..., None]).any():
         raise ValueError("rays_m: NaN ranges for alive drones (use +inf for no hit)")
     arrays["rays_m"] = rays
     for name in ("geofence_m", "leader_waypoint_m"):
@@ -379,16 +380,37 @@ def build_observations(
     return np.where(alive[..., None], obs, 0.0).astype(np.float32)
 
 
+def _clip01(value: float) -> float:
+    """np.clip(value, 0.0, 1.0) on one Python float, to the bit (a -0.0 stays -0.0, NaN stays NaN)."""
+    if value < 0.0:
+        return 0.0
+    return 1.0 if value > 1.0 else value
+
+
+def _turn(cos: float, sin: float, dims: int, x: float, y: float, z: float) -> list[float]:
+    """A world vector rotated by minus the observer's yaw, its first `dims` components (heading frame)."""
+    return [cos * x + sin * y, cos * y - sin * x, z][:dims]
+
+
+def _norm(vector: list[float]) -> float:
+    """np.linalg.norm of a short vector, to the bit: the squares summed in order, then the square root."""
+    total = 0.0
+    for v in vector:
+        total += v * v
+    return math.sqrt(total)
+
+
 def build_own_observation(
     spec: ObservationSpec, inputs: ObservationInputs, drone: int, rng: np.random.Generator | None = None
 ) -> np.ndarray:
     """(spec.size,) float32: the observation of one drone of a single group, what a drone builds of itself.
 
-    Equal to `build_observations(spec, inputs, rng)[0, drone]`, element for element, and it advances rng
-    exactly as that call does (random-slots draws the whole group's slot permutations, which costs a few
-    microseconds, and keeps this drone's), so the two can be swapped without changing a flight. It does
-    only this drone's share of the work: its distances to the others (N, not N x N), one sort, one
-    rotation of the vectors it observes."""
+    Equal to `build_observations(spec, inputs, rng)[0, drone]`, bit for bit, and it advances rng exactly as
+    that call does (random-slots draws the whole group's slot permutations, which costs a few microseconds,
+    and keeps this drone's), so the two can be swapped without changing a flight. It does only this
+    drone's share of the work (its distances to the others, N not N x N, one sort, one rotation of the
+    vectors it observes), on Python floats: for one drone's handful of numbers that is a third of the
+    time of numpy's per-call overhead, and the same IEEE operations in the same order give the same bits."""
     arrays = _checked(spec, inputs)
     alive_all = arrays["alive"]
     groups, drones = alive_all.shape
@@ -397,80 +419,87 @@ def build_own_observation(
     drone = operator.index(drone)
     if not 0 <= drone < drones:
         raise ValueError(f"drone: must lie in [0, {drones}), got {drone}")
-    slots, dims = spec.neighbour_slots, spec.dims
+    slots, dims, sense_m, speed = spec.neighbour_slots, spec.dims, spec.sense_m, spec.max_speed_m_s
     perm = None
     if spec.slot_policy == "random-slots":
         if rng is None:
             raise ValueError("random-slots needs a random generator (rng)")
-        perm = rng.permuted(np.broadcast_to(np.arange(slots), (1, drones, slots)), axis=-1)[0, drone]
-    alive = alive_all[0]
+        perm = rng.permuted(np.broadcast_to(np.arange(slots), (1, drones, slots)), axis=-1)[0, drone].tolist()
+    alive = alive_all[0].tolist()
     if not alive[drone]:
         return np.zeros(spec.size, dtype=np.float32)
-    pos, vel = arrays["pos_m"][0], arrays["vel_m_s"][0]
-    own_pos, own_vel = pos[drone], vel[drone]
+    pos, vel = arrays["pos_m"][0].tolist(), arrays["vel_m_s"][0].tolist()
+    (px, py, pz), (vx, vy, vz) = pos[drone], vel[drone]
 
-    # The same operations as the batched builder on this drone's row, so the floats agree bit for bit.
-    offsets = pos - own_pos
-    distance = np.linalg.norm(offsets[:, :dims], axis=-1)
-    sensed = alive & (distance <= spec.sense_m)
+    # The operations of the batched builder on this drone's row, in its order, so the floats agree.
+    offsets = [(x - px, y - py, z - pz) for x, y, z in pos]
+    if dims == 2:  # _norm written out: (0 + a) + b is a + b for squares
+        distance = [math.sqrt(x * x + y * y) for x, y, _ in offsets]
+    else:
+        distance = [math.sqrt(x * x + y * y + z * z) for x, y, z in offsets]
+    sensed = [a and d <= sense_m for a, d in zip(alive, distance, strict=True)]
     sensed[drone] = False
-    order = np.argsort(np.where(sensed, distance, np.inf), kind="stable")
+    order = sorted(range(drones), key=lambda j: distance[j] if sensed[j] else math.inf)  # stable, as argsort's
     kept = min(slots, drones)
-    chosen = np.zeros(slots, dtype=order.dtype)
-    filled = np.zeros(slots, dtype=bool)
-    chosen[:kept] = order[:kept]
-    filled[:kept] = sensed[chosen[:kept]]
+    chosen = order[:kept] + [0] * (slots - kept)
+    filled = [sensed[j] for j in order[:kept]] + [False] * (slots - kept)
     if spec.slot_policy == "zero-fill":
-        by_index = np.argsort(np.where(filled, chosen, drones), kind="stable")
-        chosen, filled = chosen[by_index], filled[by_index]
+        by_index = sorted(range(slots), key=lambda m: chosen[m] if filled[m] else drones)
+        chosen, filled = [chosen[m] for m in by_index], [filled[m] for m in by_index]
     elif perm is not None:
-        placed, placed_filled = np.empty_like(chosen), np.empty_like(filled)
-        placed[perm], placed_filled[perm] = chosen, filled
+        placed, placed_filled = [0] * slots, [False] * slots
+        for m, slot in enumerate(perm):
+            placed[slot], placed_filled[slot] = chosen[m], filled[m]
         chosen, filled = placed, placed_filled
+
+    yaw = np.asarray(arrays["yaw_rad"][0])
+    cos, sin = float(np.cos(yaw)[drone]), float(np.sin(yaw)[drone])
+    zero = [0.0] * dims
+    neighbour_position: list[float] = []
+    neighbour_velocity: list[float] = []
+    for j, full in zip(chosen, filled, strict=True):
+        if full:
+            ox, oy, oz = offsets[j]
+            x, y, z = vel[j]
+            neighbour_position += [v / sense_m for v in _turn(cos, sin, dims, ox, oy, oz)]
+            neighbour_velocity += [v / speed for v in _turn(cos, sin, dims, x - vx, y - vy, z - vz)]
+        else:
+            neighbour_position += zero
+            neighbour_velocity += zero
 
     leader = int(arrays["leader"][0])
     leader_index = max(leader, 0)
-    knows_leader = leader >= 0 and bool(alive[leader_index]) and drone != leader
-    # One rotation into the heading frame for every vector: K neighbour offsets, K relative velocities, the
-    # own velocity, the leader and the waypoint; then each row divided by its block's scale.
-    world = np.concatenate(
-        [
-            offsets[chosen],
-            vel[chosen] - own_vel,
-            own_vel[None],
-            pos[leader_index][None] - own_pos,
-            arrays["leader_waypoint_m"][0][None] - own_pos,
-        ]
-    )
-    yaw = arrays["yaw_rad"][0]
-    cos, sin = np.cos(yaw)[drone], np.sin(yaw)[drone]
-    x, y = world[:, 0], world[:, 1]
-    turned = np.stack([cos * x + sin * y, cos * y - sin * x, world[:, 2]], axis=-1)[:, :dims]
-    neighbour_position = np.where(filled[:, None], turned[:slots] / spec.sense_m, 0.0)
-    neighbour_velocity = np.where(filled[:, None], turned[slots : 2 * slots] / spec.max_speed_m_s, 0.0)
-    own_velocity = turned[2 * slots] / spec.max_speed_m_s
-    if knows_leader:
-        guide = _clip_norm(turned[2 * slots + 1 :] / spec.sense_m)
-        leader_block = np.concatenate([guide[0], guide[1], [1.0]])
+    if leader >= 0 and alive[leader_index] and drone != leader:
+        lx, ly, lz = pos[leader_index]
+        wx, wy, wz = arrays["leader_waypoint_m"][0].tolist()
+        leader_block = []
+        for x, y, z in ((lx - px, ly - py, lz - pz), (wx - px, wy - py, wz - pz)):
+            guide = [v / sense_m for v in _turn(cos, sin, dims, x, y, z)]
+            scale = 1.0 / max(_norm(guide), 1.0)
+            leader_block += [v * scale for v in guide]
+        leader_block.append(1.0)
     else:
-        leader_block = np.zeros(2 * dims + 1)
+        leader_block = [0.0] * (2 * dims + 1)
 
-    fence = arrays["geofence_m"][0]
-    boundary = np.array([fence[1] - own_pos[0], own_pos[0] - fence[0], fence[3] - own_pos[1], own_pos[1] - fence[2]])
-    role = arrays["role"][0, drone]
+    x_min, x_max, y_min, y_max = arrays["geofence_m"][0].tolist()
+    boundary = (x_max - px, px - x_min, y_max - py, py - y_min)
+    role = int(arrays["role"][0, drone])
     blocks = {
-        "own_velocity": own_velocity,
-        "neighbour_position": neighbour_position.ravel(),
-        "neighbour_velocity": neighbour_velocity.ravel(),
-        "neighbour_mask": filled.astype(float),
-        "rays": np.clip(arrays["rays_m"][0, drone] / spec.ray_range_m, 0.0, 1.0),
-        "boundary": np.clip(boundary / spec.sense_m, 0.0, 1.0),
-        "heading": np.array([cos, sin]),
-        "formation": arrays["sensed_counts"][0, drone] / spec.neighbour_slots,
+        "own_velocity": [v / speed for v in _turn(cos, sin, dims, vx, vy, vz)],
+        "neighbour_position": neighbour_position,
+        "neighbour_velocity": neighbour_velocity,
+        "neighbour_mask": [float(full) for full in filled],
+        "rays": [_clip01(r / spec.ray_range_m) for r in arrays["rays_m"][0, drone].tolist()],
+        "boundary": [_clip01(b / sense_m) for b in boundary],
+        "heading": [cos, sin],
+        "formation": [c / slots for c in arrays["sensed_counts"][0, drone].tolist()],
         "leader": leader_block,
-        "role": np.array([role == 0, role == 1], dtype=float),
+        "role": [float(role == 0), float(role == 1)],
     }
-    return np.concatenate([blocks[name] for name, _ in spec.layout()]).astype(np.float32)
+    values: list[float] = []
+    for name, _ in spec.layout():
+        values += blocks[name]
+    return np.array(values, dtype=np.float32)
 
 
 def decode(spec: ObservationSpec, obs: np.ndarray) -> dict[str, np.ndarray]:

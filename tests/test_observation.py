@@ -470,6 +470,39 @@ def test_the_own_observation_is_the_batched_builders_row_with_the_same_random_dr
             assert own_rng.random() == batched_rng.random()
 
 
+@pytest.mark.parametrize("policy", SLOT_POLICIES)
+@pytest.mark.parametrize("dims", [2, 3])
+def test_the_own_observation_agrees_with_the_batched_builder_on_edge_values(policy, dims) -> None:
+    # The own builder works on Python floats: ties in distance (drones on a grid), a neighbour exactly at the
+    # sensing radius, drones sitting on the geofence (a -0.0 boundary distance), infinite and zero rays,
+    # a dead leader and a dead neighbour, fewer drones than slots, yaw 0 and pi must give the same bits.
+    spec = ObservationSpec(neighbour_slots=4, rays=4, dims=dims, slot_policy=policy)
+    pos = [[-0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0], [-1.0, 0.0, 1.0], [2.0, 0.0, 1.0], [5.0, -4.0, 1.0]]
+    for yaw in (0.0, math.pi, -0.7):
+        for alive, leader in (([True] * 6, 1), ([True, True, False, True, True, True], 2), ([True] * 6, 0)):
+            inputs = inputs_for(
+                pos,
+                vel=[[0.3, -0.2, 0.1]] * 6,
+                yaw=yaw,
+                alive=alive,
+                rays=[[np.inf, 0.0, 2.0, 5.0]] * 6,
+                rays_count=4,
+                geofence=[0.0, 5.0, -4.0, 4.0],
+                counts=[[1, 3, 4]] * 6,
+                leader=leader,
+                waypoint=[7.0, -3.0, 2.0],
+                role=[int(j == leader) for j in range(6)],
+            )
+            for drone in range(6):
+                batched = build_observations(spec, inputs, np.random.default_rng(drone))[0, drone]
+                own = build_own_observation(spec, inputs, drone, np.random.default_rng(drone))
+                assert own.tobytes() == batched.tobytes(), (yaw, leader, drone, np.flatnonzero(own != batched))
+    few = inputs_for([[0.0, 0.0, 1.0], [0.5, 0.0, 1.0]], rays_count=4)
+    assert build_own_observation(spec, few, 1, np.random.default_rng(3)).tobytes() == (
+        build_observations(spec, few, np.random.default_rng(3))[0, 1].tobytes()
+    )
+
+
 def test_the_own_observation_refuses_several_groups_a_bad_index_and_a_missing_rng() -> None:
     spec = ObservationSpec(neighbour_slots=2, rays=0)
     one = inputs_for([[0, 0, 1], [1, 0, 1]])
