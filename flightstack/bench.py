@@ -7,8 +7,10 @@ Zenoh sessions.
 
 - **compute**: one drone's tick (estimators + observation + policy, with the action mapping), back to back
   on a simulated 50 Hz clock, with 5 and 15 neighbours. Inputs are simulated and noisy, from the vehicle
-  profile: accelerometer, pose fixes at the profile's rate with its latency (jittered) and dropout, the
-  downward range, and one peer message per neighbour per tick with a transport delay and losses.
+  profile: accelerometer, pose fixes at the profile's rate with its latency (jittered) and dropout (the
+  tick fuses the newest one that has arrived, as `DroneLoop` fuses the fix its vehicle's telemetry holds),
+  the downward range, and one peer message per neighbour per tick (tuples of floats, as the peer link
+  hands them over) with a transport delay and losses.
   Generating the inputs is not timed. A policy with fewer slots than neighbours observes the nearest.
 - **scheduler floor**: six empty loops on the same scheduler, how punctually this machine wakes a process
   at all; the jitter below cannot be better than this.
@@ -259,8 +261,9 @@ class SimulatedPeers:
             pos = pos + self.rng.normal(0.0, self.sigma_m, pos.shape)
             vel = vel + self.rng.normal(0.0, PEER_VELOCITY_SIGMA_M_S, vel.shape)
             arrivals = stamps + self.rng.uniform(*PEER_DELAY_S, len(ids))
+            pos, vel = pos.tolist(), vel.tolist()  # tuples of Python floats, as PeerState hands them over
             for j in np.flatnonzero(self.rng.random(len(ids)) >= PEER_LOSS):
-                message = PeerMessage(int(ids[j]), float(stamps[j]), self._next_k, pos[j], vel[j])
+                message = PeerMessage(int(ids[j]), float(stamps[j]), self._next_k, tuple(pos[j]), tuple(vel[j]))
                 self._pending.append((float(arrivals[j]), message))
             self._next_k += 1
         self._pending.sort(key=lambda p: p[0])
@@ -284,13 +287,17 @@ class DroneTick:
         self.setpoint = np.zeros(3)
         self.policy_s = 0.0
         self.neighbours_observed = 0
+        self._last_fix_stamp_s = -math.inf
 
     def estimate(
         self, dt: float, accel: np.ndarray, fixes: list[tuple[np.ndarray, float]], range_m: float, now_s: float
     ) -> None:
+        """As `DroneLoop` estimates from a vehicle's telemetry: predict, fuse the newest pose fix that has
+        arrived (the one the telemetry holds) if it is new, then the downward range."""
         self.own.predict(dt, accel)
-        for position, stamp in fixes:
-            self.own.update_pose(position, stamp, now_s)
+        if fixes and fixes[-1][1] > self._last_fix_stamp_s:
+            position, self._last_fix_stamp_s = fixes[-1]
+            self.own.update_pose(position, self._last_fix_stamp_s, now_s)
         self.own.update_range_down(range_m, 1.0)
 
     def decide(self, messages: list[PeerMessage], now_s: float, yaw: float, rays: np.ndarray) -> tuple[float, float]:
@@ -298,11 +305,11 @@ class DroneTick:
         own time is `policy_s` afterwards."""
         started = time.perf_counter()
         self.tracks.update_many(messages, now_s)
-        prediction = self.tracks.predict_all(now_s)
+        ids, positions, velocities, _ = self.tracks.snapshot(now_s)
         tracked = time.perf_counter()
-        drones = 1 + len(prediction.ids)
-        pos = np.concatenate([self.own.position[None], prediction.positions])[None]
-        vel = np.concatenate([self.own.velocity[None], prediction.velocities])[None]
+        drones = 1 + len(ids)
+        pos = np.concatenate([self.own.position[None], positions])[None]
+        vel = np.concatenate([self.own.velocity[None], velocities])[None]
         alive = np.ones((1, drones), dtype=bool)
         # As DroneLoop and the training env count: every neighbour within the sensing radius, in 3-D.
         sensed = int(np.count_nonzero(np.linalg.norm(pos[0, 1:] - pos[0, 0], axis=1) <= self.spec.sense_m))

@@ -59,6 +59,8 @@ _DRIFT = np.zeros((_STATE, _STATE))
 _DRIFT[:3, 3:] = _EYE3
 _Q_BLOCKS = np.stack([np.kron(block, _EYE3) for block in ([[1, 0], [0, 0]], [[0, 1], [1, 0]], [[0, 0], [0, 1]])])
 _Q_BLOCKS_FLAT = _Q_BLOCKS.reshape(3, -1)
+_Q_POWERS = np.array([3.0, 2.0, 1.0])
+_Q_SCALE = np.array([1.0 / 3.0, 0.5, 1.0])
 _B_POSITION = np.vstack([_EYE3, np.zeros((3, 3))])
 _B_VELOCITY = np.vstack([np.zeros((3, 3)), _EYE3])
 
@@ -73,7 +75,7 @@ def process_noise(dt: float, accel_density: float) -> np.ndarray:
 def _predict_batch(x: np.ndarray, P: np.ndarray, dt: np.ndarray, accel_density: float) -> tuple[np.ndarray, np.ndarray]:
     """Constant-velocity prediction of M states x (M, 6), covariances P (M, 6, 6) over dt (M,) each."""
     F = _EYE6 + dt[:, None, None] * _DRIFT
-    coefficients = accel_density**2 * np.stack([dt**3 / 3.0, dt**2 / 2.0, dt], axis=1)
+    coefficients = (accel_density**2 * _Q_SCALE) * dt[:, None] ** _Q_POWERS  # [dt^3/3, dt^2/2, dt] q per row
     Q = (coefficients @ _Q_BLOCKS_FLAT).reshape(-1, _STATE, _STATE)
     x_pred = x.copy()
     x_pred[:, :3] += dt[:, None] * x[:, 3:]
@@ -297,6 +299,19 @@ class _RangeTo:
         if self.origin_covariance is not None:
             variance += float(direction @ self.origin_covariance @ direction)
         return _scalar_update(kf, self.range_m - predicted, H, variance, self.gate_sigma)
+
+
+def _state_floats(message: PeerMessage) -> tuple[float, ...]:
+    """A message's position and velocity as 6 Python floats, through numpy for anything but floats; a
+    ValueError naming both shapes where they are not 3 numbers each."""
+    try:
+        z = np.array((*message.position, *message.velocity), dtype=float)
+    except (TypeError, ValueError):
+        z = None
+    if z is None or z.shape != (_STATE,):
+        shapes = f"{_shape_text(message.position)} and {_shape_text(message.velocity)}"
+        raise ValueError(f"position and velocity must have shape (3,) each, got {shapes}")
+    return tuple(z.tolist())
 
 
 def _shape_text(value) -> str:
@@ -585,7 +600,8 @@ class NeighbourTracks:
     def __init__(self, config: NeighbourConfig | None = None) -> None:
         self.config = config if config is not None else NeighbourConfig.from_profile(load_profile())
         cfg = self.config
-        self._message_R = np.diag([cfg.position_sigma_m**2] * 3 + [cfg.velocity_sigma_m_s**2] * 3)
+        self._message_variances = np.array([cfg.position_sigma_m**2] * 3 + [cfg.velocity_sigma_m_s**2] * 3)
+        self._message_R = np.diag(self._message_variances)
         self._input = _Input(None, cfg.manoeuvre_accel_density)
         self._uwb_variance = cfg.uwb_sigma_m**2
         self._tracks: dict[Hashable, _Track] = {}
@@ -629,7 +645,7 @@ class NeighbourTracks:
         """Fuse messages received by now_s, in arrival order, as `update` on each in turn would; returns
         how many were fused."""
         fused_before = self.counters.fused
-        batch: list[tuple[_Track, np.ndarray, float, int]] = []
+        batch: list[tuple[_Track, tuple[float, ...], float, int]] = []
         later: list[PeerMessage] = []
         seen: set[Hashable] = set()
         for message in messages:
@@ -711,10 +727,7 @@ class NeighbourTracks:
     def predict_all(self, now_s: float) -> NeighbourPrediction:
         """Remove stale tracks, then predict every live track to now_s (batched; the filters keep their
         posteriors)."""
-        timeout = self.config.timeout_s
-        for peer_id in [i for i, track in self._tracks.items() if now_s - track.last_stamp_s > timeout]:
-            self._remove(peer_id)
-        tracks = list(self._tracks.values())
+        tracks = self._live(now_s)
         if not tracks:
             empty = np.zeros((0, 3))
             return NeighbourPrediction((), empty, empty.copy(), np.zeros((0, _STATE, _STATE)), np.zeros(0))
@@ -724,22 +737,36 @@ class NeighbourTracks:
         return NeighbourPrediction(tuple(self._tracks), x[:, :3], x[:, 3:], P, ages)
 
     def snapshot(self, now_s: float) -> tuple[tuple[Hashable, ...], np.ndarray, np.ndarray, np.ndarray]:
-        """(ids, positions (M, 3), velocities (M, 3), ages_s (M,)) of the live tracks at now_s."""
-        prediction = self.predict_all(now_s)
-        return prediction.ids, prediction.positions, prediction.velocities, prediction.ages_s
+        """(ids, positions (M, 3), velocities (M, 3), ages_s (M,)) of the live tracks at now_s: `predict_all`
+        without the covariances, which a control tick does not read (a third of the cost)."""
+        tracks = self._live(now_s)
+        if not tracks:
+            return (), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+        filters = [track.filter for track in tracks]
+        x = np.array([f.kf.x for f in filters])[:, :, 0]
+        dt = np.maximum(now_s - np.array([f.t for f in filters]), 0.0)
+        positions = x[:, :3] + dt[:, None] * x[:, 3:]  # the state part of `_predict_batch`, to the bit
+        ages = now_s - np.array([track.last_stamp_s for track in tracks])
+        return tuple(self._tracks), positions, x[:, 3:], ages
 
-    def _admit(self, message: PeerMessage, now_s: float) -> tuple[_Track | None, np.ndarray, float] | None:
-        """(track, [position, velocity], stamp) for a message to fuse, track None where it starts a new
-        one; None where it is dropped (counted). Removes the id's track if it has gone stale."""
-        try:  # one array from both (a third of concatenating two): tuples from the peer link, or arrays
-            z = np.array((*message.position, *message.velocity), dtype=float)
-        except (TypeError, ValueError):
-            z = None
-        if z is None or z.shape != (_STATE,):
-            shapes = f"{_shape_text(message.position)} and {_shape_text(message.velocity)}"
-            raise ValueError(f"position and velocity must have shape (3,) each, got {shapes}")
+    def _live(self, now_s: float) -> list[_Track]:
+        """The tracks heard within the timeout, after removing the others."""
+        timeout = self.config.timeout_s
+        for peer_id in [i for i, track in self._tracks.items() if now_s - track.last_stamp_s > timeout]:
+            self._remove(peer_id)
+        return list(self._tracks.values())
+
+    def _admit(self, message: PeerMessage, now_s: float) -> tuple[_Track | None, tuple[float, ...], float] | None:
+        """(track, [position, velocity] as 6 floats, stamp) for a message to fuse, track None where it starts
+        a new one; None where it is dropped (counted). Removes the id's track if it has gone stale."""
+        try:
+            z = (*message.position, *message.velocity)
+        except TypeError:
+            z = ()
+        if len(z) != _STATE or not all(type(value) is float for value in z):
+            z = _state_floats(message)  # arrays or other numbers: checked and converted through numpy
         stamp_s = message.stamp_s
-        if not (all(map(math.isfinite, z.tolist())) and math.isfinite(stamp_s) and math.isfinite(now_s)):
+        if not (all(map(math.isfinite, z)) and math.isfinite(stamp_s) and math.isfinite(now_s)):
             self.counters.rejected += 1
             return None
         stamp_s = min(stamp_s, now_s)
@@ -759,10 +786,10 @@ class NeighbourTracks:
                 return None
         return track, z, stamp_s
 
-    def _message_fix(self, z: np.ndarray) -> _LinearFix:
-        return _LinearFix(z.reshape(_STATE, 1), _EYE6, self._message_R)
+    def _message_fix(self, z: tuple[float, ...]) -> _LinearFix:
+        return _LinearFix(np.array(z).reshape(_STATE, 1), _EYE6, self._message_R)
 
-    def _create(self, peer_id: Hashable, z: np.ndarray, stamp_s: float, seq: int) -> None:
+    def _create(self, peer_id: Hashable, z: tuple[float, ...], stamp_s: float, seq: int) -> None:
         self._tracks[peer_id] = _Track(_RefilteredKalman(z, self._message_R, stamp_s, self._input), seq, stamp_s)
         self.counters.fused += 1
 
@@ -772,19 +799,20 @@ class NeighbourTracks:
         track.last_seq, track.last_stamp_s = seq, stamp_s
         self.counters.fused += 1
 
-    def _fuse_messages(self, batch: list[tuple[_Track, np.ndarray, float, int]]) -> None:
+    def _fuse_messages(self, batch: list[tuple[_Track, tuple[float, ...], float, int]]) -> None:
         """Predict each track to its message's stamp and fuse the message, all at once (Joseph form, as
         `KalmanFilter.update`)."""
         tracks = [track for track, _, _, _ in batch]
-        z = np.stack([z for _, z, _, _ in batch])
+        z = np.array([z for _, z, _, _ in batch])
         stamps = np.array([stamp for _, _, stamp, _ in batch])
         x, P, t = self._gather(tracks)
         x, P = _predict_batch(x, P, stamps - t, self.config.manoeuvre_accel_density)
         R = self._message_R
-        gain = np.linalg.solve(P + R, P).transpose(0, 2, 1)  # P S^-1, with P and S symmetric
+        gain = P @ np.linalg.inv(P + R)  # P S^-1
         x = x + (gain @ (z - x)[:, :, None])[:, :, 0]
         I_K = _EYE6 - gain
-        P = I_K @ P @ I_K.transpose(0, 2, 1) + gain @ R @ gain.transpose(0, 2, 1)
+        # Joseph form; R is diagonal, so K R K^T is (K scaled by R's diagonal) K^T.
+        P = I_K @ P @ I_K.transpose(0, 2, 1) + (gain * self._message_variances) @ gain.transpose(0, 2, 1)
         for i, (track, _, stamp, seq) in enumerate(batch):
             track.filter.rebase(stamp, x[i, :, None], P[i])  # later messages are newer: nothing is re-run
             track.last_seq, track.last_stamp_s = seq, stamp

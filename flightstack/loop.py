@@ -521,13 +521,13 @@ class DroneLoop:
                 claims.append(i)
             messages.append(PeerMessage(i, state.stamp_s, state.seq, state.position_m, state.velocity_m_s))
         self.tracks.update_many(messages, now)
-        prediction = self.tracks.predict_all(now)
+        ids, predicted_positions, predicted_velocities, _ = self.tracks.snapshot(now)
         positions = np.zeros((n, 3))
         velocities = np.zeros((n, 3))
         present = np.zeros(n, dtype=bool)
-        for row, i in enumerate(prediction.ids):
+        for row, i in enumerate(ids):
             if i in fresh and i in alive:
-                positions[i], velocities[i], present[i] = prediction.positions[row], prediction.velocities[row], True
+                positions[i], velocities[i], present[i] = predicted_positions[row], predicted_velocities[row], True
         positions[self.drone_id] = self.estimator.position
         velocities[self.drone_id] = self.estimator.velocity
         present[self.drone_id] = True

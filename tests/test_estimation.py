@@ -324,6 +324,10 @@ def test_moving_neighbour_is_predicted_to_now(neighbour_config: NeighbourConfig)
     prediction = tracks.predict_all(now)
     assert prediction.covariances.shape == (1, 6, 6)
     assert prediction.covariances[0, 0, 0] > tracks.predict_all(49 * TICK_S).covariances[0, 0, 0]
+    # The snapshot is the prediction without covariances, to the bit.
+    np.testing.assert_array_equal(positions, prediction.positions)
+    np.testing.assert_array_equal(velocities, prediction.velocities)
+    np.testing.assert_array_equal(ages, prediction.ages_s)
 
 
 def test_duplicate_and_out_of_order_messages_are_dropped(neighbour_config: NeighbourConfig) -> None:
