@@ -84,7 +84,7 @@ from .peer import PeerLink, PeerState, zenoh_config
 from .policy_runtime import SHIPPED_POLICY, OnnxPolicy
 from .ports import free_ports
 from .profile import DEFAULT_PROFILE, VehicleProfile, load_profile
-from .vehicle import Setpoint, Telemetry, WallClock
+from .vehicle import Setpoint, Telemetry, WallClock, sleep_until_monotonic
 
 RATE_HZ = 50.0
 NEIGHBOUR_COUNTS = (5, 15)
@@ -474,9 +474,8 @@ class LoopRecord:
 
 
 async def _sleep_until(deadline_s: float) -> None:
-    """Sleep until time.monotonic() reaches deadline_s (asyncio's loop clock is time.monotonic)."""
-    # A tick already late still yields once, so that the other drones' loops run.
-    await asyncio.sleep(max(deadline_s - time.monotonic(), 0.0))
+    """Sleep until tick deadline deadline_s as `DroneLoop` does (`WallClock.sleep_until(..., precise=True)`)."""
+    await sleep_until_monotonic(deadline_s, precise=True)
 
 
 async def _next_tick(base_s: float, k: int, period_s: float) -> tuple[int, float, float, int]:

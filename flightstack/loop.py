@@ -328,7 +328,7 @@ class DroneLoop:
             k = 0
             while self._stop_reason is None:
                 deadline = deadline_of(k)
-                await clock.sleep_until(deadline)
+                await clock.sleep_until(deadline, precise=True)
                 if self._stop_reason is not None:
                     break
                 if deadline >= end - _EPS_S:

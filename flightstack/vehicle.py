@@ -124,7 +124,31 @@ class Clock(Protocol):
 
     def now(self) -> float: ...
 
-    async def sleep_until(self, t_s: float) -> None: ...
+    async def sleep_until(self, t_s: float, precise: bool = False) -> None:
+        """Return at t_s (at once if it has passed). precise: a tick's deadline, where waking on time matters
+        more than sharing the event loop during the last moments of the wait (`WallClock`)."""
+        ...
+
+
+PRECISE_WAIT_S = 0.002
+"""How long before a precise deadline `WallClock` leaves asyncio for a blocking nanosecond sleep."""
+
+
+async def sleep_until_monotonic(t_s: float, precise: bool = False) -> None:
+    """Sleep until time.monotonic() reaches t_s; a t_s already passed still yields once to the event loop.
+
+    asyncio waits in epoll, whose timeout is whole milliseconds rounded up, so an asyncio sleep wakes 0-1 ms
+    after its time on top of the kernel's own wake-up (on the development VM: 50 Hz loops woke 0.7 ms late
+    at the median, 1.3-1.6 ms at p99). precise: asyncio only until `PRECISE_WAIT_S` before t_s, then
+    `time.sleep` for the rest (a nanosecond timer; it releases the GIL, so the peer link's threads go on,
+    but this event loop waits with it for at most `PRECISE_WAIT_S`): 0.09 ms at the median, 0.2-0.35 ms
+    at p99 there. For tick deadlines only: a short poll would block the event loop for all of it."""
+    early = t_s - time.monotonic() - (PRECISE_WAIT_S if precise else 0.0)
+    await asyncio.sleep(max(early, 0.0))
+    if precise:
+        rest = t_s - time.monotonic()
+        if rest > 0:
+            time.sleep(rest)
 
 
 class WallClock:
@@ -133,15 +157,14 @@ class WallClock:
     def now(self) -> float:
         return time.monotonic()
 
-    async def sleep_until(self, t_s: float) -> None:
-        delay = t_s - time.monotonic()
-        if delay > 0:
-            await asyncio.sleep(delay)
+    async def sleep_until(self, t_s: float, precise: bool = False) -> None:
+        await sleep_until_monotonic(t_s, precise)
 
 
 __all__ = [
     "HOVER",
     "LAND",
+    "PRECISE_WAIT_S",
     "Clock",
     "CommandDenied",
     "Setpoint",
@@ -151,4 +174,5 @@ __all__ = [
     "VehicleLink",
     "VehicleTimeout",
     "WallClock",
+    "sleep_until_monotonic",
 ]

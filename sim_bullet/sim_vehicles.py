@@ -69,7 +69,7 @@ class LockstepClock:
     def now(self) -> float:
         return self._world.time_s
 
-    async def sleep_until(self, t_s: float) -> None:
+    async def sleep_until(self, t_s: float, precise: bool = False) -> None:
         if t_s <= self.now() + _EPS_S:
             await asyncio.sleep(0)
             return

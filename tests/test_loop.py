@@ -9,6 +9,7 @@ real Zenoh is in test_closed_loop.py.
 from __future__ import annotations
 
 import asyncio
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -28,7 +29,16 @@ from flightstack.loop import (
 )
 from flightstack.peer import PeerState, awaited_peers
 from flightstack.safety import Geofence, SafetyConfig, SafetyMonitor
-from flightstack.vehicle import HOVER, LAND, Setpoint, SetpointKind, Telemetry, VehicleError
+from flightstack.vehicle import (
+    HOVER,
+    LAND,
+    PRECISE_WAIT_S,
+    Setpoint,
+    SetpointKind,
+    Telemetry,
+    VehicleError,
+    WallClock,
+)
 
 RATE_HZ = 50.0
 PERIOD_S = 1.0 / RATE_HZ
@@ -47,7 +57,7 @@ class ManualClock:
     def now(self) -> float:
         return self.t_s
 
-    async def sleep_until(self, t_s: float) -> None:
+    async def sleep_until(self, t_s: float, precise: bool = False) -> None:
         late = self.overshoot_s.pop(0) if self.overshoot_s else 0.0
         self.t_s = max(self.t_s, t_s + late)
         await asyncio.sleep(0)
@@ -354,10 +364,10 @@ class GridClock(ManualClock):
         self.wakeups: list[float] = []
         self.peers_publish = peers_publish
 
-    async def sleep_until(self, t_s: float) -> None:
+    async def sleep_until(self, t_s: float, precise: bool = False) -> None:
         if self.wakeups and self.wakeups[-1] < t_s < self.wakeups[-1] + PERIOD_S / 2:  # the read-offset wait
             self.peers_publish(self.wakeups[-1])
-        await super().sleep_until(t_s)
+        await super().sleep_until(t_s, precise)
         self.wakeups.append(self.t_s)
 
 
@@ -500,3 +510,60 @@ def test_settle_heap_freezes_what_start_up_left_and_still_collects_the_flight() 
         assert gc.collect() >= 1
     finally:
         gc.unfreeze()
+
+
+# ---------------------------------------------------------------------------------------------- wall clock
+
+
+def _wait_beside_a_beat(monkeypatch, delay_s: float, precise: bool) -> tuple[float, float, list[float], list[float]]:
+    """WallClock.sleep_until(now + delay_s) while another task beats every millisecond on the same event
+    loop; (target, wake-up, beat times, the seconds each blocking time.sleep was asked for)."""
+    blocking: list[float] = []
+    real_sleep = time.sleep
+
+    def recorded_sleep(seconds: float) -> None:
+        blocking.append(seconds)
+        real_sleep(seconds)
+
+    monkeypatch.setattr(time, "sleep", recorded_sleep)
+
+    async def main() -> tuple[float, float, list[float]]:
+        beats: list[float] = []
+
+        async def beat() -> None:
+            while True:
+                beats.append(time.monotonic())
+                await asyncio.sleep(0.001)
+
+        task = asyncio.create_task(beat())
+        await asyncio.sleep(0)
+        target = time.monotonic() + delay_s
+        await WallClock().sleep_until(target, precise=precise)
+        woke = time.monotonic()
+        task.cancel()
+        return target, woke, beats
+
+    target, woke, beats = asyncio.run(main())
+    return target, woke, beats, blocking
+
+
+def test_a_precise_wait_never_wakes_early_and_blocks_only_its_last_moments(monkeypatch) -> None:
+    target, woke, beats, blocking = _wait_beside_a_beat(monkeypatch, 0.03, precise=True)
+    assert woke >= target
+    assert len(blocking) <= 1 and all(0.0 < s <= PRECISE_WAIT_S for s in blocking)
+    # The event loop kept running the other task through the asyncio part of the wait.
+    assert len([b for b in beats if b < target - PRECISE_WAIT_S]) >= 5
+
+
+def test_a_plain_wait_never_blocks_and_a_passed_deadline_still_yields(monkeypatch) -> None:
+    target, woke, _, blocking = _wait_beside_a_beat(monkeypatch, 0.01, precise=False)
+    assert woke >= target and blocking == []
+
+    async def passed_deadline() -> list[str]:
+        ran: list[str] = []
+        asyncio.get_running_loop().call_soon(ran.append, "other")
+        await WallClock().sleep_until(time.monotonic() - 1.0, precise=True)
+        ran.append("waiter")
+        return ran
+
+    assert asyncio.run(passed_deadline()) == ["other", "waiter"]  # a late tick lets the others run first
