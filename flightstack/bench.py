@@ -33,6 +33,9 @@ Zenoh sessions.
   neighbour's state of the tick is in, at the latest `ALIGNED_USE_OFFSET_S` later:
   `LoopConfig(tick_grid=True)` for DroneLoops). Each spawned process freezes its start-up objects
   out of the garbage collector (`gc.freeze()`) and switches the collector off while its loops run.
+  Every loop waits for its deadlines as `DroneLoop` does (`WallClock.sleep_until(..., precise=True)`);
+  with `realtime_priority` (`--realtime-priority N`) the floor's and the swarms' loops run at SCHED_FIFO N,
+  as `OnboardConfig.realtime_priority` runs a drone's loop, and each row says what its processes got.
 
 - **host pauses** (`flightstack.hostprobe`, on unless `host_probe=False`): one real-time probe process
   per CPU runs through the whole bench and records when every CPU stood still (a virtual machine whose
@@ -78,7 +81,7 @@ from .estimation import (
     PeerMessage,
 )
 from .hostprobe import PauseProbe, overlapping
-from .loop import settle_heap
+from .loop import check_realtime_priority, realtime, settle_heap
 from .observation import ObservationInputs, build_own_observation, update_sensed_counts
 from .peer import PeerLink, PeerState, zenoh_config
 from .policy_runtime import SHIPPED_POLICY, OnnxPolicy
@@ -790,10 +793,13 @@ def run_swarm(
     processes: int = 1,
     pauses: Pauses | None = None,
     timelines: Timelines | None = None,
+    realtime_priority: int | None = None,
 ) -> dict:
     """`drones` drones with their own Zenoh PeerLink and 50 Hz loop, in one asyncio event loop (processes
     1) or spread over `processes` processes (`run_swarm_processes`). With `pauses`, the row also has the
     numbers over the samples no host pause overlapped; with `timelines`, the jitter and age samples go there.
+    realtime_priority: the loops' thread runs at that SCHED_FIFO priority (`flightstack.loop.realtime`);
+    the row's "scheduling" says what each process got.
 
     schedule: "independent" or "aligned" (module docstring). tick: "full", the project's `DroneLoop`
     (aligned: `LoopConfig.tick_grid`), or "link", this module's link-only loop (`link_drone`)."""
@@ -803,7 +809,16 @@ def run_swarm(
         raise ValueError(f"tick must be one of {TICKS}, got {tick!r}")
     if processes > 1:
         return run_swarm_processes(
-            policy_path, drones, seconds, schedule, tick, profile, processes, pauses=pauses, timelines=timelines
+            policy_path,
+            drones,
+            seconds,
+            schedule,
+            tick,
+            profile,
+            processes,
+            pauses=pauses,
+            timelines=timelines,
+            realtime_priority=realtime_priority,
         )
     formation = Formation(drones)
     period = 1.0 / RATE_HZ
@@ -837,11 +852,14 @@ def run_swarm(
             settle_heap()  # as the runners do before the first tick (within the warm-up)
             return _records(await _run_drone_loops(loops, peers, starts, seconds), published)
 
-        records = asyncio.run(fly_all())
+        with realtime(realtime_priority) as scheduling:
+            records = asyncio.run(fly_all())
         drops = _drops(links)
     finally:
         close_mesh(links)
-    return _swarm_row(drones, schedule, tick, 1, seconds, records, drops, pauses, timelines)
+    row = _swarm_row(drones, schedule, tick, 1, seconds, records, drops, pauses, timelines)
+    row["scheduling"] = [scheduling]
+    return row
 
 
 def _swarm_process(
@@ -855,6 +873,7 @@ def _swarm_process(
     tick: str,
     seconds: float,
     gc_off: bool,
+    realtime_priority: int | None,
     turns: list,
     go,
     start_value,
@@ -908,10 +927,11 @@ def _swarm_process(
         if gc_off:
             gc.disable()
         try:
-            result = asyncio.run(fly())
+            with realtime(realtime_priority) as scheduling:
+                result = asyncio.run(fly())
         finally:
             gc.enable()
-        messages.put(("done", group, result | {"drops": _drops(links)}))
+        messages.put(("done", group, result | {"drops": _drops(links), "scheduling": scheduling}))
     except BaseException as exc:
         messages.put(("error", group, f"{type(exc).__name__}: {exc}"))
     finally:
@@ -929,6 +949,7 @@ def run_swarm_processes(
     gc_off: bool = True,
     pauses: Pauses | None = None,
     timelines: Timelines | None = None,
+    realtime_priority: int | None = None,
 ) -> dict:
     """`drones` drones spread over `processes` spawned processes (one per drone when equal), each drone with
     its own Zenoh session on loopback (full mesh, explicit endpoints) and its own loop (tick "full": a
@@ -947,7 +968,7 @@ def run_swarm_processes(
         ctx.Process(
             target=_swarm_process,
             args=(g, ids, drones, endpoints, str(policy_path), profile, schedule, tick, seconds, gc_off)
-            + (turns, go, start_value, messages),
+            + (realtime_priority, turns, go, start_value, messages),
             name=f"bench-swarm-{g}",
             daemon=True,
         )
@@ -1000,6 +1021,7 @@ def run_swarm_processes(
             drops[reason] = drops.get(reason, 0) + count
     row = _swarm_row(drones, schedule, tick, len(groups), seconds, records, drops, pauses, timelines)
     row["gc"] = "frozen after start-up, " + ("disabled" if gc_off else "enabled") + " during the loops"
+    row["scheduling"] = sorted({results[g]["scheduling"] for g in results})
     return row
 
 
@@ -1195,11 +1217,13 @@ def run_floor(loops: int, seconds: float, pauses: Pauses | None = None, timeline
     return row
 
 
-# (drones, schedule, tick, processes) of the swarm runs: the DroneLoops in one process with independent
-# phases (as before aligned ticks) and aligned, one process per drone, as drones run; at 16 drones the link
-# tick in one process and one per drone, to tell the transport from the compute, and the DroneLoops.
+# (drones, schedule, tick, processes) of the swarm runs: six DroneLoops with independent phases in one
+# process and in one process each (as drones without a common clock run), and aligned, one process each;
+# at 16 drones the link tick in one process and one per drone, to tell the transport from the compute, and
+# the DroneLoops.
 SWARM_PLAN = (
     (JITTER_DRONES, "independent", "full", 1),
+    (JITTER_DRONES, "independent", "full", JITTER_DRONES),
     (JITTER_DRONES, "aligned", "full", JITTER_DRONES),
     (16, "independent", "link", 1),
     (16, "aligned", "link", 1),
@@ -1216,10 +1240,15 @@ def run_bench(
     progress: TextIO | None = None,
     host_probe: bool = True,
     plot: str | Path | None = None,
+    realtime_priority: int | None = None,
 ) -> dict:
     """Every measurement of the module docstring, `duration_s` each (QUICK_SECONDS with quick, else
     FULL_SECONDS); progress lines go to `progress` (stderr). host_probe: run a `PauseProbe` throughout, and
-    give every timing also over the samples no host pause overlapped. plot: write `plot_timelines` there."""
+    give every timing also over the samples no host pause overlapped. plot: write `plot_timelines` there.
+    realtime_priority: the scheduler floor's and the swarms' loops run at that SCHED_FIFO priority, as a
+    drone's loop does with `OnboardConfig.realtime_priority` (the compute rows measure ticks back to back
+    and stay at normal priority)."""
+    check_realtime_priority(realtime_priority)
     progress = progress or sys.stderr
     seconds = duration_s if duration_s is not None else (QUICK_SECONDS if quick else FULL_SECONDS)
     if not (math.isfinite(seconds) and seconds > 0):
@@ -1237,7 +1266,7 @@ def run_bench(
     timelines: Timelines | None = {} if plot is not None else None
     try:
         compute, floor, swarm = _measure_all(
-            policy_path, seconds, vehicle, say, probe.pauses if probe else None, timelines
+            policy_path, seconds, vehicle, say, probe.pauses if probe else None, timelines, realtime_priority
         )
     except BaseException:
         if probe is not None:
@@ -1262,6 +1291,7 @@ def run_bench(
         "profile": vehicle.name,
         "scheduler": "absolute-deadline asyncio loops: flightstack.loop.DroneLoop (full ticks), flightstack.bench "
         "(link ticks, scheduler floor)",
+        "realtime_priority": realtime_priority,
         "machine": info,
         "host_pauses": host,
         "compute": compute,
@@ -1278,6 +1308,7 @@ def _measure_all(
     say: Callable[[int, str], None],
     pauses: Pauses | None,
     timelines: Timelines | None,
+    realtime_priority: int | None = None,
 ) -> tuple[list[dict], dict, list[dict]]:
     """The compute rows, the scheduler floor and the swarm rows of `run_bench`; say(step, text) reports."""
     step = 0
@@ -1290,7 +1321,9 @@ def _measure_all(
         say(step, f"tick p50 {row['tick']['p50_ms']:.3f} ms, p99 {row['tick']['p99_ms']:.3f} ms ({row['ticks']} ticks)")
     step += 1
     say(step, f"scheduler floor, {JITTER_DRONES} empty loops, {seconds:g} s ...")
-    floor = run_floor(JITTER_DRONES, seconds, pauses=pauses, timelines=timelines)
+    with realtime(realtime_priority) as scheduling:
+        floor = run_floor(JITTER_DRONES, seconds, pauses=pauses, timelines=timelines)
+    floor["scheduling"] = scheduling
     say(step, f"lateness p50 {floor['lateness']['p50_ms']:.2f} ms, p99 {floor['lateness']['p99_ms']:.2f} ms")
     swarm = []
     for drones, schedule, tick, processes in SWARM_PLAN:
@@ -1299,7 +1332,16 @@ def _measure_all(
         say(step, f"swarm, {drones} drones over Zenoh, {placement}, {seconds:g} s ...")
         gc.collect()
         row = run_swarm(
-            policy_path, drones, seconds, schedule, tick, vehicle, processes, pauses=pauses, timelines=timelines
+            policy_path,
+            drones,
+            seconds,
+            schedule,
+            tick,
+            vehicle,
+            processes,
+            pauses=pauses,
+            timelines=timelines,
+            realtime_priority=realtime_priority,
         )
         swarm.append(row)
         say(
@@ -1388,9 +1430,14 @@ PLOT_PANELS = (
         f"{JITTER_DRONES} DroneLoops, one process: wake-up lateness",
     ),
     (
+        f"{JITTER_DRONES} independent full x{JITTER_DRONES} jitter",
+        TARGETS_MS["jitter_p99_6_loops"],
+        f"{JITTER_DRONES} DroneLoops, one process each, independent phases: wake-up lateness",
+    ),
+    (
         f"{JITTER_DRONES} aligned full x{JITTER_DRONES} jitter",
         TARGETS_MS["jitter_p99_6_loops"],
-        f"{JITTER_DRONES} DroneLoops, one process each: wake-up lateness",
+        f"{JITTER_DRONES} DroneLoops, one process each, aligned: wake-up lateness",
     ),
     ("16 aligned link x16 age", TARGETS_MS["age_p99_16_drones"], "16 drones, one process each: neighbour-state age"),
 )
@@ -1451,7 +1498,8 @@ def table(result: dict) -> str:
     f = result["scheduler_floor"]["lateness"]
     lines.append(
         f"scheduler floor, empty loops: lateness p50 {f['p50_ms']:.2f} ms, p99 {f['p99_ms']:.2f} ms, "
-        f"{result['scheduler_floor']['missed_deadlines']} deadlines missed"
+        f"{result['scheduler_floor']['missed_deadlines']} deadlines missed; loops scheduled "
+        f"{result['scheduler_floor'].get('scheduling', 'normal')}"
     )
     lines += [memory_monitor_line(monitor) for monitor in result["machine"].get("memory_monitor") or []]
     if result.get("host_pauses") is not None:

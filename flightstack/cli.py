@@ -59,6 +59,23 @@ def _seconds(text: str) -> float:
     return value
 
 
+REALTIME_HELP = (
+    "run the control loops at this SCHED_FIFO priority (1-98; needs CAP_SYS_NICE or an rtprio limit, else "
+    "they run at normal priority and say so)"
+)
+
+
+def _realtime_priority(text: str) -> int:
+    from .loop import check_realtime_priority
+
+    try:
+        value = int(text)
+        check_realtime_priority(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: {exc}") from None
+    return value
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_bench, table
     from .policy_runtime import PolicyFileError
@@ -71,6 +88,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             profile=args.profile,
             host_probe=args.host_probe,
             plot=args.plot,
+            realtime_priority=args.realtime_priority,
         )
     except PolicyFileError as exc:
         print(f"flightstack: policy refused: {exc}", file=sys.stderr)
@@ -140,6 +158,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         seed=args.seed,
         overrides=_overrides(args.set),
         limit_s=args.limit_s,
+        realtime_priority=args.realtime_priority,
     )
     # With --json the progress lines go to stderr and stdout carries only the report.
     stream = sys.stderr if args.json else sys.stdout
@@ -197,6 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
         "samples a pause of the machine itself overlapped)",
     )
     bench.add_argument("--out", help="also write the JSON to this file")
+    bench.add_argument("--realtime-priority", type=_realtime_priority, metavar="N", help=REALTIME_HELP)
     bench.set_defaults(func=_cmd_bench)
     hostcheck = sub.add_parser(
         "hostcheck",
@@ -222,6 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
     demo.add_argument("--limit-s", type=_seconds, default=170.0, help="wall-clock limit of the whole run")
     demo.add_argument("--json", action="store_true", help="print the report as JSON (progress goes to stderr)")
+    demo.add_argument("--realtime-priority", type=_realtime_priority, metavar="N", help=REALTIME_HELP)
     demo.set_defaults(func=_cmd_demo)
     onboard = sub.add_parser("onboard", help="one drone's onboard process (what `demo` starts per drone)")
     onboard.add_argument("--config", required=True, help="the drone's onboard config (drone_<i>.json)")

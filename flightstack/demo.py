@@ -105,6 +105,8 @@ class DemoOptions:
     """Scenario keys (dotted) on top of the short form's."""
     limit_s: float = DEFAULT_LIMIT_S
     """Wall-clock limit of the whole run."""
+    realtime_priority: int | None = None
+    """SCHED_FIFO priority of every onboard process's control loop (`OnboardConfig.realtime_priority`)."""
 
 
 # -- the plan: every drone's config, from the scenario -------------------------------------------------------
@@ -192,6 +194,7 @@ def make_plan(options: DemoOptions) -> DemoPlan:
             profile=scenario.profile,
             fail_at_s=fail_at_s if i == loops[i].mission.initial_leader else None,
             header={"scenario": scenario.name, "seed": seed},
+            realtime_priority=options.realtime_priority,
         )
         path = out / f"drone_{i}.json"
         config.write(path)

@@ -43,9 +43,12 @@ garbage collector's view, so that it never stalls a tick walking them.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import gc
 import math
+import os
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -213,6 +216,52 @@ def settle_heap() -> float:
     gc.collect()
     gc.freeze()
     return time.perf_counter() - started
+
+
+REALTIME_PRIORITY_RANGE = (1, 98)
+"""SCHED_FIFO priorities a loop may ask for: 99 is left to the kernel's own real-time threads and to
+`flightstack.hostprobe`'s probes, which must preempt whatever they measure."""
+
+
+def check_realtime_priority(priority: int | None) -> None:
+    """ValueError unless priority is None or an integer in REALTIME_PRIORITY_RANGE."""
+    if priority is None:
+        return
+    low, high = REALTIME_PRIORITY_RANGE
+    if isinstance(priority, bool) or not isinstance(priority, int) or not low <= priority <= high:
+        raise ValueError(f"realtime_priority: must be an integer in [{low}, {high}] or null, got {priority!r}")
+
+
+@contextlib.contextmanager
+def realtime(priority: int | None) -> Iterator[str]:
+    """Run the calling thread at SCHED_FIFO `priority` inside the block, then as before; yields what it runs
+    at ("SCHED_FIFO 50", or "normal" with the reason when None was asked for or the system refuses).
+
+    A control loop on a companion computer runs at a real-time priority so that it wakes when its deadline
+    comes instead of when the normal scheduler gets to it: on the development VM six one-drone processes
+    woke within 1.2 ms p99 at normal priority and 0.56 ms at SCHED_FIFO 50 (outside the host's own pauses,
+    `flightstack bench`). Only this thread changes: threads it starts inside the block inherit the policy,
+    the Zenoh and MAVSDK threads opened before it keep theirs. A loop that sleeps between ticks takes the
+    CPU only for its ticks, and Linux keeps 5 % of every second for normal tasks
+    (/proc/sys/kernel/sched_rt_runtime_us) whatever the real-time ones do. Refusal (no CAP_SYS_NICE and no
+    rtprio limit, or not Linux) is not an error: the loop flies at normal priority and says so."""
+    check_realtime_priority(priority)
+    if priority is None:
+        yield "normal"
+        return
+    try:
+        before = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except AttributeError:
+        yield "normal (no real-time scheduling on this system)"
+        return
+    except OSError as exc:
+        yield f"normal (SCHED_FIFO {priority} refused: {exc.strerror or exc})"
+        return
+    try:
+        yield f"SCHED_FIFO {priority}"
+    finally:
+        os.sched_setscheduler(0, *before)
 
 
 async def await_tick_states(peers, clock, deadline_s: float, period_s: float, read_offset_s: float) -> None:
@@ -644,4 +693,15 @@ class DroneLoop:
             self.peers.publish(state)
 
 
-__all__ = ["HEALTH_OF_STATE", "DroneLoop", "LoopConfig", "LoopStats", "MissionConfig", "Policy"]
+__all__ = [
+    "HEALTH_OF_STATE",
+    "REALTIME_PRIORITY_RANGE",
+    "DroneLoop",
+    "LoopConfig",
+    "LoopStats",
+    "MissionConfig",
+    "Policy",
+    "check_realtime_priority",
+    "realtime",
+    "settle_heap",
+]

@@ -44,7 +44,7 @@ from .action import ActionSpec
 from .estimation import NeighbourConfig, NeighbourTracks, OwnStateConfig, OwnStateEstimator
 from .flightlog import FlightLog
 from .guidance import GuidanceConfig
-from .loop import DroneLoop, LoopConfig, MissionConfig, Policy, settle_heap
+from .loop import DroneLoop, LoopConfig, MissionConfig, Policy, check_realtime_priority, realtime, settle_heap
 from .observation import ObservationSpec
 from .peer import PeerLink, go_key, progress_key, ready_key, stop_key, zenoh_config
 from .profile import load_profile
@@ -137,6 +137,13 @@ class OnboardConfig:
     lease_ms: int = 500
     header: dict[str, Any] = field(default_factory=dict)
     """Extra fields for the flight log's header (scenario, seed, ...)."""
+    realtime_priority: int | None = None
+    """SCHED_FIFO priority of the control loop's thread while it flies (`flightstack.loop.realtime`; needs
+    CAP_SYS_NICE or an rtprio limit, else the loop flies at normal priority and the summary says so);
+    None: normal priority."""
+
+    def __post_init__(self) -> None:
+        check_realtime_priority(self.realtime_priority)
 
     def to_dict(self) -> dict[str, Any]:
         data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -257,6 +264,8 @@ class Onboard:
         self.killed_at_s: float | None = None
         self.airborne_at_s: float | None = None
         self.landed = False
+        self.scheduling = "not flown"
+        """What the control loop's thread ran at (`flightstack.loop.realtime`)."""
         profile = load_profile(config.profile)
         self.vehicle = MavsdkLink(self.drone_id, config.address, clock=self.clock)
         self.peers = PeerLink(
@@ -325,6 +334,7 @@ class Onboard:
             "airborne_at_s": self.airborne_at_s,
             "start_s": None if self.control is None or not self.control.go.is_set() else self.control.start_s,
             "landed": self.landed,
+            "scheduling": self.scheduling,
             "stats": self.loop.stats.summary(),
         }
 
@@ -377,7 +387,9 @@ class Onboard:
         if self.config.fail_at_s is not None:
             failure = asyncio.create_task(self._fail_at(start_s + self.config.fail_at_s))
         try:
-            await self.loop.run(start_s=start_s, duration_s=self.config.duration_s)
+            with realtime(self.config.realtime_priority) as self.scheduling:
+                self.log.write({"event": "scheduling", "t_s": self.clock.now(), "scheduling": self.scheduling})
+                await self.loop.run(start_s=start_s, duration_s=self.config.duration_s)
         finally:
             if failure is not None and self.killed_at_s is not None:
                 # The kill began: let it see the disarm through (bounded by the link's own timeout), so the

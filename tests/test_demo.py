@@ -52,7 +52,10 @@ def assert_nothing_left(out: Path) -> None:
 def test_short_demo_flies_the_mission_with_a_takeover(tmp_path):
     out = tmp_path / "demo"
     started = time.monotonic()
-    result = subprocess.run(demo_command(out), capture_output=True, text=True, timeout=SHORT_LIMIT_S + 60)
+    # The onboard loops at a real-time priority, as on companion computers (where the system refuses it,
+    # they fly at normal priority and their summaries say so).
+    command = demo_command(out, "--realtime-priority", "20")
+    result = subprocess.run(command, capture_output=True, text=True, timeout=SHORT_LIMIT_S + 60)
     wall_s = time.monotonic() - started
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert wall_s < SHORT_LIMIT_S, f"the short demo took {wall_s:.0f} s"
@@ -73,14 +76,21 @@ def test_short_demo_flies_the_mission_with_a_takeover(tmp_path):
     markdown = (out / "report.md").read_text()
     assert "](sitl/flight.gif)" in markdown and "](sitl/trajectories.png)" in markdown
     assert "takeover time" in markdown and "Success means" in markdown
+    for i in range(3):
+        scheduling = json.loads((out / f"drone_{i}.summary.json").read_text())["scheduling"]
+        assert scheduling == "SCHED_FIFO 20" or scheduling.startswith("normal (SCHED_FIFO 20 refused"), scheduling
     assert_nothing_left(out)
 
 
 def test_each_drone_config_reads_back_exactly(tmp_path):
-    plan = make_plan(DemoOptions(out=tmp_path, short=True))
+    plan = make_plan(DemoOptions(out=tmp_path, short=True, realtime_priority=30))
     assert plan.drones == 3 and plan.fail_at_s is not None and 18.0 <= plan.fail_at_s <= 18.5
     for config, path in zip(plan.configs, plan.config_paths, strict=True):
-        assert OnboardConfig.read(path) == config
+        assert OnboardConfig.read(path) == config and config.realtime_priority == 30
+    data = json.loads(plan.config_paths[0].read_text())
+    for bad in (0, 99, 2.5, True, "50"):
+        with pytest.raises(ValueError, match="realtime_priority: must be an integer in"):
+            OnboardConfig.from_dict(data | {"realtime_priority": bad})
     assert [c.fail_at_s is not None for c in plan.configs] == [True, False, False]
     assert len({c.address for c in plan.configs} | {c.listen[0] for c in plan.configs}) == 6
 

@@ -57,11 +57,24 @@ def plot_png(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def result(policy_15: Path, plot_png: Path) -> dict[str, Any]:
     printed, progress = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(printed), contextlib.redirect_stderr(progress):
-        code = cli.main(["bench", "--quick", "--json", "--policy", str(policy_15), "--plot", str(plot_png)])
+        code = cli.main(
+            ["bench", "--quick", "--json", "--policy", str(policy_15), "--plot", str(plot_png)]
+            + ["--realtime-priority", str(REALTIME_PRIORITY)]
+        )
     assert code == 0
     assert "[bench 1/" in progress.getvalue()  # progress goes to stderr, the JSON alone to stdout
     assert "timelines plotted to" in progress.getvalue()
     return json.loads(printed.getvalue())
+
+
+REALTIME_PRIORITY = 10
+
+
+def granted_or_refused(scheduling: str) -> bool:
+    """What `flightstack.loop.realtime(REALTIME_PRIORITY)` reports: granted, or refused with the reason."""
+    return scheduling == f"SCHED_FIFO {REALTIME_PRIORITY}" or scheduling.startswith(
+        f"normal (SCHED_FIFO {REALTIME_PRIORITY} refused"
+    )
 
 
 def check_percentiles(stats: dict[str, Any], what: str) -> None:
@@ -76,6 +89,7 @@ def test_header_and_machine(result, policy_15):
     assert result["quick"] is True and result["seconds_per_config"] > 0
     assert result["rate_hz"] == 50.0
     assert result["policy"] == str(policy_15)
+    assert result["realtime_priority"] == REALTIME_PRIORITY
     machine = result["machine"]
     assert machine["cpu_count"] >= 1 and machine["python"].startswith("3.")
     assert machine["zenoh"][0].isdigit() and machine["onnxruntime"][0].isdigit()
@@ -101,6 +115,7 @@ def test_compute_rows(result):
 def test_scheduler_floor(result):
     floor = result["scheduler_floor"]
     assert floor["loops"] == JITTER_DRONES
+    assert granted_or_refused(floor["scheduling"])
     lateness = floor["lateness"]
     assert lateness["count"] > 0 and 0 <= lateness["p50_ms"] <= lateness["p99_ms"] <= lateness["max_ms"]
 
@@ -110,7 +125,8 @@ def test_swarm_rows(result):
     assert list(rows) == list(SWARM_PLAN)
     assert set(SWARM_PLAN) >= {
         (JITTER_DRONES, "independent", "full", 1),
-        (JITTER_DRONES, "aligned", "full", JITTER_DRONES),  # one process per drone
+        (JITTER_DRONES, "independent", "full", JITTER_DRONES),  # one process per drone, as drones fly
+        (JITTER_DRONES, "aligned", "full", JITTER_DRONES),
         (16, "aligned", "link", 16),
         (16, "aligned", "full", 16),
     }
@@ -126,6 +142,8 @@ def test_swarm_rows(result):
         jitter = row["jitter"]
         assert 0 <= jitter["p50_ms"] <= jitter["p99_ms"] <= jitter["max_ms"], key
         check_percentiles(row["tick_compute"], f"{key} compute")
+        # every process of the row reported what its loops ran at
+        assert row["scheduling"] and all(granted_or_refused(s) for s in row["scheduling"]), key
     for key, row in rows.items():
         assert row["loop"] == ("flightstack.loop.DroneLoop" if key[2] == "full" else "flightstack.bench.link_drone")
         assert (row["use_offset_ms"] > 0) is (key[1] == "aligned")
@@ -144,6 +162,7 @@ def test_targets_compare_the_right_numbers(result):
         ("age_p99_16_drones", swarm[(16, "aligned", "link", 16)]["age"]["p99_ms"]),
         ("age_p99_16_drones", swarm[(16, "aligned", "full", 16)]["age"]["p99_ms"]),
         ("jitter_p99_6_loops", swarm[(JITTER_DRONES, "independent", "full", 1)]["jitter"]["p99_ms"]),
+        ("jitter_p99_6_loops", swarm[(JITTER_DRONES, "independent", "full", JITTER_DRONES)]["jitter"]["p99_ms"]),
         ("jitter_p99_6_loops", swarm[(JITTER_DRONES, "aligned", "full", JITTER_DRONES)]["jitter"]["p99_ms"]),
     ]
     rows = result["targets"]
@@ -155,7 +174,7 @@ def test_targets_compare_the_right_numbers(result):
     assert "note" not in rows[0]  # a 15-slot policy: the full 15-neighbour case
     for row in rows[5:]:
         assert row["scheduler_floor_p99_ms"] == result["scheduler_floor"]["lateness"]["p99_ms"]
-    assert "one process per drone" in rows[4]["what"] and "one process per drone" in rows[6]["what"]
+    assert all("one process per drone" in rows[i]["what"] for i in (4, 6, 7))
 
 
 def test_host_pauses_and_the_numbers_outside_them(result):
@@ -192,6 +211,7 @@ def test_the_plot_has_one_panel_per_timeline(result, plot_png):
 def test_human_table(result):
     text = table(result)
     assert "15 neighbours" in text and "16 aligned link x1" in text and "16 aligned full x16" in text
+    assert f"loops scheduled {result['scheduler_floor']['scheduling']}" in text
     assert text.count(" met") + text.count("NOT met") >= len(result["targets"])
     assert "host pauses (" in text and text.count("outside host pauses") == len(result["targets"])
 

@@ -9,6 +9,9 @@ real Zenoh is in test_closed_loop.py.
 from __future__ import annotations
 
 import asyncio
+import os
+import subprocess
+import sys
 import time
 from dataclasses import replace
 
@@ -25,6 +28,7 @@ from flightstack.loop import (
     LoopStats,
     MissionConfig,
     await_tick_states,
+    realtime,
     settle_heap,
 )
 from flightstack.peer import PeerState, awaited_peers
@@ -567,3 +571,40 @@ def test_a_plain_wait_never_blocks_and_a_passed_deadline_still_yields(monkeypatc
         return ran
 
     assert asyncio.run(passed_deadline()) == ["other", "waiter"]  # a late tick lets the others run first
+
+
+# ---------------------------------------------------------------------------------------------- real time
+
+
+def test_realtime_runs_the_thread_at_the_priority_inside_the_block_only() -> None:
+    before = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    with realtime(None) as scheduling:
+        assert scheduling == "normal" and os.sched_getscheduler(0) == before[0]
+    with realtime(10) as scheduling:
+        inside = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
+    if scheduling == "SCHED_FIFO 10":
+        assert inside == (os.SCHED_FIFO, 10)
+    else:  # a system that refuses real-time scheduling: the block ran at the old priority and said why
+        assert scheduling.startswith("normal (SCHED_FIFO 10 refused") and inside == before
+
+
+@pytest.mark.parametrize("bad", [0, 99, -3, 2.5, True, "50"])
+def test_realtime_refuses_a_priority_outside_its_range_by_name(bad) -> None:
+    with pytest.raises(ValueError, match=r"realtime_priority: must be an integer in \[1, 98\]"), realtime(bad):
+        pass
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="dropping to an unprivileged user needs root")
+def test_realtime_refused_says_so_and_the_block_still_runs() -> None:
+    # A real refusal: the child gives up root (and with it CAP_SYS_NICE) before asking (after its imports:
+    # the interpreter's files need not be readable by the unprivileged user).
+    code = (
+        "import os\n"
+        "from flightstack.loop import realtime\n"
+        "os.setgid(65534); os.setuid(65534)\n"
+        "with realtime(10) as s: print(s, os.sched_getscheduler(0) == os.SCHED_OTHER)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "normal (SCHED_FIFO 10 refused: Operation not permitted) True"
