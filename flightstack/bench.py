@@ -245,7 +245,8 @@ class OwnSensors:
 class SimulatedPeers:
     """Peer messages from the formation's other drones as a peer link would deliver them: each neighbour
     broadcasts its (noisy) estimate once per tick at its own phase, each message arrives after a random
-    transport delay or is lost."""
+    transport delay or is lost, and a tick reads the newest state of each peer (`PeerLink` keeps one per
+    peer and drops one older than it holds), as `DroneLoop` does."""
 
     def __init__(self, formation: Formation, ids: Sequence[int], profile: VehicleProfile, rng: np.random.Generator):
         self.formation, self.ids, self.rng = formation, list(ids), rng
@@ -253,9 +254,10 @@ class SimulatedPeers:
         self.phase_s = rng.uniform(0.0, 1.0 / RATE_HZ, len(self.ids))
         self._next_k = 0
         self._pending: list[tuple[float, PeerMessage]] = []
+        self._read_seq: dict[int, int] = {}
 
     def arrived(self, t: float) -> list[PeerMessage]:
-        """Messages that have arrived by t, in arrival order."""
+        """The newest state of each peer that has arrived by t since the last read, in arrival order."""
         period = 1.0 / RATE_HZ
         ids = np.asarray(self.ids)
         while self._next_k * period <= t:
@@ -272,7 +274,12 @@ class SimulatedPeers:
         self._pending.sort(key=lambda p: p[0])
         count = next((i for i, (arrival, _) in enumerate(self._pending) if arrival > t), len(self._pending))
         ready, self._pending = self._pending[:count], self._pending[count:]
-        return [message for _, message in ready]
+        newest = {}
+        for _, message in ready:
+            if message.seq > self._read_seq.get(message.peer_id, -1):
+                newest[message.peer_id] = message
+                self._read_seq[message.peer_id] = message.seq
+        return [message for _, message in ready if newest.get(message.peer_id) is message]
 
 
 class DroneTick:
