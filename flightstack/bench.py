@@ -167,6 +167,8 @@ class Formation:
 
     def state(self, t: float | np.ndarray, index: int | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position, velocity and acceleration (..., 3) of drone(s) `index` at time(s) t (broadcast)."""
+        if isinstance(t, float | int) and isinstance(index, int | np.integer):
+            return self._state_of_one(float(t), int(index))
         t, index = np.broadcast_arrays(np.asarray(t, dtype=float), np.asarray(index))
         big, w = self.centre_radius_m, self.centre_rate
         r, v = FORMATION_RADIUS_M, self.ring_rate
@@ -176,6 +178,22 @@ class Formation:
         vel = np.stack([-big * w * sc - r * v * sr, big * w * cc + r * v * cr, 0.05 * np.cos(z_phase)], axis=-1)
         acc = np.stack(
             [-big * w * w * cc - r * v * v * cr, -big * w * w * sc - r * v * v * sr, -0.025 * np.sin(z_phase)], axis=-1
+        )
+        return pos, vel, acc
+
+    def _state_of_one(self, t: float, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`state` of one drone at one time on Python floats: a bench vehicle's telemetry is read inside the
+        loop's tick, and a real link's telemetry is a snapshot that costs microseconds, not the 30 us of
+        numpy's broadcasting (equal to the array path to the last bits of the trigonometry)."""
+        big, w = self.centre_radius_m, self.centre_rate
+        r, v = FORMATION_RADIUS_M, self.ring_rate
+        slot = float(self.slot_rad[index])
+        centre, ring, z_phase = w * t, v * t + slot, 0.5 * t + slot
+        cc, sc, cr, sr = math.cos(centre), math.sin(centre), math.cos(ring), math.sin(ring)
+        pos = np.array([big * cc + r * cr, big * sc + r * sr, 1.0 + 0.1 * math.sin(z_phase)])
+        vel = np.array([-big * w * sc - r * v * sr, big * w * cc + r * v * cr, 0.05 * math.cos(z_phase)])
+        acc = np.array(
+            [-big * w * w * cc - r * v * v * cr, -big * w * w * sc - r * v * v * sr, -0.025 * math.sin(z_phase)]
         )
         return pos, vel, acc
 

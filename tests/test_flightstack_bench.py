@@ -236,3 +236,17 @@ def test_foreign_policy_is_refused(tmp_path, capsys):
     bogus.write_bytes(b"not an onnx model")
     assert cli.main(["bench", "--quick", "--policy", str(bogus)]) == 2
     assert "policy refused" in capsys.readouterr().err
+
+
+def test_one_drones_formation_state_equals_the_array_path():
+    from flightstack.bench import Formation
+
+    formation = Formation(16)
+    rng = np.random.default_rng(3)
+    times, drones = rng.uniform(0.0, 120.0, 200), rng.integers(0, 16, 200)
+    batched = formation.state(times, drones)
+    for k, (t, i) in enumerate(zip(times.tolist(), drones, strict=True)):
+        one = formation.state(t, i)  # Python float and numpy integer: the scalar path
+        for a, b in zip(one, batched, strict=True):
+            np.testing.assert_allclose(a, b[k], rtol=0, atol=1e-12)
+            assert a.shape == (3,)
