@@ -25,7 +25,9 @@ Scheduling: tick k is due at start_s + k / rate_hz on the loop's clock (absolute
 each tick records its lateness (wake-up time minus deadline) and its compute time (wall clock, without the
 waits inside the tick), and a tick that falls a whole period behind skips to the next deadline in the
 future, counting the missed ones. The peer link must stamp arrivals with the loop's clock
-(`PeerLink(clock=clock.now)`).
+(`PeerLink(clock=clock.now)`). The wait for a deadline is precise (`Clock.sleep_until(t, precise=True)`:
+asyncio alone wakes up to a millisecond late), and a runner may put the loop's thread at a real-time
+priority for the flight (`realtime`, `OnboardConfig.realtime_priority`).
 
 Aligned ticks (`LoopConfig.tick_grid`): tick deadlines lie on the grid k / rate_hz of the clock's own epoch,
 so every drone on a common clock (the same host's monotonic clock, or synchronised clocks) ticks at the
@@ -238,9 +240,10 @@ def realtime(priority: int | None) -> Iterator[str]:
     at ("SCHED_FIFO 50", or "normal" with the reason when None was asked for or the system refuses).
 
     A control loop on a companion computer runs at a real-time priority so that it wakes when its deadline
-    comes instead of when the normal scheduler gets to it: on the development VM six one-drone processes
-    woke within 1.2 ms p99 at normal priority and 0.56 ms at SCHED_FIFO 50 (outside the host's own pauses,
-    `flightstack bench`). Only this thread changes: threads it starts inside the block inherit the policy,
+    comes instead of when the normal scheduler gets to it: on the 2-CPU development VM, six one-drone
+    processes on one tick grid (all waking at once) woke within 1.5-3.0 ms p99 at normal priority and
+    0.96-1.7 ms at SCHED_FIFO 50 (three interleaved rounds, outside the host's own pauses); with
+    independent phases 0.18-0.26 and 0.16-0.20 ms. Only this thread changes: threads it starts inside the block inherit the policy,
     the Zenoh and MAVSDK threads opened before it keep theirs. A loop that sleeps between ticks takes the
     CPU only for its ticks, and Linux keeps 5 % of every second for normal tasks
     (/proc/sys/kernel/sched_rt_runtime_us) whatever the real-time ones do. Refusal (no CAP_SYS_NICE and no
