@@ -243,9 +243,9 @@ def realtime(priority: int | None) -> Iterator[str]:
     comes instead of when the normal scheduler gets to it: on the 2-CPU development VM, six one-drone
     processes on one tick grid (all waking at once) woke within 1.5-3.0 ms p99 at normal priority and
     0.96-1.7 ms at SCHED_FIFO 50 (three interleaved rounds, outside the host's own pauses); with
-    independent phases 0.18-0.26 and 0.16-0.20 ms. Only this thread changes: threads it starts inside the block inherit the policy,
-    the Zenoh and MAVSDK threads opened before it keep theirs. A loop that sleeps between ticks takes the
-    CPU only for its ticks, and Linux keeps 5 % of every second for normal tasks
+    independent phases 0.18-0.26 and 0.16-0.20 ms. Only this thread changes: threads it starts inside the
+    block inherit the policy, the Zenoh and MAVSDK threads opened before it keep theirs. A loop that sleeps
+    between ticks takes the CPU only for its ticks, and Linux keeps 5 % of every second for normal tasks
     (/proc/sys/kernel/sched_rt_runtime_us) whatever the real-time ones do. Refusal (no CAP_SYS_NICE and no
     rtprio limit, or not Linux) is not an error: the loop flies at normal priority and says so."""
     check_realtime_priority(priority)
