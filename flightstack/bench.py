@@ -94,9 +94,12 @@ NEIGHBOUR_COUNTS = (5, 15)
 JITTER_DRONES = 6
 SCHEDULES = ("independent", "aligned")
 TICKS = ("full", "link")
-ALIGNED_USE_OFFSET_S = 0.005
-"""Aligned schedule: how long after the common tick start a drone uses its neighbours' states. Assumption:
-room for every drone's estimator and publish (well under 1 ms each) and the loopback transport."""
+ALIGNED_USE_OFFSET_S = 0.012
+"""Aligned schedule: how long after the common tick start a drone uses its neighbours' states at the latest
+(it reads them as soon as every live neighbour's state of the tick is in, woken by the peer link). Sized
+for the largest swarm measured: 16 drones exchange 240 messages a tick, and on the 2-CPU development VM
+delivering them took 4-5 ms at the median and 7-7.5 ms at p99 (at 5 ms more than half the states were
+used a tick old); 12 ms leaves room for that and the drones' estimators, inside the 20 ms period."""
 DEFAULT_POLICY = SHIPPED_POLICY
 QUICK_SECONDS = 1.0
 FULL_SECONDS = 10.0

@@ -64,7 +64,7 @@ from .leadership import NO_LEADER, LeaderMonitor, elect_leader
 from .observation import ObservationInputs, ObservationSpec, build_own_observation
 from .peer import PeerLink, PeerMessageError, PeerState
 from .safety import Command, SafetyDecision, SafetyMonitor, SafetyState
-from .vehicle import HOVER, LAND, Clock, Setpoint, VehicleError, VehicleLink
+from .vehicle import HOVER, LAND, Clock, Setpoint, VehicleError, VehicleLink, WallClock
 
 HEALTH_OF_STATE = {
     SafetyState.NOMINAL: "ok",
@@ -270,9 +270,14 @@ def realtime(priority: int | None) -> Iterator[str]:
 async def await_tick_states(peers, clock, deadline_s: float, period_s: float, read_offset_s: float) -> None:
     """Aligned ticks: wait until every live neighbour still publishing has sent its state of the tick at
     `deadline_s`, at most until `read_offset_s` after it (a neighbour silent for two periods is not
-    awaited). `peers` has `awaited_peers` (PeerLink), `clock` has `now` and `sleep_until`."""
+    awaited). `peers` has `awaited_peers` (PeerLink), `clock` has `now` and `sleep_until`. A PeerLink on
+    the wall clock wakes the wait itself when the last awaited state arrives (`PeerLink.wait_tick_states`);
+    other peers (a lockstep test's) are polled every PEER_POLL_S on `clock`."""
     latest_s = deadline_s + read_offset_s
     tick_s, silent_s = deadline_s - _EPS_S, deadline_s - 2.0 * period_s
+    if isinstance(clock, WallClock) and hasattr(peers, "wait_tick_states"):
+        await peers.wait_tick_states(tick_s, silent_s, latest_s)
+        return
     while peers.awaited_peers(tick_s, silent_s):
         now = clock.now()
         if now >= latest_s:

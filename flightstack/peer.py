@@ -23,6 +23,8 @@ read snapshots under the same lock.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
 import math
 import re
@@ -315,6 +317,11 @@ def _bounded(call: Callable[[], _T], timeout_s: float, what: str) -> _T:
     return value
 
 
+def _finish(future: asyncio.Future) -> None:
+    if not future.done():
+        future.set_result(None)
+
+
 def awaited_peers(
     latest: dict[int, tuple[PeerState, float]], alive: Iterable[int], tick_s: float, silent_before_s: float
 ) -> list[int]:
@@ -362,6 +369,7 @@ class PeerLink:
         self._received = 0
         self._estop = threading.Event()
         self._estop_reason = ""
+        self._tick_waiter: tuple[float, float, asyncio.AbstractEventLoop, asyncio.Future] | None = None
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
         self._publisher: zenoh.Publisher | None = None
@@ -428,6 +436,33 @@ class PeerLink:
         """`awaited_peers` of this link's latest states and liveliness."""
         with self._lock:
             return awaited_peers(self._latest, self._alive, tick_s, silent_before_s)
+
+    async def wait_tick_states(self, tick_s: float, silent_before_s: float, until_s: float) -> None:
+        """Aligned ticks: return once `awaited_peers(tick_s, silent_before_s)` is empty, or at until_s on
+        this link's clock. Woken by the callback that stores the last awaited state (or sees the last
+        awaited peer leave), so the read follows that state's arrival at once, with no polling; one wait
+        at a time per link."""
+        loop = asyncio.get_running_loop()
+        done = loop.create_future()
+        with self._lock:
+            if not awaited_peers(self._latest, self._alive, tick_s, silent_before_s):
+                return
+            if self._tick_waiter is not None:
+                raise RuntimeError("another wait_tick_states is already waiting on this link")
+            self._tick_waiter = (tick_s, silent_before_s, loop, done)
+        try:
+            await asyncio.wait((done,), timeout=max(until_s - self._clock(), 0.0))
+        finally:
+            with self._lock:
+                self._tick_waiter = None
+
+    def _wake_tick_waiter(self) -> None:
+        """Under the lock, after a state or a liveliness change: wake the tick's wait once nothing is awaited."""
+        waiter = self._tick_waiter
+        if waiter is not None and not awaited_peers(self._latest, self._alive, waiter[0], waiter[1]):
+            self._tick_waiter = None
+            with contextlib.suppress(RuntimeError):  # the event loop closed meanwhile: nobody waits any more
+                waiter[2].call_soon_threadsafe(_finish, waiter[3])
 
     def alive_peers(self) -> frozenset[int]:
         """Peers whose liveliness token is present (this drone excluded)."""
@@ -522,6 +557,7 @@ class PeerLink:
                 self._last_seq[state.drone_id] = state.seq
                 self._latest[state.drone_id] = (state, received_s)
                 self._received += 1
+                self._wake_tick_waiter()
         except Exception as exc:  # a callback must never raise into Zenoh
             self._drop(DropReason.INTERNAL, repr(exc))
 
@@ -536,6 +572,7 @@ class PeerLink:
                 else:
                     self._alive.discard(drone_id)
                     self._last_seq.pop(drone_id, None)
+                self._wake_tick_waiter()
         except Exception as exc:
             self._drop(DropReason.INTERNAL, repr(exc))
 

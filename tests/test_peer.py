@@ -5,6 +5,7 @@ Every wait polls with a deadline; ports are chosen free at run time.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
 import os
@@ -464,3 +465,52 @@ def test_close_is_bounded_and_idempotent(ports):
 def test_struct_layout_is_the_documented_one():
     assert BODY.format == "<iqd3d3dBB" and BODY.size == 70
     assert struct.calcsize(BODY.format) + len(HEADER) == MESSAGE_SIZE
+
+
+# ---------------------------------------------------------------- the aligned tick's wait
+
+
+def test_a_tick_wait_ends_when_the_last_awaited_state_arrives_or_at_its_bound(pair):
+    first, second = pair
+    second.publish(sample_state(seq=1, stamp_s=10.0))  # drone 2's state of the previous tick
+    wait_for(lambda: 2 in first.peers())
+    tick_s, silent_s = 10.02, 9.98
+    assert first.awaited_peers(tick_s, silent_s) == [2]
+
+    async def scenario() -> tuple[float, float, float]:
+        started = time.monotonic()
+        await first.wait_tick_states(tick_s, silent_s, time.monotonic() + 0.3)  # nothing comes: the bound
+        bounded = time.monotonic() - started
+        waiting = asyncio.create_task(first.wait_tick_states(tick_s, silent_s, time.monotonic() + 5.0))
+        await asyncio.sleep(0.05)
+        with pytest.raises(RuntimeError, match="already waiting"):
+            await first.wait_tick_states(tick_s, silent_s, time.monotonic() + 5.0)
+        sent = time.monotonic()
+        second.publish(sample_state(seq=2, stamp_s=tick_s))  # this tick's state: the wait ends at its arrival
+        await waiting
+        woken = time.monotonic() - sent
+        started = time.monotonic()
+        await first.wait_tick_states(tick_s, silent_s, time.monotonic() + 5.0)  # nothing awaited: at once
+        return bounded, woken, time.monotonic() - started
+
+    bounded, woken, immediate = asyncio.run(scenario())
+    assert 0.3 <= bounded < 1.0
+    assert woken < 1.0 and immediate < 0.05  # far inside the 5 s bounds: woken, not timed out
+    assert first.awaited_peers(tick_s, silent_s) == []
+
+
+def test_a_tick_wait_ends_when_the_awaited_peer_leaves(pair):
+    first, second = pair
+    second.publish(sample_state(seq=1, stamp_s=10.0))
+    wait_for(lambda: 2 in first.peers())
+
+    async def scenario() -> float:
+        waiting = asyncio.create_task(first.wait_tick_states(10.02, 9.98, time.monotonic() + 5.0))
+        await asyncio.sleep(0.05)
+        closed = time.monotonic()
+        await asyncio.to_thread(second.close)  # its liveliness token goes: nobody is awaited any more
+        await waiting
+        return time.monotonic() - closed
+
+    assert asyncio.run(scenario()) < 2.0
+    assert 2 not in first.alive_peers()
