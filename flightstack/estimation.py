@@ -738,7 +738,7 @@ class NeighbourTracks:
 
     def snapshot(self, now_s: float) -> tuple[tuple[Hashable, ...], np.ndarray, np.ndarray, np.ndarray]:
         """(ids, positions (M, 3), velocities (M, 3), ages_s (M,)) of the live tracks at now_s: `predict_all`
-        without the covariances, which a control tick does not read (a third of the cost)."""
+        without the covariances, which a control tick does not read (under half the cost)."""
         tracks = self._live(now_s)
         if not tracks:
             return (), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
