@@ -18,7 +18,9 @@ last message (`PeerLink.fresh_peers`), which also catches a peer whose session l
 
 Threads: Zenoh runs the subscriber callbacks on its own threads. They decode, then hold one lock only to
 store the result or count a drop, never block on anything else and never raise. The `PeerLink` methods
-read snapshots under the same lock.
+read snapshots under the same lock. An aligned tick waiting for its neighbours' states
+(`wait_tick_states`) is woken from the callback that completes them, through its event loop's
+`call_soon_threadsafe`, so the tick reads them the moment the last one is stored.
 """
 
 from __future__ import annotations
