@@ -504,17 +504,12 @@ class LoopRecord:
         return fresh
 
 
-async def _sleep_until(deadline_s: float) -> None:
-    """Sleep until tick deadline deadline_s as `DroneLoop` does (`WallClock.sleep_until(..., precise=True)`)."""
-    await sleep_until_monotonic(deadline_s, precise=True)
-
-
 async def _next_tick(base_s: float, k: int, period_s: float) -> tuple[int, float, float, int]:
     """Sleep until tick k's deadline base_s + k period_s; (tick, its deadline, wake-up time, ticks skipped).
     A wake-up a whole period or more late skips to the newest due deadline, as `DroneLoop` does, so one
     stall makes one late tick (its lateness below a period) and a count of skipped ones, not a burst."""
     deadline = base_s + k * period_s
-    await _sleep_until(deadline)
+    await sleep_until_monotonic(deadline, precise=True)  # as DroneLoop waits for its deadlines
     woke = time.monotonic()
     skipped = int((woke - deadline) // period_s)
     if skipped:
