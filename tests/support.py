@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import asyncio
 import time
+from pathlib import Path
 
 from flightstack.ports import free_ports
+
+REPO = Path(__file__).resolve().parents[1]
+"""The repository's root folder."""
 
 
 def free_udp_ports(count: int) -> list[int]:

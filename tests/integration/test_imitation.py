@@ -22,7 +22,7 @@ from sim_bullet.imitation import PretrainConfig, TeacherPull, fit_action_mean, f
 from sim_bullet.scenario import load_scenario
 from sim_bullet.train import load_train_config, train
 from sim_bullet.vec_env import SwarmVecEnv
-from tests.test_train import ROLLOUT, read_lines, scalar_tags, tiny_config, tiny_scenario, write_yaml
+from tests.integration.test_train import ROLLOUT, read_lines, scalar_tags, tiny_config, tiny_scenario, write_yaml
 
 
 def held_out(scenario, seed: int) -> tuple[np.ndarray, np.ndarray]:

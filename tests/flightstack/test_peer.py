@@ -16,7 +16,6 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -45,6 +44,7 @@ from flightstack.peer import (
     state_selector,
     zenoh_config,
 )
+from tests.support import REPO
 
 SWARM = "test"
 WAIT_S = 3.0
@@ -436,7 +436,7 @@ def test_a_frozen_peer_is_dropped_after_the_lease(pair, ports):
     """SIGSTOP keeps the peer's TCP link open but silent, as a hung or crashed-in-place drone would: only
     the lease (and the staleness timer) can tell it has gone."""
     first, _ = pair
-    repo = Path(__file__).resolve().parents[1]
+    repo = REPO
     env = {**os.environ, "PYTHONPATH": str(repo)}
     peer = subprocess.Popen([sys.executable, "-c", FROZEN_PEER, endpoint(ports[0]), str(LEASE_MS)], cwd=repo, env=env)
     try:

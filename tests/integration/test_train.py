@@ -27,6 +27,7 @@ from sim_bullet.env import SwarmEnvCore
 from sim_bullet.policy_net import DeepSetExtractor
 from sim_bullet.scenario import scenario_path
 from sim_bullet.train import config_hash, load_train_config, train, training_phases
+from tests.support import REPO
 
 N_STEPS = 64
 AREAS, DRONES = 2, 3
@@ -242,7 +243,7 @@ def test_promotion_in_the_middle_of_a_rollout_keeps_training(tmp_path: Path) -> 
 
 
 def test_the_shipped_config_walks_the_default_curriculum() -> None:
-    path = Path(__file__).parents[1] / "sim_bullet" / "configs" / "ppo_curriculum.yaml"
+    path = REPO / "sim_bullet" / "configs" / "ppo_curriculum.yaml"
     config = load_train_config(path)
     assert config.curriculum == "default" and config.scenario is None
     names = [p.name for p in training_phases(config)]

@@ -11,8 +11,9 @@ from types import SimpleNamespace
 import numpy as np
 
 from sim_bullet.scenario import load_scenario
+from tests.support import REPO
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+sys.path.insert(0, str(REPO / "tools"))
 import experiments
 
 
