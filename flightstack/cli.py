@@ -148,7 +148,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from sim_bullet.cli import _overrides
 
-    from .demo import DemoOptions, run_demo
+    from .ground.demo import DemoOptions, run_demo
 
     options = DemoOptions(
         out=Path(args.out),

@@ -17,7 +17,7 @@ import pytest
 
 pytest.importorskip("mavsdk.asyncio")
 
-from flightstack.demo import DemoOptions, make_plan
+from flightstack.ground.demo import DemoOptions, make_plan
 from flightstack.onboard import OnboardConfig
 
 SHORT_LIMIT_S = 90.0
@@ -96,7 +96,7 @@ def test_each_drone_config_reads_back_exactly(tmp_path):
 
 
 def test_the_full_demo_flies_the_shipped_policy_and_the_short_form_the_baseline(tmp_path):
-    from flightstack.demo import DEMO_POLICY
+    from flightstack.ground.demo import DEMO_POLICY
     from flightstack.policy_runtime import OnnxPolicy
     from sim_bullet.env import SwarmEnvCore
 

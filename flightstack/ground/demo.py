@@ -46,12 +46,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .baseline import FLOCKING_VARIANTS
-from .config import ConfigError
-from .onboard import OnboardConfig
-from .peer import go_key, progress_selector, ready_selector, stop_key
-from .policy_runtime import SHIPPED_POLICY
-from .ports import free_ports, free_udp_range
+from ..baseline import FLOCKING_VARIANTS
+from ..config import ConfigError
+from ..onboard import OnboardConfig
+from ..peer import go_key, progress_selector, ready_selector, stop_key
+from ..policy_runtime import SHIPPED_POLICY
+from ..ports import free_ports, free_udp_range
 
 DEMO_SCENARIO = "demo"
 DEFAULT_OUT = "runs/demo"
@@ -300,7 +300,7 @@ class GroundStation:
     def __init__(self, endpoint: str) -> None:
         import zenoh
 
-        from .peer import zenoh_config
+        from ..peer import zenoh_config
 
         self._lock = threading.Lock()
         self.ready: set[int] = set()
@@ -609,7 +609,7 @@ def _read_json(path: Path) -> dict | None:
 
 def _drone_log(path: Path) -> dict[str, Any]:
     """Ticks (t, x, y, role, leader, safety state) and events of one drone's flight log; empty if unreadable."""
-    from .flightlog import FlightLogError, read_log
+    from ..flightlog import FlightLogError, read_log
 
     try:
         contents = read_log(path)
