@@ -9,8 +9,7 @@ import time
 from pathlib import Path
 
 from flightstack.config import ConfigError, run_cli
-
-from .scenario import load_scenario, shipped_scenarios
+from flightstack.scenario import load_scenario, shipped_scenarios
 
 
 def _overrides(pairs: list[str]) -> dict:

@@ -12,8 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from flightstack.config import ConfigError, Section, load_yaml_mapping
-
-from .scenario import Scenario, load_scenario
+from flightstack.scenario import Scenario, load_scenario
 
 # Metrics where lower is better: their thresholds are upper bounds.
 LOWER_IS_BETTER = (

@@ -23,12 +23,12 @@ from flightstack.action import ActionSpec, action_to_velocity
 from flightstack.guidance import GuidanceConfig, WaypointGuidance
 from flightstack.leadership import LeaderMonitor, elect_leader
 from flightstack.observation import ObservationInputs, ObservationSpec, build_observations
+from flightstack.scenario import Scenario
 from flightstack.swarm import SwarmMembership
 from flightstack.zones import ZoneRadii
 
 from .metrics import EpisodeTracker
 from .rewards import REWARD_COMPONENTS, compute_rewards
-from .scenario import Scenario
 from .sim import SwarmSim
 
 FOLLOWER, LEADER = 0, 1

@@ -18,10 +18,10 @@ import numpy as np
 
 from flightstack.baseline import FLOCKING_VARIANTS, FlockingBaseline, FlockingGains
 from flightstack.config import ConfigError
+from flightstack.scenario import Scenario, load_scenario
 
 from .env import LEADER, SwarmEnvCore
 from .render import render_gif, render_trajectories_png
-from .scenario import Scenario, load_scenario
 from .sim import FlightRecorder
 
 Policy = Callable[[np.ndarray], np.ndarray]

@@ -17,10 +17,10 @@ import yaml
 
 from flightstack.config import ConfigError
 from flightstack.guidance import GuidanceConfig, WaypointGuidance
+from flightstack.scenario import Scenario, scenario_to_dict
 
 from .geometry import FlightRecord
 from .render import render_gif, render_trajectories_png
-from .scenario import Scenario, scenario_to_dict
 from .sim import FlightRecorder, SwarmSim
 from .world import KIND_NAMES
 

@@ -25,10 +25,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightstack.baseline import FLOCKING_VARIANTS
+from flightstack.scenario import Scenario
 
 from .env import FOLLOWER, SwarmEnvCore
 from .eval import baseline_policy
-from .scenario import Scenario
 
 VALUE_PARAMETERS = ("mlp_extractor.value_net", "value_net")  # SB3 ActorCriticPolicy's critic-only parts
 # Teachers by name: the flocking baseline's gain sets (`flightstack.baseline.FLOCKING_VARIANTS`).

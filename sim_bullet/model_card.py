@@ -15,8 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from flightstack.scenario import load_scenario
+
 from .eval import EVAL_SEED, policy_factory, run_episodes, summarise
-from .scenario import load_scenario
 
 CURVES = (
     ("rollout/ep_rew_mean", "cumulative reward per episode"),

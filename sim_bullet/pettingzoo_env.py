@@ -15,8 +15,9 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from flightstack.scenario import Scenario
+
 from .env import SwarmEnvCore
-from .scenario import Scenario
 
 
 class SwarmParallelEnv(ParallelEnv):

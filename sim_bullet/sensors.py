@@ -19,8 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightstack.profile import VehicleProfile
-
-from .scenario import Sensors as SensorSwitches
+from flightstack.scenario import Sensors as SensorSwitches
 
 
 @dataclass

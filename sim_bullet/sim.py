@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from flightstack.profile import VehicleProfile, load_profile
+from flightstack.scenario import Scenario, load_scenario, with_overrides
 
 from .dynamics import AeroSwitches, DynamicsModel
 from .geometry import AreaLayout, FlightRecord
 from .raycast import add_drone_hits, ray_batch
-from .scenario import Scenario, load_scenario, with_overrides
 from .sensors import PoseFix, SensorSuite
 from .world import DRONE, GROUND, KIND_NAMES, NONE, World
 

@@ -43,10 +43,10 @@ from flightstack.loop import DroneLoop, LoopConfig, LoopStats, MissionConfig, Po
 from flightstack.peer import PeerLink, zenoh_config
 from flightstack.ports import free_ports
 from flightstack.safety import Geofence, SafetyConfig, SafetyMonitor
+from flightstack.scenario import Scenario, load_scenario, scenario_to_dict
 from flightstack.vehicle import Clock, Setpoint, SetpointKind, Telemetry, VehicleError, VehicleTimeout, WallClock
 
 from .env import SwarmEnvCore
-from .scenario import Scenario, load_scenario, scenario_to_dict
 
 LOCKSTEP, REALTIME = "lockstep", "realtime"
 POSITION_GAIN_PER_S = 1.0  # the backend's position hold: m/s of velocity per metre of error

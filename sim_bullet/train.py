@@ -23,11 +23,11 @@ import numpy as np
 import yaml
 
 from flightstack.config import ConfigError, Section, apply_overrides, load_yaml_mapping
+from flightstack.scenario import load_scenario
 
 from .curriculum import Phase, load_curriculum
 from .eval import run_episodes, summarise
 from .imitation import TEACHERS, PretrainConfig, TeacherPull, freeze_all_but_critic, pretrain
-from .scenario import load_scenario
 
 
 @dataclass(frozen=True)

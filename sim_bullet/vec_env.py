@@ -16,8 +16,9 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
+from flightstack.scenario import Scenario
+
 from .env import SwarmEnvCore
-from .scenario import Scenario
 
 
 def slot_indices(num_envs: int, indices) -> list[int]:

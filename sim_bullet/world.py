@@ -18,9 +18,9 @@ import numpy as np
 import pybullet as pb
 
 from flightstack.profile import VehicleProfile
+from flightstack.scenario import Scenario
 
 from .geometry import AreaLayout, Box, Cylinder, Shape
-from .scenario import Scenario
 
 # Collision and ray-hit codes, per drone per step.
 NONE, GROUND, OBSTACLE, BOUNDARY, DRONE = range(5)

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from flightstack import cli as flightstack_cli
+from flightstack.scenario import load_scenario, shipped_scenarios
 from sim_bullet import cli as sim_cli
-from sim_bullet.scenario import load_scenario, shipped_scenarios
 
 
 def test_scenarios_lists_every_shipped_scenario(capsys: pytest.CaptureFixture[str]) -> None:

@@ -50,7 +50,7 @@ EXPERIMENTS = {
 def run(experiment: str, minutes: float, out: Path) -> dict:
     import yaml
 
-    from sim_bullet.scenario import load_scenario, scenario_to_dict
+    from flightstack.scenario import load_scenario, scenario_to_dict
 
     results = {}
     for label, overrides in EXPERIMENTS[experiment].items():
@@ -109,10 +109,10 @@ def run_encoders(
     from gymnasium import spaces
     from stable_baselines3.common.policies import ActorCriticPolicy
 
+    from flightstack.scenario import load_scenario
     from sim_bullet.eval import run_episodes, summarise
     from sim_bullet.imitation import actor_parameters, fit_action_mean, mean_squared_error
     from sim_bullet.policy_net import policy_kwargs
-    from sim_bullet.scenario import load_scenario
     from sim_bullet.train import PolicyConfig
 
     torch.set_num_threads(1)

@@ -138,7 +138,7 @@ def make_plan(options: DemoOptions) -> DemoPlan:
     ports and write scenario.yaml and drone_<i>.json into the run directory."""
     import yaml
 
-    from sim_bullet.scenario import load_scenario, scenario_to_dict
+    from flightstack.scenario import load_scenario, scenario_to_dict
     from sim_bullet.sim_vehicles import REALTIME, SimWorld, loop_config, safety_config
 
     overrides = {**(SHORT_OVERRIDES if options.short else {}), **options.overrides}

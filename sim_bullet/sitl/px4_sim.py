@@ -45,9 +45,9 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from flightstack.profile import VehicleProfile
+from flightstack.scenario import Scenario, load_scenario, with_overrides
 
 from ..dynamics import ControllerState
-from ..scenario import Scenario, load_scenario, with_overrides
 from ..sim import SwarmSim, yaw_of
 from .frames import _matrix_from_xyzw, enu_to_ned, flu_to_frd, quat_enu_flu_to_ned_frd
 

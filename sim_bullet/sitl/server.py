@@ -31,7 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..scenario import Scenario, load_scenario, with_overrides
+from flightstack.scenario import Scenario, load_scenario, with_overrides
+
 from ..sim import FlightRecorder, SwarmSim, yaw_of
 from .battery import BatteryModel
 from .frames import GeoOrigin

@@ -13,9 +13,9 @@ from onnx import TensorProto, helper, numpy_helper
 from flightstack.action import ActionSpec
 from flightstack.observation import ObservationSpec
 from flightstack.policy_runtime import POLICY_FORMAT, OnnxPolicy, PolicyFileError
+from flightstack.scenario import load_scenario
 from sim_bullet import cli
 from sim_bullet.env import SwarmEnvCore
-from sim_bullet.scenario import load_scenario
 
 SPEC = ObservationSpec(neighbour_slots=5, rays=12)
 ACTION = ActionSpec()

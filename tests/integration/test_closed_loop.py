@@ -20,8 +20,8 @@ import json
 import pytest
 
 from flightstack.flightlog import read_log
+from flightstack.scenario import load_scenario
 from sim_bullet.eval import EVAL_SEED, policy_factory, run_episodes
-from sim_bullet.scenario import load_scenario
 from sim_bullet.sim_vehicles import fly_swarm
 
 CASES = {

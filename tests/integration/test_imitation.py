@@ -16,10 +16,10 @@ import torch
 from stable_baselines3 import PPO
 
 from flightstack.config import ConfigError
+from flightstack.scenario import load_scenario
 from sim_bullet.env import FOLLOWER, SwarmEnvCore
 from sim_bullet.eval import baseline_policy
 from sim_bullet.imitation import PretrainConfig, TeacherPull, fit_action_mean, freeze_all_but_critic, pretrain
-from sim_bullet.scenario import load_scenario
 from sim_bullet.train import load_train_config, train
 from sim_bullet.vec_env import SwarmVecEnv
 from tests.integration.test_train import ROLLOUT, read_lines, scalar_tags, tiny_config, tiny_scenario, write_yaml

@@ -21,11 +21,11 @@ import yaml
 from stable_baselines3 import PPO
 
 from flightstack.config import ConfigError
+from flightstack.scenario import scenario_path
 from sim_bullet import cli
 from sim_bullet.curriculum import load_curriculum
 from sim_bullet.env import SwarmEnvCore
 from sim_bullet.policy_net import DeepSetExtractor
-from sim_bullet.scenario import scenario_path
 from sim_bullet.train import config_hash, load_train_config, train, training_phases
 from tests.support import REPO
 

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from flightstack.scenario import load_scenario
 from sim_bullet.eval import EVAL_SEED, baseline_policy, run_episodes, summarise
-from sim_bullet.scenario import load_scenario
 
 
 def test_the_baseline_flies_formation_for_20_episodes_without_an_intra_swarm_collision() -> None:

@@ -10,10 +10,10 @@ import pytest
 import yaml
 
 from flightstack.config import ConfigError
+from flightstack.scenario import load_scenario
 from sim_bullet.curriculum import KNOWN_METRICS, LOWER_IS_BETTER, Phase, curriculum_path, load_curriculum
 from sim_bullet.env import SwarmEnvCore
 from sim_bullet.eval import flatten
-from sim_bullet.scenario import load_scenario
 
 
 def default_data() -> dict[str, Any]:

@@ -20,9 +20,9 @@ import sim_bullet
 from flightstack.action import velocity_to_action
 from flightstack.config import ConfigError
 from flightstack.observation import ObservationInputs, build_observations, decode
+from flightstack.scenario import load_scenario, scenario_path, shipped_scenarios, with_overrides
 from sim_bullet.env import FOLLOWER, LEADER, REWARD_COMPONENTS, SwarmEnvCore
 from sim_bullet.eval import baseline_policy
-from sim_bullet.scenario import load_scenario, scenario_path, shipped_scenarios, with_overrides
 
 EAST = np.array([1.0, 0.0, 0.0])
 

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from flightstack.scenario import load_scenario
 from sim_bullet import cli
 from sim_bullet.eval import EVAL_SEED, baseline_policy, evaluate, flatten, run_episodes, summarise
-from sim_bullet.scenario import load_scenario
 
 EPISODE_KEYS = {
     "formation_success",

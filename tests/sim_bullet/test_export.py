@@ -19,9 +19,9 @@ import yaml
 from stable_baselines3 import PPO
 
 from flightstack.policy_runtime import POLICY_FORMAT, OnnxPolicy
+from flightstack.scenario import load_scenario, scenario_path
 from sim_bullet import cli, export
 from sim_bullet.env import SwarmEnvCore
-from sim_bullet.scenario import load_scenario, scenario_path
 from sim_bullet.train import load_train_config, train
 
 QUICK_PARITY = 300  # recorded observations for the exports that do not test the parity count itself

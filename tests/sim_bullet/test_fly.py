@@ -17,10 +17,10 @@ import pytest
 from PIL import Image
 
 from flightstack.guidance import GuidanceConfig
+from flightstack.scenario import load_scenario, scenario_to_dict
 from sim_bullet.cli import main
 from sim_bullet.fly import departure_times, flight_metrics, fly, goal_slots
 from sim_bullet.geometry import AreaLayout, FlightRecord
-from sim_bullet.scenario import load_scenario, scenario_to_dict
 
 NARROW_GAP = "arena.alleys=[{center_m: [0.0, 0.0], gap_m: 0.12, length_m: 2.4}]"  # a drone is 0.13 m across
 

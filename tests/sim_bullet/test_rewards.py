@@ -10,16 +10,10 @@ import numpy as np
 import pytest
 
 from flightstack.config import ConfigError, Section
+from flightstack.reward_table import MUCH_LESS, RewardTable, RewardTableError, validate_priorities
 from flightstack.swarm import JoinEvents, SwarmMembership
 from flightstack.zones import ZoneRadii
-from sim_bullet.rewards import (
-    MUCH_LESS,
-    REWARD_COMPONENTS,
-    RewardTable,
-    RewardTableError,
-    compute_rewards,
-    validate_priorities,
-)
+from sim_bullet.rewards import REWARD_COMPONENTS, compute_rewards
 from sim_bullet.world import BOUNDARY, DRONE, GROUND, NONE, OBSTACLE
 
 RADII = ZoneRadii(too_close_m=0.15, good_inner_m=0.3, good_outer_m=0.6, sense_m=2.0)

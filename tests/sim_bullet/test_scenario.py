@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from flightstack.config import ConfigError
-from sim_bullet.scenario import load_scenario, scenario_path, shipped_scenarios
+from flightstack.scenario import load_scenario, scenario_path, shipped_scenarios
 from sim_bullet.sim import SwarmSim
 
 REMOVE = object()

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from flightstack.profile import VehicleProfile
-from sim_bullet.scenario import Sensors as SensorSwitches
+from flightstack.scenario import Sensors as SensorSwitches
 from sim_bullet.sensors import SensorSuite
 from sim_bullet.sim import SensorFrame, SwarmSim, yaw_of
 from sim_bullet.world import BOUNDARY

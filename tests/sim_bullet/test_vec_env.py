@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from flightstack.action import velocity_to_action
-from sim_bullet.scenario import scenario_path
+from flightstack.scenario import scenario_path
 from sim_bullet.vec_env import SwarmVecEnv
 
 SMALL = {"areas": 2, "swarm.drones": 3}  # 2 areas x 3 drones: 6 slots

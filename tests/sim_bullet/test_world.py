@@ -16,8 +16,8 @@ import pytest
 import yaml
 
 from flightstack.profile import VehicleProfile
+from flightstack.scenario import Scenario, load_scenario, scenario_path
 from sim_bullet.geometry import AreaLayout, Box, Cylinder, Shape
-from sim_bullet.scenario import Scenario, load_scenario, scenario_path
 from sim_bullet.sim import StepResult, SwarmSim
 from sim_bullet.world import (
     BOUNDARY,

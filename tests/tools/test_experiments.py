@@ -10,7 +10,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from sim_bullet.scenario import load_scenario
+from flightstack.scenario import load_scenario
 from tests.support import REPO
 
 sys.path.insert(0, str(REPO / "tools"))

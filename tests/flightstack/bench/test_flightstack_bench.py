@@ -25,8 +25,8 @@ from flightstack.bench import JITTER_DRONES, SWARM_PLAN, TARGETS_MS, table
 
 @pytest.fixture(scope="module")
 def policy_15(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from flightstack.scenario import scenario_path
     from sim_bullet.export import export
-    from sim_bullet.scenario import scenario_path
     from sim_bullet.train import load_train_config, train
 
     folder = tmp_path_factory.mktemp("bench-policy")

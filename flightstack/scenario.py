@@ -13,7 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from flightstack.config import ConfigError, Section, apply_overrides, check_vector, load_yaml_mapping
+from .config import ConfigError, Section, apply_overrides, check_vector, load_yaml_mapping
+from .reward_table import RewardTable
 
 COLLISION_KINDS = ("ground", "obstacle", "boundary", "drone")
 SLOT_POLICIES = ("random-slots", "zero-fill", "nearest-first")  # as flightstack.observation
@@ -167,7 +168,7 @@ class Scenario:
     action: ActionConfig
     leader: LeaderConfig
     events: Events
-    rewards: Any  # sim_bullet.rewards.RewardTable
+    rewards: RewardTable
     formation_window_s: float  # the last part of an episode over which formation success is judged
 
 
@@ -176,11 +177,11 @@ def scenario_path(name_or_path: str | Path) -> Path:
     text = str(name_or_path)
     if "/" in text or text.endswith((".yaml", ".yml")):
         return Path(text)
-    return Path(str(importlib.resources.files("sim_bullet") / "scenarios" / f"{text}.yaml"))
+    return Path(str(importlib.resources.files("flightstack") / "scenarios" / f"{text}.yaml"))
 
 
 def shipped_scenarios() -> list[str]:
-    folder = importlib.resources.files("sim_bullet") / "scenarios"
+    folder = importlib.resources.files("flightstack") / "scenarios"
     return sorted(p.name.removesuffix(".yaml") for p in folder.iterdir() if p.name.endswith(".yaml"))
 
 
@@ -234,7 +235,7 @@ def parse_scenario(data: dict[str, Any], source: str | Path) -> Scenario:
         action=_action(top.section("action", {})),
         leader=_leader(top.section("leader", {})),
         events=_events(top.section("events", {})),
-        rewards=_rewards(top.section("rewards", {})),
+        rewards=RewardTable.from_section(top.section("rewards", {})),
         formation_window_s=top.number("formation_window_s", 5.0, lo=0, lo_open=True),
     )
     top.finish()
@@ -420,12 +421,6 @@ def _events(s: Section) -> Events:
     events = Events(leader_failure_s=failure)
     s.finish()
     return events
-
-
-def _rewards(s: Section):
-    from .rewards import RewardTable  # late: rewards imports the world, which imports this module
-
-    return RewardTable.from_section(s)
 
 
 def _check_fits(scenario: Scenario, top: Section) -> None:
