@@ -53,6 +53,42 @@ class Arena:
 
 
 @dataclass(frozen=True)
+class Wall:
+    """An upright wall of an arena as its footprint: an axis-aligned rectangle, area-relative."""
+
+    center_m: tuple[float, float]
+    half_m: tuple[float, float]
+    role: str  # "boundary" or "alley"
+
+
+def arena_walls(arena: Arena) -> tuple[Wall, ...]:
+    """The arena's fixed walls (its boundary, if it has one, and every alley's), relative to the area's centre.
+    A wall of an alley with `block_sides` runs across the arena at the alley's entrance, leaving only the
+    alley open."""
+    sx, sy = arena.size_m
+    walls: list[Wall] = []
+    if arena.boundary:
+        t = arena.wall_thickness_m
+        for side in (-1, 1):
+            walls.append(Wall((side * (sx + t) / 2, 0.0), (t / 2, sy / 2 + t), "boundary"))
+        for side in (-1, 1):
+            walls.append(Wall((0.0, side * (sy + t) / 2), (sx / 2, t / 2), "boundary"))
+    for alley in arena.alleys:
+        cx, cy = alley.center_m
+        t = alley.wall_thickness_m
+        offset = alley.gap_m / 2 + t / 2
+        for side in (-1, 1):
+            walls.append(Wall((cx, cy + side * offset), (alley.length_m / 2, t / 2), "alley"))
+        if alley.block_sides:
+            x = cx - alley.length_m / 2 + t / 2
+            inner_top, inner_bottom = cy + alley.gap_m / 2 + t, cy - alley.gap_m / 2 - t
+            for lo, hi in ((inner_top, sy / 2), (-sy / 2, inner_bottom)):
+                if hi - lo > 1e-6:
+                    walls.append(Wall((x, (lo + hi) / 2), (t / 2, (hi - lo) / 2), "alley"))
+    return tuple(walls)
+
+
+@dataclass(frozen=True)
 class Spawn:
     center_m: tuple[float, float]
     size_m: tuple[float, float]

@@ -19,13 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from flightstack.action import ActionSpec, action_to_velocity
+from flightstack.action import action_to_velocity
+from flightstack.brief import action_spec, observation_spec, zone_radii
 from flightstack.guidance import GuidanceConfig, WaypointGuidance
 from flightstack.leadership import LeaderMonitor, elect_leader
-from flightstack.observation import ObservationInputs, ObservationSpec, build_observations
+from flightstack.observation import ObservationInputs, build_observations
 from flightstack.scenario import Scenario
 from flightstack.swarm import SwarmMembership
-from flightstack.zones import ZoneRadii
 
 from .metrics import EpisodeTracker
 from .rewards import REWARD_COMPONENTS, compute_rewards
@@ -58,18 +58,9 @@ class SwarmEnvCore:
         self.groups, self.n = self.sim.areas, self.sim.drones_per_area
         self.count = self.sim.count
         self.auto_reset = auto_reset
-        z = sc.swarm.zones
-        self.radii = ZoneRadii(z.too_close_m, z.good_inner_m, z.good_outer_m, z.sense_m)
-        self.obs_spec = ObservationSpec(
-            neighbour_slots=sc.observation.neighbour_slots or max(self.n - 1, 1),
-            rays=self.sim.sensors.ray_count,
-            dims=sc.observation.dims,
-            slot_policy=sc.observation.slot_policy,
-            sense_m=z.sense_m,
-            max_speed_m_s=sc.action.max_speed_xy_m_s,
-            ray_range_m=self.sim.sensors.ray_max_range_m,
-        )
-        self.action_spec = ActionSpec(sc.observation.dims, sc.action.max_speed_xy_m_s, sc.action.max_speed_z_m_s)
+        self.radii = zone_radii(sc)
+        self.obs_spec = observation_spec(sc, self.sim.profile)
+        self.action_spec = action_spec(sc)
         self.tick_s = self.sim.tick_s
         self.episode_ticks = round(sc.episode_s / self.tick_s)
         self.geofence = np.array([layout.bounds_m for layout in self.sim.layouts])  # (G, 4)
@@ -90,10 +81,7 @@ class SwarmEnvCore:
             seed = self._initial_seed
         self._pristine = False
         self.sim.reset(seed)
-        root = np.random.SeedSequence([*self.sim.episode_seed, 0x5A4D])
-        obs_seq, *area_seqs = root.spawn(1 + self.groups)
-        self.obs_rng = np.random.default_rng(obs_seq)
-        self.area_rngs = [np.random.default_rng(s) for s in area_seqs]
+        self.obs_rng = np.random.default_rng(np.random.SeedSequence([*self.sim.episode_seed, 0x5A4D]))
         self.tick = np.zeros(self.groups, dtype=np.int64)
         self.sensed = np.zeros((self.groups, self.n, 3), dtype=np.int64)  # previous, current, largest
         self.leader = np.full(self.groups, -1, dtype=np.int64)
@@ -116,28 +104,18 @@ class SwarmEnvCore:
         self.failure_tick[areas] = -1
         if sc.leader.enabled:
             self.leader[areas] = 0
-            waypoints = np.stack([self._draw_waypoints(g) for g in areas.tolist()])
+            waypoints = np.stack([np.array(self.sim.briefs[g].waypoints_m) for g in areas.tolist()])
             if self.guidance is None:
                 self._waypoints = np.zeros((self.groups, *waypoints.shape[1:]))
             self._waypoints[areas] = waypoints
             self.guidance = self._make_guidance(self._waypoints, self.guidance, areas)
-            if sc.events.leader_failure_s is not None:
-                lo, hi = sc.events.leader_failure_s
-                for g in areas.tolist():
-                    self.failure_tick[g] = round(self.area_rngs[g].uniform(lo, hi) / self.tick_s)
+            for g in areas.tolist():
+                failure_s = self.sim.briefs[g].leader_failure_s
+                if failure_s is not None:
+                    self.failure_tick[g] = round(failure_s / self.tick_s)
         self.monitor.reset(np.isin(np.arange(self.groups), areas))
         for g in areas.tolist():
             self.tracker.start(g, waypoints_total=self._waypoints.shape[1] if sc.leader.enabled else 0)
-
-    def _draw_waypoints(self, g: int) -> np.ndarray:
-        sc = self.scenario
-        altitude = sc.swarm.spawn.altitude_m
-        ox, oy = self.sim.world.origins[g]
-        if sc.leader.waypoints == "mission":
-            return np.array(sc.mission.waypoints_m) + [ox, oy, 0.0]
-        half = np.array(sc.arena.size_m) / 2 - sc.leader.margin_m
-        xy = self.area_rngs[g].uniform(-half, half, (sc.leader.random_count, 2)) + [ox, oy]
-        return np.column_stack([xy, np.full(len(xy), altitude)])
 
     def _make_guidance(self, waypoints: np.ndarray, old: WaypointGuidance | None, restarted: np.ndarray):
         config = GuidanceConfig(

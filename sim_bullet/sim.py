@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flightstack.brief import MissionBrief, make_brief
 from flightstack.profile import VehicleProfile, load_profile
 from flightstack.scenario import Scenario, load_scenario, with_overrides
 
@@ -93,6 +94,9 @@ class SwarmSim:
         self.sensor_rng = np.random.default_rng(sensor_seq)
         self.area_rngs = [np.random.default_rng(s) for s in area_seqs]
         self.world.set_obstacle_pools([np.random.default_rng(s) for s in pool_seq.spawn(self.areas)])
+        if self._unseeded_resets == 0:  # a seed was given: every area's episodes count from it anew
+            self.area_episodes = np.full(self.areas, -1, dtype=np.int64)
+        self.briefs: list[MissionBrief] = [None] * self.areas  # type: ignore[list-item]  # set by reset_areas
         self.state, self.control = self.dynamics.hover_state(np.zeros((self.count, 3)))
         self.active = np.ones(self.count, dtype=bool)
         self.area_time_s = np.zeros(self.areas)
@@ -108,11 +112,23 @@ class SwarmSim:
         return self._seed, self._unseeded_resets
 
     def reset_areas(self, areas) -> None:
-        """New layout, spawn and sensor biases for these areas only, from each area's own random stream."""
+        """New episodes in these areas only: each area's next mission brief (spawn, route, failure time) and,
+        from the area's own random stream, its layout and sensor biases. An area's k-th episode since the last
+        given seed flies the brief of (that seed, episode k, the area); unseeded resets count on."""
         areas = np.atleast_1d(np.asarray(areas, dtype=int))
         n = self.drones_per_area
         for area in areas.tolist():
-            layout = self.world.build_area(area, self.area_rngs[area])
+            self.area_episodes[area] += 1
+            brief = make_brief(
+                self.scenario,
+                self._seed,
+                episode=int(self.area_episodes[area]),
+                area=area,
+                origin_m=tuple(self.world.origins[area]),
+                profile=self.profile,
+            )
+            self.briefs[area] = brief
+            layout = self.world.build_area(area, brief, self.area_rngs[area])
             drones = np.arange(area * n, (area + 1) * n)
             yaw = self.area_rngs[area].uniform(-np.pi, np.pi, n)
             state, control = self.dynamics.hover_state(layout.spawn_m, yaw, drones)

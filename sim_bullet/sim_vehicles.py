@@ -35,14 +35,14 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from flightstack.brief import MissionBrief
 from flightstack.config import ConfigError
 from flightstack.estimation import NeighbourConfig, NeighbourTracks, OwnStateConfig, OwnStateEstimator
 from flightstack.flightlog import FlightLog
-from flightstack.guidance import GuidanceConfig
-from flightstack.loop import DroneLoop, LoopConfig, LoopStats, MissionConfig, Policy, settle_heap
+from flightstack.loop import DroneLoop, LoopConfig, LoopStats, Policy, settle_heap
 from flightstack.peer import PeerLink, zenoh_config
 from flightstack.ports import free_ports
-from flightstack.safety import Geofence, SafetyConfig, SafetyMonitor
+from flightstack.safety import SafetyMonitor
 from flightstack.scenario import Scenario, load_scenario, scenario_to_dict
 from flightstack.vehicle import Clock, Setpoint, SetpointKind, Telemetry, VehicleError, VehicleTimeout, WallClock
 
@@ -54,6 +54,7 @@ POSITION_SPEED_LIMIT_M_S = 0.5
 LAND_SPEED_M_S = 0.3
 TOUCHDOWN_M = 0.08  # motors stop when the pose fix is this low while landing (before the frame touches down)
 TAKEOFF_TOLERANCE_M = 0.1
+LOCKSTEP_PEER_SYNC_S = 0.2  # wall time a lockstep tick waits for its peers' states of the previous tick
 _EPS_S = 1e-9
 
 
@@ -128,15 +129,9 @@ class SimWorld:
 
     # -- what the drones are told ----------------------------------------------------------------
     @property
-    def waypoints_m(self) -> np.ndarray | None:
-        """(W, 3) the leader's mission in world ENU (the env's draw for this seed), None without a leader."""
-        guidance = self.core.guidance
-        return None if guidance is None else guidance.waypoints_m[0].copy()
-
-    @property
-    def geofence_m(self) -> tuple[float, float, float, float]:
-        x_min, x_max, y_min, y_max = self.core.geofence[0]
-        return float(x_min), float(x_max), float(y_min), float(y_max)
+    def brief(self) -> MissionBrief:
+        """What every drone of this world is told (the same brief a ground station draws for this seed)."""
+        return self.sim.briefs[0]
 
     def vehicle(self, drone_id: int) -> SimVehicleLink:
         return self.vehicles[drone_id]
@@ -370,34 +365,10 @@ def make_policy(policy: str, world: SimWorld) -> Policy:
     raise ConfigError("--policy", policy, "must be 'baseline' or a path to an exported .onnx policy")
 
 
-def loop_config(world: SimWorld, drone_id: int, seed: int = 0) -> LoopConfig:
-    """What drone `drone_id` is told before the flight: specs, rate, geofence and the mission."""
-    sc = world.scenario
-    mission = None
-    if sc.leader.enabled:
-        mission = MissionConfig(
-            waypoints_m=tuple(map(tuple, world.waypoints_m.tolist())),
-            guidance=GuidanceConfig(speed_m_s=sc.leader.speed_m_s, accept_radius_m=sc.leader.accept_radius_m),
-            leader_timeout_s=sc.leader.timeout_s,
-            initial_leader=0,
-        )
-    return LoopConfig(
-        drone_id=drone_id,
-        swarm_size=world.n,
-        rate_hz=sc.physics.policy_rate_hz,
-        obs_spec=world.core.obs_spec,
-        action_spec=world.core.action_spec,
-        geofence_m=world.geofence_m,
-        altitude_hold_m=sc.swarm.spawn.altitude_m if world.core.action_spec.dims == 2 else None,
-        mission=mission,
-        peer_sync_timeout_s=0.2 if world.mode == LOCKSTEP else 0.0,
-        seed=seed,
-    )
-
-
-def safety_config(world: SimWorld) -> SafetyConfig:
-    x_min, x_max, y_min, y_max = world.geofence_m
-    return SafetyConfig(geofence=Geofence(x_min, x_max, y_min, y_max, world.scenario.arena.height_m))
+def loop_config(world: SimWorld, drone_id: int) -> LoopConfig:
+    """Drone `drone_id`'s config from the world's brief; in lockstep each tick waits for its peers' states."""
+    sync_s = LOCKSTEP_PEER_SYNC_S if world.mode == LOCKSTEP else 0.0
+    return world.brief.loop_config(drone_id, peer_sync_timeout_s=sync_s)
 
 
 def consensus(loops: list[DroneLoop]) -> tuple[int, int, bool]:
@@ -454,7 +425,7 @@ async def fly_swarm(
         await _wait_for_mesh(links, connect_timeout_s)
         profile = world.sim.profile
         for i in range(n):
-            config = loop_config(world, i, seed=0 if seed is None else seed)
+            config = loop_config(world, i)
             log = None
             if out_dir is not None:
                 header = {
@@ -476,7 +447,7 @@ async def fly_swarm(
                     vehicle=world.vehicle(i),
                     peers=links[i],
                     policy=make_policy(policy, world),
-                    safety=SafetyMonitor(safety_config(world)),
+                    safety=SafetyMonitor(world.brief.safety_config()),
                     clock=world.clock,
                     estimator=OwnStateEstimator(OwnStateConfig.from_profile(profile)),
                     tracks=NeighbourTracks(NeighbourConfig.from_profile(profile)),
@@ -557,5 +528,4 @@ __all__ = [
     "fly_swarm",
     "loop_config",
     "make_policy",
-    "safety_config",
 ]

@@ -17,8 +17,9 @@ from operator import itemgetter
 import numpy as np
 import pybullet as pb
 
+from flightstack.brief import MissionBrief
 from flightstack.profile import VehicleProfile
-from flightstack.scenario import Scenario
+from flightstack.scenario import Scenario, arena_walls
 
 from .geometry import AreaLayout, Box, Cylinder, Shape
 
@@ -79,95 +80,49 @@ def draw_obstacle_pool(scenario: Scenario, rng: np.random.Generator) -> list[Obs
 
 
 def generate_layout(
-    scenario: Scenario,
+    brief: MissionBrief,
     index: int,
-    origin: np.ndarray,
     rng: np.random.Generator,
     pool: list[ObstaclePrototype] | None = None,
 ) -> AreaLayout:
-    """Walls, alleys, random obstacles and spawn points of one area (pure geometry, no PyBullet).
+    """Walls, alleys, random obstacles and the brief's spawn points of one area (pure geometry, no PyBullet).
 
-    Obstacles are prototypes of `pool` (a fresh pool if None) placed at random; `layout.obstacle_prototypes`
-    says which prototype each obstacle is, in the order they follow the fixed shapes."""
+    The walls are the scenario's (`flightstack.scenario.arena_walls`) placed at the brief's origin. Obstacles
+    are prototypes of `pool` (a fresh pool if None) placed at random, clear of the brief's spawn points and
+    route; `layout.obstacle_prototypes` says which prototype each obstacle is, in the order they follow the
+    fixed shapes."""
+    scenario = brief.scenario
     arena = scenario.arena
-    ox, oy = float(origin[0]), float(origin[1])
-    sx, sy = arena.size_m
+    ox, oy = brief.origin_m
     h = arena.height_m
-    shapes: list[Shape] = []
-    if arena.boundary:
-        t = arena.wall_thickness_m
-        shapes += [
-            Box((ox + (sx + t) / 2, oy, h / 2), (t / 2, sy / 2 + t, h / 2), 0.0, "boundary"),
-            Box((ox - (sx + t) / 2, oy, h / 2), (t / 2, sy / 2 + t, h / 2), 0.0, "boundary"),
-            Box((ox, oy + (sy + t) / 2, h / 2), (sx / 2, t / 2, h / 2), 0.0, "boundary"),
-            Box((ox, oy - (sy + t) / 2, h / 2), (sx / 2, t / 2, h / 2), 0.0, "boundary"),
-        ]
-    for alley in arena.alleys:
-        cx, cy = ox + alley.center_m[0], oy + alley.center_m[1]
-        t = alley.wall_thickness_m
-        offset = alley.gap_m / 2 + t / 2
-        for side in (-1, 1):
-            shapes.append(Box((cx, cy + side * offset, h / 2), (alley.length_m / 2, t / 2, h / 2), 0.0, "alley"))
-        if alley.block_sides:
-            # Walls across the arena at the alley's entrance, leaving only the alley open.
-            x = cx - alley.length_m / 2 + t / 2
-            top, bottom = oy + sy / 2, oy - sy / 2
-            inner_top, inner_bottom = cy + alley.gap_m / 2 + t, cy - alley.gap_m / 2 - t
-            for lo, hi in ((inner_top, top), (bottom, inner_bottom)):
-                if hi - lo > 1e-6:
-                    shapes.append(Box((x, (lo + hi) / 2, h / 2), (t / 2, (hi - lo) / 2, h / 2), 0.0, "alley"))
-    spawn = _spawn_points(scenario, ox, oy, shapes, rng)
+    shapes: list[Shape] = [
+        Box((ox + w.center_m[0], oy + w.center_m[1], h / 2), (w.half_m[0], w.half_m[1], h / 2), 0.0, w.role)
+        for w in arena_walls(arena)
+    ]
+    spawn = np.array(brief.spawn_m, dtype=float)
     used: list[int] = []
     if arena.obstacles is not None and arena.obstacles.count:
         pool = draw_obstacle_pool(scenario, rng) if pool is None else pool
-        placed = _random_obstacles(scenario, ox, oy, spawn, shapes, pool, rng)
+        placed = _random_obstacles(brief, spawn, shapes, pool, rng)
         shapes += [shape for _, shape in placed]
         used = [prototype for prototype, _ in placed]
-    return AreaLayout(index, (ox, oy), (sx, sy), h, tuple(shapes), spawn, tuple(used))
-
-
-def _spawn_points(scenario: Scenario, ox: float, oy: float, shapes: list[Shape], rng) -> np.ndarray:
-    spawn = scenario.swarm.spawn
-    count = scenario.swarm.drones
-    points = np.zeros((count, 3))
-    cx, cy = ox + spawn.center_m[0], oy + spawn.center_m[1]
-    placed = 0
-    for _ in range(2000 * count):
-        candidate = np.array(
-            [
-                cx + rng.uniform(-0.5, 0.5) * spawn.size_m[0],
-                cy + rng.uniform(-0.5, 0.5) * spawn.size_m[1],
-                spawn.altitude_m,
-            ]
-        )
-        if placed and np.min(np.linalg.norm(points[:placed, :2] - candidate[:2], axis=1)) < spawn.min_separation_m:
-            continue
-        if any(_distance_to_shape(candidate[:2], s) < scenario.swarm.spawn.min_separation_m / 2 for s in shapes):
-            continue
-        points[placed] = candidate
-        placed += 1
-        if placed == count:
-            return points
-    raise LayoutError(
-        f"{scenario.source}: swarm.spawn: cannot place {count} drones {spawn.min_separation_m} m apart "
-        f"in a {spawn.size_m[0]} x {spawn.size_m[1]} m region"
-    )
+    return AreaLayout(index, (ox, oy), arena.size_m, h, tuple(shapes), spawn, tuple(used))
 
 
 def _random_obstacles(
-    scenario: Scenario,
-    ox: float,
-    oy: float,
+    brief: MissionBrief,
     spawn: np.ndarray,
     fixed: list[Shape],
     pool: list[ObstaclePrototype],
     rng,
 ) -> list[tuple[int, Shape]]:
+    scenario = brief.scenario
     gen = scenario.arena.obstacles
     assert gen is not None
     sx, sy = scenario.arena.size_m
-    keep_clear = [np.array([ox + w[0], oy + w[1]]) for w in scenario.mission.waypoints_m]
-    keep_clear += list(spawn[:, :2])
+    ox, oy = brief.origin_m
+    waypoints = [(ox + x, oy + y) for x, y, _ in scenario.mission.waypoints_m] + [w[:2] for w in brief.waypoints_m]
+    keep_clear = [np.array(point) for point in dict.fromkeys(waypoints)] + list(spawn[:, :2])
     placed: list[tuple[int, Shape]] = []
     free = list(rng.permutation(len(pool)))
     for attempt in range(500 * gen.count):
@@ -320,14 +275,14 @@ class World:
     def _prototype_park(area: int, prototype: int) -> tuple[float, float, float]:
         return (float(area * 100 + 2 * prototype), 1000.0, _PARK_Z - 10.0)
 
-    def build_area(self, area: int, rng: np.random.Generator) -> AreaLayout:
-        """(Re)generate one area's obstacles and spawn points; the other areas are untouched.
+    def build_area(self, area: int, brief: MissionBrief, rng: np.random.Generator) -> AreaLayout:
+        """(Re)generate one area's obstacles around the brief's spawn points; the other areas are untouched.
 
         Walls are created on the first build; obstacles are the area's prototype bodies moved into place
         (unused ones wait below the floor)."""
         if self._pools[area] is None:
             raise RuntimeError("set_obstacle_pools must be called before build_area")
-        layout = generate_layout(self.scenario, area, self.origins[area], rng, self._pools[area])
+        layout = generate_layout(brief, area, rng, self._pools[area])
         fixed = [(i, shape) for i, shape in enumerate(layout.shapes) if shape.role != "obstacle"]
         if not self._fixed_built[area]:
             for i, shape in fixed:

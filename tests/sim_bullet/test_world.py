@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
+from flightstack.brief import BriefError, make_brief
 from flightstack.profile import VehicleProfile
 from flightstack.scenario import Scenario, load_scenario, scenario_path
 from sim_bullet.geometry import AreaLayout, Box, Cylinder, Shape
@@ -76,7 +77,10 @@ def same_layout(a: AreaLayout, b: AreaLayout) -> bool:
 
 def layouts_of(scenario: Scenario, seeds=SEEDS) -> list[AreaLayout]:
     origin = area_origins(scenario)[0]
-    return [generate_layout(scenario, 0, origin, np.random.default_rng(seed)) for seed in seeds]
+    return [
+        generate_layout(make_brief(scenario, seed, origin_m=tuple(origin)), 0, np.random.default_rng(seed))
+        for seed in seeds
+    ]
 
 
 # -- generation -----------------------------------------------------------------------------------------
@@ -161,10 +165,10 @@ def test_impossible_obstacle_count_raises_layout_error_naming_file_and_key(
     assert path in str(raised.value) and "arena.obstacles.count" in str(raised.value)
 
 
-def test_impossible_spawn_raises_layout_error_naming_file_and_key(write_scenario: Callable[..., str]) -> None:
+def test_an_impossible_spawn_stops_the_simulator_naming_file_and_key(write_scenario: Callable[..., str]) -> None:
     path = write_scenario(**{"swarm.drones": 6, "swarm.spawn.size_m": [0.5, 0.5], "swarm.spawn.min_separation_m": 1.0})
-    with pytest.raises(LayoutError) as raised:
-        generate_layout(load_scenario(path), 0, np.zeros(2), np.random.default_rng(0))
+    with pytest.raises(BriefError) as raised:
+        SwarmSim(path)
     assert path in str(raised.value) and "swarm.spawn" in str(raised.value)
 
 
