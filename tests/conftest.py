@@ -1,4 +1,6 @@
-"""Shared fixtures: the shipped profile and small scenario files built for one exact test situation."""
+"""Shared fixtures (the shipped profile, small scenario files built for one exact test situation) and the
+lanes: every test under tests/integration/ (processes, SITL vehicles, MAVSDK, Zenoh meshes, training runs,
+fresh venvs) is `slow`, as is any other test marked so; `pytest -m "not slow"` is the quick lane."""
 
 from __future__ import annotations
 
@@ -55,6 +57,15 @@ def scenario_data(base: dict[str, Any] | None = None, remove: tuple[str, ...] = 
             node = node[part]
         del node[leaf]
     return data
+
+
+INTEGRATION = Path(__file__).parent / "integration"
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if INTEGRATION in item.path.parents:
+            item.add_marker(pytest.mark.slow)
 
 
 @pytest.fixture(scope="session")
