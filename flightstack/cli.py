@@ -112,20 +112,25 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         raise ConfigError("--backend", args.backend, "only 'sim' flies in this release")
     import asyncio
 
-    # The simulator backend lives in sim_bullet; flightstack imports it only here, when asked to fly it.
     from sim_bullet.cli import _overrides
-    from sim_bullet.sim_vehicles import LOCKSTEP, REALTIME, fly_swarm
 
+    from .ground.backends import BackendError, load_backend
+
+    try:
+        backend = load_backend()  # the simulator is found by registration, never imported here
+    except BackendError as exc:
+        print(f"flightstack fly: {exc}", file=sys.stderr)
+        return 2
     overrides = _overrides(args.set)
     if args.drones is not None:
         overrides["swarm.drones"] = args.drones
     if args.duration_s is not None:
         overrides["episode_s"] = args.duration_s
     report = asyncio.run(
-        fly_swarm(
+        backend.fly(
             args.scenario,
             seed=args.seed,
-            mode=REALTIME if args.realtime else LOCKSTEP,
+            realtime=args.realtime,
             policy=args.policy,
             out_dir=Path(args.out) if args.out else None,
             overrides=overrides,

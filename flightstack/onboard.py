@@ -7,7 +7,8 @@ motor failure, the mission time at which it cuts its own motors. Nothing here kn
 
 The flight, in order:
 1. open the control session to the ground station and the peer link to the swarm; publish progress (the
-   phase, leader, waypoints) on `swarm/v1/<swarm>/progress/<id>` twice a second from here on;
+   phase, leader, waypoints) on `swarm/v1/<swarm>/progress/<id>` twice a second from here on (every
+   mission-control message and key is `flightstack.control`'s);
 2. connect to the vehicle, arm, take off; wait until every other drone's liveliness token is seen;
 3. announce readiness (`ready/<id>`) and wait for the ground station's go (`go`: the common start time on
    CLOCK_MONOTONIC, which every process of this machine shares);
@@ -41,12 +42,27 @@ from pathlib import Path
 from typing import Any
 
 from .action import ActionSpec
+from .control import (
+    PHASES,
+    ControlMessageError,
+    DropCounts,
+    Go,
+    Progress,
+    Ready,
+    Stop,
+    decode,
+    encode,
+    go_key,
+    progress_key,
+    ready_key,
+    stop_key,
+)
 from .estimation import NeighbourConfig, NeighbourTracks, OwnStateConfig, OwnStateEstimator
 from .flightlog import FlightLog
 from .guidance import GuidanceConfig
 from .loop import DroneLoop, LoopConfig, MissionConfig, Policy, check_realtime_priority, realtime, settle_heap
 from .observation import ObservationSpec
-from .peer import PeerLink, go_key, progress_key, ready_key, stop_key, zenoh_config
+from .peer import PeerLink, zenoh_config
 from .profile import load_profile
 from .safety import Geofence, SafetyConfig, SafetyMonitor
 from .vehicle import VehicleError, WallClock
@@ -59,7 +75,6 @@ TAKEOFF_TIMEOUT_S = 30.0
 MESH_TIMEOUT_S = 20.0
 GO_TIMEOUT_S = 60.0
 LAND_TIMEOUT_S = 20.0
-PHASES = ("starting", "connecting", "taking_off", "ready", "flying", "landing", "landed", "failed", "error")
 
 
 # -- the config file ---------------------------------------------------------------------------------------
@@ -204,17 +219,28 @@ class _LinkHeldOpen:
 
 
 class ControlLink:
-    """This drone's Zenoh session to the ground station: progress out, go and stop in."""
+    """This drone's Zenoh session to the ground station: progress and readiness out, go and stop in.
 
-    def __init__(self, config: OnboardConfig) -> None:
+    The callbacks decode strictly and never raise. The first valid go fixes the start time (the ground
+    station repeats the same go until every drone flies); a refused one is counted and dropped. A message on
+    the stop key stops this drone even when it cannot be read (the refusal is counted too): a stop lost to a
+    parse error would leave the drone flying, a landing is the safe side.
+    """
+
+    def __init__(self, swarm: str, drone_id: int, endpoint: str, lease_ms: int = 500) -> None:
+        """endpoint: the ground station's control endpoint (`OnboardConfig.control`)."""
         import zenoh
 
-        self.swarm, self.drone_id = config.swarm, config.loop.drone_id
+        self.swarm, self.drone_id = swarm, drone_id
         self.go = threading.Event()
         self.stop = threading.Event()
         self.start_s = math.nan
         self.stop_reason = ""
-        self._session = zenoh.open(zenoh_config((), (config.control,), lease_ms=config.lease_ms))
+        self.emergency = False
+        """The stop asked for the swarm's emergency stop (`flightstack.control.Stop.emergency`)."""
+        self.drops = DropCounts()
+        """Refused go and stop messages, by reason."""
+        self._session = zenoh.open(zenoh_config((), (endpoint,), lease_ms=lease_ms))
         self._declared = [
             self._session.declare_subscriber(go_key(self.swarm), self._on_go),
             self._session.declare_subscriber(stop_key(self.swarm), self._on_stop),
@@ -223,23 +249,29 @@ class ControlLink:
 
     def _on_go(self, sample) -> None:
         try:
-            self.start_s = float(json.loads(sample.payload.to_bytes())["start_s"])
+            go = decode(sample.payload.to_bytes(), Go)
+        except Exception as exc:  # a Zenoh callback never raises: the refusal is counted
+            self.drops.count(exc)
+            return
+        if not self.go.is_set():
+            self.start_s = go.start_s
             self.go.set()
-        except (ValueError, KeyError, TypeError):
-            pass  # a malformed go is no go; the ground station repeats it
 
     def _on_stop(self, sample) -> None:
         try:
-            self.stop_reason = str(json.loads(sample.payload.to_bytes()).get("reason", "stop"))
-        except (ValueError, TypeError, AttributeError):
-            self.stop_reason = "stop"
+            stop = decode(sample.payload.to_bytes(), Stop)
+            self.stop_reason, self.emergency = stop.reason or "stop", stop.emergency
+        except Exception as exc:  # unreadable, and still a stop (class docstring)
+            self.drops.count(exc)
+            reason = exc.reason if isinstance(exc, ControlMessageError) else "internal"
+            self.stop_reason = f"stop (unreadable message: {reason})"
         self.stop.set()
 
-    def publish_progress(self, progress: dict[str, Any]) -> None:
-        self._progress.put(json.dumps(progress))
+    def publish_progress(self, progress: Progress) -> None:
+        self._progress.put(encode(progress))
 
     def announce_ready(self) -> None:
-        self._session.put(ready_key(self.swarm, self.drone_id), json.dumps({"drone_id": self.drone_id}))
+        self._session.put(ready_key(self.swarm, self.drone_id), encode(Ready(drone_id=self.drone_id)))
 
     def close(self) -> None:
         for entity in reversed(self._declared + [self._progress]):
@@ -311,24 +343,24 @@ class Onboard:
         self._phase = value
         self._publish_progress()
 
-    def progress(self) -> dict[str, Any]:
+    def progress(self) -> Progress:
         loop = self.loop
         waypoints = loop.config.mission.waypoints_m if loop.config.mission is not None else ()
-        return {
-            "drone_id": self.drone_id,
-            "phase": self.phase,
-            "t_s": self.clock.now(),
-            "airborne": self.phase in ("ready", "flying", "landing") and not self.killed_at_s,
-            "leader": loop.leader_id,
-            "waypoints_reached": loop.waypoints_reached,
-            "waypoints_total": len(waypoints),
-            "mission_finished": loop.mission_finished,
-            "safety": loop.safety.state.value,
-        }
+        return Progress(
+            drone_id=self.drone_id,
+            phase=self.phase,
+            t_s=self.clock.now(),
+            airborne=self.phase in ("ready", "flying", "landing") and self.killed_at_s is None,
+            leader=loop.leader_id,
+            waypoints_reached=loop.waypoints_reached,
+            waypoints_total=len(waypoints),
+            mission_finished=loop.mission_finished,
+            safety=loop.safety.state.value,
+        )
 
     def summary(self) -> dict[str, Any]:
         return {
-            **self.progress(),
+            **self.progress().to_dict(),
             "error": self.error,
             "killed_at_s": self.killed_at_s,
             "airborne_at_s": self.airborne_at_s,
@@ -336,13 +368,14 @@ class Onboard:
             "landed": self.landed,
             "scheduling": self.scheduling,
             "stats": self.loop.stats.summary(),
+            "control_drops": {} if self.control is None else self.control.drops.counts(),
         }
 
     async def fly(self) -> int:
         """The whole flight (module docstring); returns the exit code."""
         reporter = None
         try:
-            self.control = ControlLink(self.config)
+            self.control = ControlLink(self.config.swarm, self.drone_id, self.config.control, self.config.lease_ms)
             reporter = asyncio.create_task(self._report_progress())
             self.peers.start()
             self.phase = "connecting"
@@ -418,6 +451,10 @@ class Onboard:
                 self.loop.stop("the process that started this one is gone")
                 return
             await asyncio.sleep(0.05)
+        if self.control.emergency:
+            # Relayed on the mesh: every drone's safety monitor lands it, whatever its control link does.
+            with contextlib.suppress(Exception):
+                self.peers.send_estop(f"ground station: {self.control.stop_reason}")
         self.loop.stop(f"ground station: {self.control.stop_reason}")
 
     def _orphaned(self) -> bool:

@@ -224,37 +224,10 @@ def liveliness_selector(swarm: str) -> str:
     return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/alive/*"
 
 
-# The ground station's mission control (JSON payloads; `flightstack demo` and `flightstack onboard`).
-def ready_key(swarm: str, drone_id: int) -> str:
-    """A drone announces it is airborne and meshed: {"drone_id"}."""
-    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/ready/{_id_chunk(drone_id)}"
-
-
-def ready_selector(swarm: str) -> str:
-    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/ready/*"
-
-
-def go_key(swarm: str) -> str:
-    """The ground station's start: {"start_s": CLOCK_MONOTONIC seconds, "duration_s": mission length}."""
-    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/go"
-
-
-def stop_key(swarm: str) -> str:
-    """The ground station's end of mission: {"reason"}; every loop stops and its drone lands."""
-    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/stop"
-
-
-def progress_key(swarm: str, drone_id: int) -> str:
-    """A drone's progress, twice a second."""
-    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/progress/{_id_chunk(drone_id)}"
-
-
-def progress_selector(swarm: str) -> str:
-    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/progress/*"
-
-
+# Mission control (ready, go, stop, progress) has its own schema and keys beside these: `flightstack.control`.
 def drone_id_of_key(key: str) -> int | None:
-    """The id in the last chunk of a state or liveliness key, None if it is not a canonical id."""
+    """The id in the last chunk of a drone's key (state, liveliness, ready, progress), None if it is not a
+    canonical id."""
     last = key.rsplit("/", 1)[-1]
     if not last.isdigit() or (len(last) > 1 and last[0] == "0") or int(last) > MAX_DRONE_ID:
         return None

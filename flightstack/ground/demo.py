@@ -2,25 +2,27 @@
 one onboard flightstack process per drone (MAVSDK to its vehicle, Zenoh to its peers), with the shipped
 policy; the leader's motors fail on the way and a follower takes over. Writes `runs/demo/report.md`.
 
-This is a ground-station tool. It derives every drone's configuration from the scenario exactly as the
-simulator's own backend does (`sim_bullet.sim_vehicles.loop_config` / `safety_config`, imported here
-only), writes one `drone_<i>.json` per drone (`flightstack.onboard.OnboardConfig`), starts `sim-bullet sitl`
-and the N onboard processes, each in its own process group, and talks to them over one Zenoh control
-session (keys in `flightstack.peer`, beside the state keys):
+This is a ground-station tool. It derives every drone's configuration from the scenario's mission brief
+for the seed (`flightstack.brief`, the brief the SITL's simulator flies too), writes one `drone_<i>.json`
+per drone (`flightstack.onboard.OnboardConfig`), starts the simulator
+backend's SITL (`flightstack.ground.backends`) and the N onboard processes, each in its own process group
+(`flightstack.ground.processes`), and talks to them over one Zenoh control session
+(`flightstack.ground.station`; the messages and keys are `flightstack.control`):
 
 1. setup: free ports, configs, the SITL, the onboard processes (their output in `drone_<i>.log`);
 2. takeoff: every drone connects, arms, takes off and meshes on its own, then announces `ready/<id>`;
 3. mission: the go message carries the common start time (CLOCK_MONOTONIC, shared by every process here);
-   drone 0 cuts its motors at the scenario's failure time (drawn from `events.leader_failure_s` with the
-   scenario seed, exactly as the training environment draws it);
+   drone 0 cuts its motors at the brief's failure time (drawn from `events.leader_failure_s` by the brief,
+   as for every training episode);
 4. end: when the acting leader has finished the mission (plus `SETTLE_S`), or at the episode's end, the
    `stop` message lands every drone; then the SITL is interrupted and writes its ground-truth record
    (flight.npz, metrics.json, trajectories.png, flight.gif) under `sitl/`;
 5. report: report.md and report.json from the SITL's ground truth and the drones' logs and summaries.
 
-Success (stated in the report too): the mission is flown to its end after the takeover (the acting leader
-reached every waypoint, and a follower took over when a leader failure was scripted), no follower was lost
-(every drone but the failed leader landed by itself, none crashed), and no two drones touched.
+Success (stated in the report too, `flightstack.ground.report`): the mission is flown to its end after the
+takeover (the acting leader reached every waypoint, and a follower took over when a leader failure was
+scripted), no follower was lost (every drone but the failed leader landed by itself, none crashed), and no
+two drones touched.
 
 Exit codes: 0 success, 1 mission failed (or the wall-clock limit hit), 2 setup error (bad option, a process
 that would not start, vehicles that never got airborne), 130 interrupted. Everything started is ended on
@@ -32,12 +34,9 @@ lands by itself when its parent is gone.
 
 from __future__ import annotations
 
-import functools
 import json
 import math
-import os
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -48,10 +47,14 @@ from typing import Any
 
 from ..baseline import FLOCKING_VARIANTS
 from ..config import ConfigError
+from ..control import Progress
 from ..onboard import OnboardConfig
-from ..peer import go_key, progress_selector, ready_selector, stop_key
 from ..policy_runtime import SHIPPED_POLICY
 from ..ports import free_ports, free_udp_range
+from .backends import Backend, BackendError, load_backend
+from .processes import Child
+from .report import build_report
+from .station import GroundStation
 
 DEMO_SCENARIO = "demo"
 DEFAULT_OUT = "runs/demo"
@@ -66,7 +69,6 @@ READY_TIMEOUT_S = 75.0  # from launch: import, connect, arm, take off, mesh
 LAND_GRACE_S = 25.0  # after the stop: landing and the summaries
 RECORD_GRACE_S = 60.0  # the SITL writing its record (the GIF takes longest)
 PROGRESS_EVERY_S = 2.0
-KILL_GRACE_S = 5.0
 SHORT_OVERRIDES: dict[str, Any] = {
     # Three drones closer to the alley, a shorter route; the leader fails right after the alley.
     "swarm.drones": 3,
@@ -76,11 +78,6 @@ SHORT_OVERRIDES: dict[str, Any] = {
     "events.leader_failure_s": [18.0, 18.5],
     "episode_s": 34.0,
 }
-SUCCESS_RULE = (
-    "the acting leader reached every waypoint of the mission after the takeover (and a follower did take over "
-    "when a leader failure was scripted); no follower was lost (every drone but the failed leader landed by "
-    "itself and none crashed); no intra-swarm collision"
-)
 
 
 class SetupError(RuntimeError):
@@ -134,12 +131,12 @@ def demo_policy(options: DemoOptions) -> str:
 
 
 def make_plan(options: DemoOptions) -> DemoPlan:
-    """Resolve the scenario, derive each drone's loop and safety config as the simulator backend does, choose
-    ports and write scenario.yaml and drone_<i>.json into the run directory."""
+    """Resolve the scenario, draw its mission brief for the seed (the one the SITL's simulator draws too),
+    choose ports and write scenario.yaml and drone_<i>.json into the run directory."""
     import yaml
 
-    from flightstack.scenario import load_scenario, scenario_to_dict
-    from sim_bullet.sim_vehicles import REALTIME, SimWorld, loop_config, safety_config
+    from ..brief import make_brief
+    from ..scenario import load_scenario, scenario_to_dict
 
     overrides = {**(SHORT_OVERRIDES if options.short else {}), **options.overrides}
     scenario = load_scenario(options.scenario, **overrides)
@@ -153,17 +150,13 @@ def make_plan(options: DemoOptions) -> DemoPlan:
             f"no such file (expected one of {sorted(FLOCKING_VARIANTS)} or an exported .onnx)",
         )
     seed = scenario.seed if options.seed is None else options.seed
-    world = SimWorld(scenario, seed=seed, mode=REALTIME)
-    try:
-        n = world.n
-        loops = [loop_config(world, i, seed=seed) for i in range(n)]
-        safety = safety_config(world)
-        zones = world.core.radii
-        tick = int(world.core.failure_tick[0])
-        fail_at_s = tick * world.tick_s if tick >= 0 else None
-        resolved = scenario_to_dict(world.scenario) | {"seed": seed}
-    finally:
-        world.close()
+    brief = make_brief(scenario, seed)
+    n = brief.drones
+    loops = [brief.loop_config(i) for i in range(n)]
+    safety = brief.safety_config()
+    zones = brief.zones
+    fail_at_s = brief.leader_failure_s
+    resolved = scenario_to_dict(scenario) | {"seed": seed}
     out = options.out
     out.mkdir(parents=True, exist_ok=True)
     scenario_path = out / "scenario.yaml"
@@ -200,7 +193,6 @@ def make_plan(options: DemoOptions) -> DemoPlan:
         config.write(path)
         configs.append(config)
         paths.append(path)
-    alleys = scenario.arena.alleys
     return DemoPlan(
         scenario_name=scenario.name,
         scenario_path=scenario_path,
@@ -209,7 +201,7 @@ def make_plan(options: DemoOptions) -> DemoPlan:
         episode_s=scenario.episode_s,
         fail_at_s=fail_at_s,
         waypoints_total=len(loops[0].mission.waypoints_m),
-        alley_exit_x_m=max(a.center_m[0] + a.length_m / 2 for a in alleys) if alleys else None,
+        alley_exit_x_m=brief.alley_exit_x_m,
         offboard_base=offboard_base,
         control_endpoint=control,
         configs=configs,
@@ -217,148 +209,18 @@ def make_plan(options: DemoOptions) -> DemoPlan:
     )
 
 
-# -- processes ---------------------------------------------------------------------------------------------
-def _child_env() -> dict[str, str]:
-    # Seven Python processes share the cores: one math thread each, unbuffered output for the logs.
-    threads = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
-    return {**os.environ, **threads, "PYTHONUNBUFFERED": "1"}
-
-
-def _set_parent_death_signal(sig: int) -> None:
-    import ctypes
-
-    pr_set_pdeathsig = 1
-    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(sig), 0, 0, 0)
-
-
-class Child:
-    """One started process in its own process group, its output in a log file."""
-
-    def __init__(self, name: str, command: list[str], log_path: Path, parent_death_signal: int | None = None) -> None:
-        """parent_death_signal (Linux): what the child gets if this process dies without ending it (even by
-        SIGKILL). Set with prctl in the forked child, which is safe only while this process has no threads."""
-        self.name = name
-        self.log_path = log_path
-        self._log = log_path.open("w")
-        preexec = None
-        if parent_death_signal is not None and sys.platform == "linux":
-            preexec = functools.partial(_set_parent_death_signal, parent_death_signal)
-        self.process = subprocess.Popen(
-            command,
-            stdout=self._log,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-            env=_child_env(),
-            preexec_fn=preexec,
-        )
-
-    @property
-    def running(self) -> bool:
-        return self.process.poll() is None
-
-    @property
-    def returncode(self) -> int | None:
-        return self.process.poll()
-
-    def send_signal(self, sig: int) -> None:
-        if self.running:
-            try:
-                os.killpg(self.process.pid, sig)
-            except ProcessLookupError:
-                pass
-
-    def wait(self, timeout_s: float) -> bool:
-        try:
-            self.process.wait(timeout=max(timeout_s, 0.0))
-            return True
-        except subprocess.TimeoutExpired:
-            return False
-
-    def end(self, sig: int = signal.SIGTERM, grace_s: float = KILL_GRACE_S) -> None:
-        """`sig` to the group, SIGKILL after grace_s; also reaps whatever the group left behind."""
-        self.send_signal(sig)
-        if not self.wait(grace_s):
-            self.send_signal(signal.SIGKILL)
-            self.wait(grace_s)
-        try:  # the group may outlive its leader (helper processes): kill what is left
-            os.killpg(self.process.pid, signal.SIGKILL)
-        except (ProcessLookupError, PermissionError):
-            pass
-        self._log.close()
-
-    def tail(self, lines: int = 8) -> str:
-        try:
-            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
-        except OSError:
-            return ""
-
-
-# -- the ground station ------------------------------------------------------------------------------------
-class GroundStation:
-    """The orchestrator's Zenoh session: readiness and progress in, go and stop out."""
-
-    def __init__(self, endpoint: str) -> None:
-        import zenoh
-
-        from ..peer import zenoh_config
-
-        self._lock = threading.Lock()
-        self.ready: set[int] = set()
-        self.progress: dict[int, dict] = {}
-        self._session = zenoh.open(zenoh_config((endpoint,), (), lease_ms=500))
-        self._declared = [
-            self._session.declare_subscriber(ready_selector(SWARM), self._on_ready),
-            self._session.declare_subscriber(progress_selector(SWARM), self._on_progress),
-        ]
-
-    def _on_ready(self, sample) -> None:
-        try:
-            drone_id = int(json.loads(sample.payload.to_bytes())["drone_id"])
-        except (ValueError, KeyError, TypeError):
-            return
-        with self._lock:
-            self.ready.add(drone_id)
-
-    def _on_progress(self, sample) -> None:
-        try:
-            data = json.loads(sample.payload.to_bytes())
-            drone_id = int(data["drone_id"])
-        except (ValueError, KeyError, TypeError):
-            return
-        with self._lock:
-            self.progress[drone_id] = data
-
-    def snapshot(self) -> tuple[set[int], dict[int, dict]]:
-        with self._lock:
-            return set(self.ready), {i: dict(p) for i, p in self.progress.items()}
-
-    def go(self, start_s: float, duration_s: float) -> None:
-        self._session.put(go_key(SWARM), json.dumps({"start_s": start_s, "duration_s": duration_s}))
-
-    def stop(self, reason: str) -> None:
-        self._session.put(stop_key(SWARM), json.dumps({"reason": reason}))
-
-    def close(self) -> None:
-        for entity in reversed(self._declared):
-            try:
-                entity.undeclare()
-            except Exception:  # shutting down: the session close below ends it anyway
-                pass
-        self._session.close()
-
-
-def _status_line(elapsed_s: float, phase: str, progress: dict[int, dict], drones: int, waypoints: int) -> str:
-    airborne = sum(1 for p in progress.values() if p.get("airborne"))
+def _status_line(elapsed_s: float, phase: str, progress: dict[int, Progress], drones: int, waypoints: int) -> str:
+    airborne = sum(1 for p in progress.values() if p.airborne)
     if phase == "landing":
-        phases = Counter(p.get("phase", "?") for p in progress.values())
+        phases = Counter(p.phase for p in progress.values())
         text = ", ".join(f"{k} {v}" for k, v in sorted(phases.items()))
         return f"[{elapsed_s:6.1f} s] {phase:<8} airborne {airborne}/{drones}  ({text})"
-    flying = [p for p in progress.values() if p.get("phase") == "flying"]
-    leaders = Counter(p["leader"] for p in flying)
+    flying = [p for p in progress.values() if p.phase == "flying"]
+    leaders = Counter(p.leader for p in flying)
     leader = leaders.most_common(1)[0][0] if leaders else "-"
-    reporter = next((p for p in flying if p["drone_id"] == leader), None)
-    reached = reporter["waypoints_reached"] if reporter else max((p["waypoints_reached"] for p in flying), default=0)
-    safety = Counter(p.get("safety", "?") for p in flying)
+    reporter = next((p for p in flying if p.drone_id == leader), None)
+    reached = reporter.waypoints_reached if reporter else max((p.waypoints_reached for p in flying), default=0)
+    safety = Counter(p.safety for p in flying)
     safety_text = ", ".join(f"{k} {v}" for k, v in sorted(safety.items())) or "-"
     return (
         f"[{elapsed_s:6.1f} s] {phase:<8} airborne {airborne}/{drones}  leader {leader}  "
@@ -366,11 +228,8 @@ def _status_line(elapsed_s: float, phase: str, progress: dict[int, dict], drones
     )
 
 
-def _acting_leader_finished(progress: dict[int, dict]) -> bool:
-    return any(
-        p.get("phase") == "flying" and p.get("leader") == p.get("drone_id") and p.get("mission_finished")
-        for p in progress.values()
-    )
+def _acting_leader_finished(progress: dict[int, Progress]) -> bool:
+    return any(p.phase == "flying" and p.leader == p.drone_id and p.mission_finished for p in progress.values())
 
 
 class Demo:
@@ -385,6 +244,7 @@ class Demo:
         self.sitl: Child | None = None
         self.drones: list[Child] = []
         self.station: GroundStation | None = None
+        self.backend: Backend | None = None
         self.plan: DemoPlan | None = None
         self.events: dict[str, float] = {}
         self.timed_out = False
@@ -412,6 +272,10 @@ class Demo:
 
     def _run(self) -> int:
         out = self.options.out
+        try:
+            self.backend = load_backend()
+        except BackendError as exc:
+            raise SetupError(str(exc)) from exc
         self._clear(out)
         self.plan = plan = make_plan(self.options)
         self.say(
@@ -422,7 +286,7 @@ class Demo:
         )
         self._start_sitl(plan)  # first: its parent-death signal is set while this process has no threads yet
         try:
-            self.station = GroundStation(plan.control_endpoint)
+            self.station = GroundStation(plan.control_endpoint, SWARM)
         except Exception as exc:
             raise SetupError(
                 f"cannot open the ground station's Zenoh session on {plan.control_endpoint}: {exc}"
@@ -450,15 +314,14 @@ class Demo:
 
     def _start_sitl(self, plan: DemoPlan) -> None:
         out = self.options.out
-        sitl_command = [
-            sys.executable, "-m", "sim_bullet.cli", "sitl",
-            "--vehicles", str(plan.drones),
-            "--scenario", str(plan.scenario_path),
-            "--seed", str(plan.seed),
-            "--offboard-port", str(plan.offboard_base),
-            "--gcs-port", "0",
-            "--out", str(out / "sitl"),
-        ]  # fmt: skip
+        assert self.backend is not None
+        sitl_command = self.backend.sitl_command(
+            vehicles=plan.drones,
+            scenario_path=plan.scenario_path,
+            seed=plan.seed,
+            offboard_port=plan.offboard_base,
+            out_dir=out / "sitl",
+        )
         self.sitl = Child("sitl", sitl_command, out / "sitl.log", parent_death_signal=signal.SIGTERM)
         self.children.append(self.sitl)
 
@@ -471,7 +334,7 @@ class Demo:
             self.drones.append(child)
             self.children.append(child)
         self.say(
-            f"[{self.elapsed():6.1f} s] setup    sitl pid {self.sitl.process.pid} (offboard UDP "
+            f"[{self.elapsed():6.1f} s] setup    sitl pid {self.sitl.pid} (offboard UDP "
             f"{plan.offboard_base}..{plan.offboard_base + plan.drones - 1}), {plan.drones} onboard processes"
         )
 
@@ -499,11 +362,11 @@ class Demo:
             self._check_deadline()
             if time.monotonic() > deadline:
                 waiting = sorted(set(range(plan.drones)) - ready)
-                phases = {i: progress.get(i, {}).get("phase", "no word") for i in waiting}
+                phases = {i: progress[i].phase if i in progress else "no word" for i in waiting}
                 raise SetupError(f"drones {waiting} not airborne within {READY_TIMEOUT_S:g} s (phases {phases}); "
                                  f"see {self.options.out}/drone_<i>.log")  # fmt: skip
             if time.monotonic() >= next_line:
-                phases = Counter(p.get("phase", "?") for p in progress.values())
+                phases = Counter(p.phase for p in progress.values())
                 text = ", ".join(f"{k} {v}" for k, v in sorted(phases.items())) or "starting"
                 self.say(f"[{self.elapsed():6.1f} s] takeoff  ready {len(ready)}/{plan.drones} ({text})")
                 next_line += PROGRESS_EVERY_S
@@ -521,7 +384,7 @@ class Demo:
             while True:
                 now = time.monotonic()
                 _, progress = self.station.snapshot()
-                if go_sends < 5 or any(p.get("phase") == "ready" for p in progress.values()):
+                if go_sends < 5 or any(p.phase == "ready" for p in progress.values()):
                     self.station.go(start_s, plan.episode_s)  # repeated: a late subscriber still hears it
                     go_sends += 1
                 if finished_at is None and _acting_leader_finished(progress):
@@ -590,6 +453,8 @@ class Demo:
     def _report(self, plan: DemoPlan, outcome: str) -> int:
         report = build_report(self.options.out, plan, self.events, outcome, self.timed_out, self.elapsed())
         report["wall_s"] = round(self.elapsed(), 1)
+        if self.station is not None:
+            report["control_drops"] = self.station.drops.counts()
         (self.options.out / "report.json").write_text(json.dumps(report, indent=2))
         self.say(
             f"[{self.elapsed():6.1f} s] report   {self.options.out / 'report.md'}: "
@@ -597,260 +462,6 @@ class Demo:
             + ("" if report["success"] else f" ({'; '.join(report['failures'])})")
         )
         return 0 if report["success"] else 1
-
-
-# -- the report --------------------------------------------------------------------------------------------
-def _read_json(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
-def _drone_log(path: Path) -> dict[str, Any]:
-    """Ticks (t, x, y, role, leader, safety state) and events of one drone's flight log; empty if unreadable."""
-    from ..flightlog import FlightLogError, read_log
-
-    try:
-        contents = read_log(path)
-    except (OSError, FlightLogError):
-        return {"ticks": [], "events": []}
-    ticks = [
-        (r["t_s"], r["position_m"][0], r["position_m"][1], r["role"], r["leader"], r["safety"]["state"])
-        for r in contents.ticks()
-    ]
-    return {"ticks": ticks, "events": [r for r in contents.records if "event" in r]}
-
-
-def _ground_truth(out: Path, drones: int, exit_x_m: float | None) -> dict[str, Any] | None:
-    """Per drone from the SITL's flight.npz: alive at the end, through the alley, collisions by kind."""
-    import numpy as np
-
-    try:
-        data = np.load(out / "sitl" / "flight.npz")
-    except (OSError, ValueError):
-        return None
-    with data:
-        pos, alive = data["pos_m"], data["alive"]
-        kinds, who = data["collision_kind"].tolist(), data["collision_drone"].tolist()
-    per_drone = []
-    for i in range(drones):
-        through = None if exit_x_m is None else bool(np.any((pos[:, i, 0] > exit_x_m) & alive[:, i]))
-        collisions = Counter(kind for kind, d in zip(kinds, who, strict=True) if d == i)
-        per_drone.append({"alive": bool(alive[-1, i]), "through_alley": through, "collisions": dict(collisions)})
-    return {"drones": per_drone}
-
-
-def _percentile_text(block: dict | None) -> str:
-    if not block or block.get("p50_ms") is None:
-        return "-"
-    return f"{block['p50_ms']:.2f} / {block['p99_ms']:.2f}"
-
-
-def _timeline_png(out: Path, logs: dict[int, dict], events: dict[str, float], kill_s: float | None) -> bool:
-    """x over mission time for every drone (thick while it leads), the kill and the takeover marked."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return False
-    go = events.get("go_s", 0.0)
-    fig, ax = plt.subplots(figsize=(8, 3.6), dpi=100)
-    for i, log in sorted(logs.items()):
-        ticks = log["ticks"]
-        if not ticks:
-            continue
-        t = [r[0] - go for r in ticks]
-        x = [r[1] for r in ticks]
-        (line,) = ax.plot(t, x, lw=1.0, label=f"drone {i}")
-        lead_t = [ti if r[3] == "leader" else math.nan for ti, r in zip(t, ticks, strict=True)]
-        ax.plot(lead_t, x, lw=3.0, color=line.get_color(), alpha=0.6)
-    if kill_s is not None:
-        ax.axvline(kill_s - go, color="red", ls="--", lw=1, label="leader motors cut")
-    ax.set_xlabel("mission time (s)")
-    ax.set_ylabel("x east (m), estimate")
-    ax.set_title("the swarm along the mission (thick: leading)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
-    fig.savefig(out / "timeline.png")
-    plt.close(fig)
-    return True
-
-
-def build_report(
-    out: Path, plan: DemoPlan, events: dict[str, float], outcome: str, timed_out: bool, wall_s: float
-) -> dict[str, Any]:
-    """report.md and the report's data (returned; the caller writes report.json)."""
-    n = plan.drones
-    summaries = {i: _read_json(out / f"drone_{i}.summary.json") for i in range(n)}
-    logs = {i: _drone_log(out / f"drone_{i}.jsonl") for i in range(n)}
-    sitl = _read_json(out / "sitl" / "metrics.json")
-    truth = _ground_truth(out, n, plan.alley_exit_x_m)
-    failed = [i for i, s in summaries.items() if s and s.get("killed_at_s") is not None]
-    kill_s = summaries[failed[0]]["killed_at_s"] if failed else None
-    flown = [i for i in range(n) if i not in failed]
-    leaders = Counter(summaries[i]["leader"] for i in flown if summaries[i])
-    acting = leaders.most_common(1)[0][0] if leaders else None
-    acting_summary = summaries.get(acting) if acting is not None else None
-    takeover_s = takeover_by = agreed_s = None
-    if kill_s is not None:
-        # The first surviving drone to tick as leader after the kill took over; the swarm agreed once every
-        # drone still flying at the end follows the acting leader.
-        firsts = {i: next((r[0] for r in logs[i]["ticks"] if r[3] == "leader" and r[0] >= kill_s), None) for i in flown}
-        firsts = {i: t for i, t in firsts.items() if t is not None}
-        if firsts:
-            takeover_by = min(firsts, key=firsts.get)
-            takeover_s = firsts[takeover_by] - kill_s
-        adopted = [
-            next((r[0] for r in logs[i]["ticks"] if r[0] >= kill_s and r[4] == acting), None)
-            for i in flown
-            if summaries[i] and summaries[i].get("landed")
-        ]
-        if adopted and all(t is not None for t in adopted):
-            agreed_s = max(adopted) - kill_s
-    reached = acting_summary["waypoints_reached"] if acting_summary else 0
-    finished = bool(acting_summary and acting_summary.get("mission_finished"))
-    rows, lost = [], []
-    for i in range(n):
-        s = summaries[i] or {}
-        gt = truth["drones"][i] if truth else {}
-        role = "failed leader" if i in failed else "acting leader" if i == acting else "follower"
-        states = Counter(r[5] for r in logs[i]["ticks"])
-        ok = s.get("landed") and s.get("exit_code") == 0 and gt.get("alive", True)
-        if i not in failed and not ok:
-            lost.append(i)
-        stats = s.get("stats", {})
-        rows.append(
-            {
-                "drone": i,
-                "role": role,
-                "through_alley": gt.get("through_alley"),
-                "alive": gt.get("alive"),
-                "collisions": gt.get("collisions", {}),
-                "landed": s.get("landed"),
-                "exit_code": s.get("exit_code"),
-                "stop_reason": stats.get("stop_reason", s.get("error", "no summary")),
-                "ticks": stats.get("ticks"),
-                "missed_ticks": stats.get("missed_ticks"),
-                "lateness_ms": stats.get("lateness"),
-                "compute_ms": stats.get("compute"),
-                "safety_states": dict(states),
-                "error": s.get("error", "no summary written"),
-            }
-        )
-    followers = [r for r in rows if r["role"] != "failed leader"]
-    through = sum(1 for r in followers if r["through_alley"])
-    collisions = (sitl or {}).get("collisions", {})
-    intra = int(collisions.get("drone", 0))
-    failures = []
-    if timed_out:
-        failures.append("wall-clock limit reached")
-    if plan.fail_at_s is not None and not failed:
-        failures.append("the scripted leader failure did not happen")
-    if plan.fail_at_s is not None and failed and takeover_s is None:
-        failures.append("no follower took over")
-    if not finished:
-        failures.append(f"the acting leader reached {reached}/{plan.waypoints_total} waypoints")
-    if lost:
-        failures.append(f"followers lost: {lost}")
-    if intra:
-        failures.append(f"{intra} intra-swarm collision(s)")
-    if sitl is None:
-        failures.append("no ground-truth record from the SITL")
-    success = not failures
-    timeline = _timeline_png(out, logs, events, kill_s)
-    report = {
-        "scenario": plan.scenario_name,
-        "seed": plan.seed,
-        "drones": n,
-        "policy": plan.configs[0].policy if plan.configs else None,
-        "success": success,
-        "failures": failures,
-        "success_rule": SUCCESS_RULE,
-        "outcome": outcome,
-        "wall_s": round(wall_s, 1),
-        "leader_failure_s": plan.fail_at_s,
-        "failed_leader": failed[0] if failed else None,
-        "acting_leader": acting,
-        "takeover_s": takeover_s,
-        "takeover_by": takeover_by,
-        "swarm_agreed_s": agreed_s,
-        "waypoints_reached": reached,
-        "waypoints_total": plan.waypoints_total,
-        "followers_through_alley": through,
-        "followers": len(followers),
-        "drones_lost": len(lost),
-        "collisions": collisions,
-        "min_inter_drone_m": (sitl or {}).get("min_inter_drone_m"),
-        "per_drone": rows,
-    }
-    (out / "report.md").write_text(_markdown(report, plan, timeline))
-    return report
-
-
-def _markdown(report: dict[str, Any], plan: DemoPlan, timeline: bool) -> str:
-    def number(value: float | None, unit: str = "", digits: int = 2) -> str:
-        return "-" if value is None else f"{value:.{digits}f}{unit}"
-
-    collisions = report["collisions"]
-    lines = [
-        f"# flightstack demo: {report['scenario']} ({report['drones']} drones, seed {report['seed']}, "
-        f"policy {report['policy']})",
-        "",
-        f"**{'SUCCESS' if report['success'] else 'FAILED'}**"
-        + ("" if report["success"] else ": " + "; ".join(report["failures"])),
-        "",
-        f"Success means: {report['success_rule']}.",
-        "",
-        f"The mission phase ended because: {report['outcome']}. Wall time {report['wall_s']} s.",
-        "",
-        "![the flight (SITL ground truth)](sitl/flight.gif)",
-        "",
-        "| metric | value |",
-        "|---|---|",
-        f"| followers through the alley | {report['followers_through_alley']} / {report['followers']} |",
-        f"| intra-swarm collisions | {collisions.get('drone', '-')} |",
-        f"| obstacle collisions | {collisions.get('obstacle', '-')} (boundary {collisions.get('boundary', '-')}) |",
-        f"| drones lost (the failed leader not counted) | {report['drones_lost']} |",
-        f"| leader failure (mission time) | {number(report['leader_failure_s'], ' s')} (drone "
-        f"{report['failed_leader']}) |",
-        f"| takeover time (motors cut to the new leader's first tick as leader) | "
-        f"{number(report['takeover_s'], ' s', 3)} (drone {report['takeover_by']}) |",
-        f"| every landed drone follows the acting leader (drone {report['acting_leader']}) after | "
-        f"{number(report['swarm_agreed_s'], ' s', 3)} |",
-        f"| waypoints reached / total | {report['waypoints_reached']} / {report['waypoints_total']} |",
-        f"| closest approach of two drones | {number(report['min_inter_drone_m'], ' m')} |",
-        "",
-        "## Per drone",
-        "",
-        "| drone | role | through alley | collisions | landed | loop lateness p50 / p99 (ms) | "
-        "compute p50 / p99 (ms) | ticks (missed) | safety states seen | loop ended |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in report["per_drone"]:
-        kinds = ", ".join(f"{k} {v}" for k, v in sorted(r["collisions"].items())) or "none"
-        states = ", ".join(f"{k} {v}" for k, v in sorted(r["safety_states"].items())) or "-"
-        lines.append(
-            f"| {r['drone']} | {r['role']} | {r['through_alley']} | {kinds} | {r['landed']} | "
-            f"{_percentile_text(r['lateness_ms'])} | {_percentile_text(r['compute_ms'])} | "
-            f"{r['ticks']} ({r['missed_ticks']}) | {states} | {r['stop_reason']} |"
-        )
-    lines += ["", "![trajectories (SITL ground truth)](sitl/trajectories.png)", ""]
-    if timeline:
-        lines += ["![x along the mission, from the drones' own estimates](timeline.png)", ""]
-    lines += [
-        "## Files",
-        "",
-        "- `drone_<i>.json`: each drone's full onboard config; `drone_<i>.log`: its process output;",
-        "  `drone_<i>.jsonl`: its flight log (every tick); `drone_<i>.summary.json`: its summary",
-        "- `sitl/`: the SITL's ground truth (flight.npz, metrics.json, trajectories.png, flight.gif); `sitl.log`",
-        "- `scenario.yaml`: the resolved scenario; `report.json`: this report's data",
-        "",
-    ]
-    return "\n".join(lines)
 
 
 def run_demo(options: DemoOptions, say=print) -> int:
@@ -872,4 +483,4 @@ def run_demo(options: DemoOptions, say=print) -> int:
             signal.signal(sig, handler)
 
 
-__all__ = ["DEMO_SCENARIO", "SHORT_OVERRIDES", "SUCCESS_RULE", "Demo", "DemoOptions", "make_plan", "run_demo"]
+__all__ = ["DEMO_SCENARIO", "SHORT_OVERRIDES", "Demo", "DemoOptions", "make_plan", "run_demo"]

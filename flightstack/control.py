@@ -1,0 +1,339 @@
+"""Mission control between the ground station and the drones: its messages, their wire codec and their key
+expressions, defined here once for every sender and receiver (`flightstack.onboard` on a drone,
+`flightstack.ground.station` at the ground station).
+
+Ground to drone: `Go` (the common start time and the mission's length) and `Stop` (land now; `emergency`
+also asks the drone to relay the swarm's emergency stop to its peers). Drone to ground: `Ready` (airborne,
+meshed, waiting for the go) and `Progress` (where its flight stands, twice a second).
+
+Wire format: one JSON object in UTF-8, the schema version first, then the message's type and its fields,
+e.g. `{"v":1,"type":"go","start_s":1234.5,"duration_s":34.0}`. Why JSON here when the peer state is packed
+binary (`flightstack.peer`): these messages are few (a handful a second per drone), their fields grow with
+the mission, and an operator reads them with any Zenoh tool. What the binary codec gets from its fixed size,
+this one gets from strict decoding: a payload over `MAX_MESSAGE_BYTES`, text that is not JSON, NaN or
+Infinity, a repeated name, a missing or unknown field, a field of the wrong type (a bool is no number) or
+out of range, another schema version or another message type is refused with a `ControlMessageError` whose
+`reason` names the fault. Receivers count refusals (`DropCounts`) and drop the message; they never raise in
+a Zenoh callback. A new schema is a new `v`, never a silent reinterpretation of a field.
+
+Keys, under the swarm's prefix beside the peer state: `swarm/v1/<swarm>/ready/<id>`, `.../progress/<id>`,
+`.../go` and `.../stop`. A ready or progress message names its drone twice, in the key and in the body; the
+two must agree (`decode(..., key=...)`), so a drone cannot speak for another by mistake.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import numbers
+import operator
+import threading
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any, ClassVar, TypeVar
+
+from .leadership import NO_LEADER
+from .peer import KEY_PREFIX, MAX_DRONE_ID, _id_chunk, _swarm_chunk, drone_id_of_key
+from .safety import SafetyState
+
+CONTROL_VERSION = 1
+"""The schema version every message carries as "v"."""
+MAX_MESSAGE_BYTES = 1024
+"""Larger payloads are refused before parsing; every valid message is well under it."""
+MAX_TEXT_CHARS = 160
+"""The longest free text (a stop's reason); with JSON escapes it still fits MAX_MESSAGE_BYTES."""
+PHASES = ("starting", "connecting", "taking_off", "ready", "flying", "landing", "landed", "failed", "error")
+"""Where a drone's flight stands, in the order it passes them (the last three end it)."""
+SAFETY_STATES = tuple(state.value for state in SafetyState)
+
+
+class ControlDropReason(StrEnum):
+    """Why a received control message was refused."""
+
+    OVERSIZED = "oversized"
+    NOT_JSON = "not_json"
+    NOT_AN_OBJECT = "not_an_object"
+    WRONG_VERSION = "wrong_version"
+    WRONG_TYPE = "wrong_type"
+    MISSING_FIELD = "missing_field"
+    UNKNOWN_FIELD = "unknown_field"
+    BAD_FIELD = "bad_field"
+    KEY_MISMATCH = "key_mismatch"
+    INTERNAL = "internal"
+
+
+class ControlMessageError(ValueError):
+    """A control message (received, or being built) is not valid; `reason` is a ControlDropReason."""
+
+    def __init__(self, reason: ControlDropReason, detail: str) -> None:
+        self.reason = ControlDropReason(reason)
+        self.detail = detail
+        super().__init__(f"control message refused ({self.reason}): {detail}")
+
+
+# -- field checks (shared by construction and decoding) -----------------------------------------------------
+def _bad(message: object, name: str, expected: str, value: object) -> ControlMessageError:
+    return ControlMessageError(
+        ControlDropReason.BAD_FIELD, f"{type(message).__name__}.{name} must be {expected}, got {value!r}"
+    )
+
+
+def _check_int(message: object, name: str, low: int, high: int) -> None:
+    """An integer (a numpy one is stored as int; a bool or a float is refused) in low..high."""
+    value = getattr(message, name)
+    try:
+        number = None if isinstance(value, bool) else operator.index(value)
+    except TypeError:
+        number = None
+    if number is None or not low <= number <= high:
+        raise _bad(message, name, f"an integer in {low}..{high}", value)
+    object.__setattr__(message, name, number)
+
+
+def _check_float(message: object, name: str, low: float = -math.inf, low_open: bool = False) -> None:
+    """A finite number (stored as float; a bool is refused) at or above low, or above it."""
+    value = getattr(message, name)
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise _bad(message, name, "a number", value)
+    try:
+        value = float(value)
+    except OverflowError:  # an integer beyond any float
+        value = math.inf
+    if not math.isfinite(value) or value < low or (low_open and value == low):
+        bound = "" if low == -math.inf else f" {'>' if low_open else '>='} {low:g}"
+        raise _bad(message, name, f"a finite number{bound}", value)
+    object.__setattr__(message, name, value)
+
+
+def _check_bool(message: object, name: str) -> None:
+    value = getattr(message, name)
+    if not isinstance(value, bool):
+        raise _bad(message, name, "true or false", value)
+
+
+def _check_text(message: object, name: str, choices: tuple[str, ...] | None = None) -> None:
+    value = getattr(message, name)
+    if choices is not None:
+        if not isinstance(value, str) or value not in choices:
+            raise _bad(message, name, f"one of {list(choices)}", value)
+    elif not isinstance(value, str) or len(value) > MAX_TEXT_CHARS:
+        raise _bad(message, name, f"text of at most {MAX_TEXT_CHARS} characters", value)
+
+
+# -- the messages -------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Ready:
+    """A drone is airborne and meshed and waits for the go (repeated until the go comes)."""
+
+    TYPE: ClassVar[str] = "ready"
+    drone_id: int
+
+    def __post_init__(self) -> None:
+        _check_int(self, "drone_id", 0, MAX_DRONE_ID)
+
+
+@dataclass(frozen=True)
+class Go:
+    """The ground station's start: every drone's loop starts at start_s and flies duration_s at most."""
+
+    TYPE: ClassVar[str] = "go"
+    start_s: float
+    """CLOCK_MONOTONIC seconds, the clock every process of the ground station's machine shares."""
+    duration_s: float
+
+    def __post_init__(self) -> None:
+        _check_float(self, "start_s")
+        _check_float(self, "duration_s", 0.0, low_open=True)
+
+
+@dataclass(frozen=True)
+class Stop:
+    """The ground station's end of the mission: every loop stops and its drone lands."""
+
+    TYPE: ClassVar[str] = "stop"
+    reason: str
+    emergency: bool = False
+    """Also relay the swarm's emergency stop on the peer mesh, so that every drone's safety monitor lands it
+    now, even one whose link to the ground station is down."""
+
+    def __post_init__(self) -> None:
+        _check_text(self, "reason")
+        _check_bool(self, "emergency")
+
+
+@dataclass(frozen=True)
+class Progress:
+    """Where one drone's flight stands: sent twice a second and at every change of phase."""
+
+    TYPE: ClassVar[str] = "progress"
+    drone_id: int
+    phase: str
+    """One of PHASES."""
+    t_s: float
+    """When this was sent, on the drone's clock."""
+    airborne: bool
+    leader: int
+    """The leader this drone follows (itself when it leads), NO_LEADER (-1) when it knows none."""
+    waypoints_reached: int
+    waypoints_total: int
+    mission_finished: bool
+    safety: str
+    """The safety monitor's state (SAFETY_STATES)."""
+
+    def __post_init__(self) -> None:
+        _check_int(self, "drone_id", 0, MAX_DRONE_ID)
+        _check_text(self, "phase", PHASES)
+        _check_float(self, "t_s")
+        _check_bool(self, "airborne")
+        _check_int(self, "leader", NO_LEADER, MAX_DRONE_ID)
+        _check_int(self, "waypoints_total", 0, MAX_DRONE_ID)
+        _check_int(self, "waypoints_reached", 0, self.waypoints_total)
+        _check_bool(self, "mission_finished")
+        _check_text(self, "safety", SAFETY_STATES)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+ControlMessage = Ready | Go | Stop | Progress
+M = TypeVar("M", Ready, Go, Stop, Progress)
+
+
+# -- the codec ----------------------------------------------------------------------------------------------
+def encode(message: ControlMessage) -> bytes:
+    """The message's wire form (module docstring); its fields were checked when it was built."""
+    if not isinstance(message, Ready | Go | Stop | Progress):
+        raise TypeError(f"not a control message: {type(message).__name__}")
+    body = {"v": CONTROL_VERSION, "type": message.TYPE, **dataclasses.asdict(message)}
+    payload = json.dumps(body, separators=(",", ":"), ensure_ascii=False, allow_nan=False).encode("utf-8")
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise ControlMessageError(ControlDropReason.OVERSIZED, f"{len(payload)} bytes > {MAX_MESSAGE_BYTES}")
+    return payload
+
+
+def _refuse_constant(name: str) -> None:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _unique_names(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    names = [name for name, _ in pairs]
+    if len(set(names)) != len(names):
+        repeated = sorted({name for name in names if names.count(name) > 1})
+        raise ValueError(f"names repeated: {repeated}")
+    return dict(pairs)
+
+
+def decode(payload: bytes | bytearray | memoryview, expected: type[M], key: str | None = None) -> M:
+    """The message of type `expected` in payload, or ControlMessageError naming what is wrong. With `key` (the
+    key it arrived on), a message that names a drone must name the key's drone."""
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise ControlMessageError(ControlDropReason.OVERSIZED, f"{len(payload)} bytes > {MAX_MESSAGE_BYTES}")
+    try:
+        data = json.loads(bytes(payload).decode("utf-8"), parse_constant=_refuse_constant,
+                          object_pairs_hook=_unique_names)  # fmt: skip
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise ControlMessageError(ControlDropReason.NOT_JSON, f"{exc}; starts {bytes(payload[:32])!r}") from None
+    if not isinstance(data, dict):
+        raise ControlMessageError(ControlDropReason.NOT_AN_OBJECT, f"a JSON {type(data).__name__}, not an object")
+    version = data.pop("v", None)
+    if type(version) is not int or version != CONTROL_VERSION:
+        raise ControlMessageError(
+            ControlDropReason.WRONG_VERSION, f"schema version {version!r}, this drone speaks {CONTROL_VERSION}"
+        )
+    kind = data.pop("type", None)
+    if kind != expected.TYPE:
+        raise ControlMessageError(ControlDropReason.WRONG_TYPE, f"type {kind!r} where {expected.TYPE!r} belongs")
+    names = [f.name for f in dataclasses.fields(expected)]
+    if missing := [name for name in names if name not in data]:
+        raise ControlMessageError(ControlDropReason.MISSING_FIELD, f"{expected.TYPE} lacks {missing}")
+    if unknown := sorted(set(data) - set(names)):
+        raise ControlMessageError(ControlDropReason.UNKNOWN_FIELD, f"{expected.TYPE} has no {unknown}")
+    message = expected(**data)
+    if key is not None and hasattr(message, "drone_id") and drone_id_of_key(key) != message.drone_id:
+        raise ControlMessageError(ControlDropReason.KEY_MISMATCH, f"drone {message.drone_id} sent on {key!r}")
+    return message
+
+
+class DropCounts:
+    """Refused control messages by reason, with the last refusal's detail of each; safe to update from Zenoh
+    callback threads."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._counts: dict[str, int] = {}
+        self._last: dict[str, str] = {}
+
+    def count(self, error: BaseException) -> None:
+        """One refusal: a ControlMessageError by its reason, anything else as INTERNAL."""
+        if isinstance(error, ControlMessageError):
+            reason, detail = str(error.reason), error.detail
+        else:
+            reason, detail = str(ControlDropReason.INTERNAL), f"{type(error).__name__}: {error}"
+        with self._lock:
+            self._counts[reason] = self._counts.get(reason, 0) + 1
+            self._last[reason] = detail[:200]
+
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counts)
+
+    def last(self) -> dict[str, str]:
+        with self._lock:
+            return dict(self._last)
+
+    @property
+    def total(self) -> int:
+        with self._lock:
+            return sum(self._counts.values())
+
+
+# -- key expressions ----------------------------------------------------------------------------------------
+def ready_key(swarm: str, drone_id: int) -> str:
+    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/ready/{_id_chunk(drone_id)}"
+
+
+def ready_selector(swarm: str) -> str:
+    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/ready/*"
+
+
+def progress_key(swarm: str, drone_id: int) -> str:
+    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/progress/{_id_chunk(drone_id)}"
+
+
+def progress_selector(swarm: str) -> str:
+    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/progress/*"
+
+
+def go_key(swarm: str) -> str:
+    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/go"
+
+
+def stop_key(swarm: str) -> str:
+    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/stop"
+
+
+__all__ = [
+    "CONTROL_VERSION",
+    "MAX_MESSAGE_BYTES",
+    "MAX_TEXT_CHARS",
+    "NO_LEADER",
+    "PHASES",
+    "SAFETY_STATES",
+    "ControlDropReason",
+    "ControlMessage",
+    "ControlMessageError",
+    "DropCounts",
+    "Go",
+    "Progress",
+    "Ready",
+    "Stop",
+    "decode",
+    "encode",
+    "go_key",
+    "progress_key",
+    "progress_selector",
+    "ready_key",
+    "ready_selector",
+    "stop_key",
+]

@@ -1,0 +1,93 @@
+"""The ground station's side of mission control: one Zenoh session that hears every drone's readiness and
+progress and sends the go and the stop (messages and keys: `flightstack.control`).
+
+The session listens on the control endpoint that every drone's onboard process connects to. Zenoh runs the
+subscriber callbacks on its own threads: they decode strictly, store the result or count the refusal under
+one lock, and never raise, so a malformed message from one drone costs that message and nothing else.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+
+import zenoh
+
+from ..control import (
+    DropCounts,
+    Go,
+    Progress,
+    Ready,
+    Stop,
+    decode,
+    encode,
+    go_key,
+    progress_selector,
+    ready_selector,
+    stop_key,
+)
+from ..peer import zenoh_config
+
+
+class GroundStation:
+    """Readiness and progress in, go and stop out, for one swarm over one control endpoint."""
+
+    def __init__(self, endpoint: str, swarm: str, lease_ms: int = 500) -> None:
+        self.swarm = swarm
+        self.drops = DropCounts()
+        """Refused ready and progress messages, by reason."""
+        self._lock = threading.Lock()
+        self._ready: set[int] = set()
+        self._progress: dict[int, Progress] = {}
+        self._session = zenoh.open(zenoh_config((endpoint,), (), lease_ms=lease_ms))
+        self._declared: list = []
+        try:
+            self._declared.append(self._session.declare_subscriber(ready_selector(swarm), self._on_ready))
+            self._declared.append(self._session.declare_subscriber(progress_selector(swarm), self._on_progress))
+            self._go = self._session.declare_publisher(go_key(swarm))
+            self._stop = self._session.declare_publisher(stop_key(swarm))
+            self._declared += [self._go, self._stop]
+        except BaseException:
+            self.close()
+            raise
+
+    def _on_ready(self, sample: zenoh.Sample) -> None:
+        try:
+            ready = decode(sample.payload.to_bytes(), Ready, key=str(sample.key_expr))
+        except Exception as exc:  # a Zenoh callback never raises: the refusal is counted
+            self.drops.count(exc)
+            return
+        with self._lock:
+            self._ready.add(ready.drone_id)
+
+    def _on_progress(self, sample: zenoh.Sample) -> None:
+        try:
+            progress = decode(sample.payload.to_bytes(), Progress, key=str(sample.key_expr))
+        except Exception as exc:  # as in _on_ready
+            self.drops.count(exc)
+            return
+        with self._lock:
+            self._progress[progress.drone_id] = progress
+
+    def snapshot(self) -> tuple[set[int], dict[int, Progress]]:
+        """The drones that announced readiness, and every drone's latest progress."""
+        with self._lock:
+            return set(self._ready), dict(self._progress)
+
+    def go(self, start_s: float, duration_s: float) -> None:
+        self._go.put(encode(Go(start_s=start_s, duration_s=duration_s)))
+
+    def stop(self, reason: str, emergency: bool = False) -> None:
+        self._stop.put(encode(Stop(reason=reason, emergency=emergency)))
+
+    def close(self) -> None:
+        """Undeclare everything and close the session; safe to call twice."""
+        for entity in reversed(self._declared):
+            with contextlib.suppress(Exception):  # shutting down: the session close below ends it anyway
+                entity.undeclare()
+        self._declared = []
+        with contextlib.suppress(Exception):
+            self._session.close()
+
+
+__all__ = ["GroundStation"]
