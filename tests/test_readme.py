@@ -8,7 +8,8 @@
   install step, then the tests) and the same install step followed by the demo.
 - The README's command table names every subcommand of both command lines, and nothing else.
 - Every scenario shown in a `yaml` block of docs/ loads through the scenario schema.
-- Every relative link and picture points at a file of the repository.
+- Every relative link and picture points at a file of the repository, and every repository path named in
+  inline code (`flightstack/peer.py`, `calibration/bench/`) exists, so a moved file shows in the docs.
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ TEST_STEP = ".venv/bin/python -m pytest -q"
 _FENCE = re.compile(r"^```([\w-]*)[ \t]*\n(.*?)^```[ \t]*$", re.MULTILINE | re.DOTALL)
 _LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
 _SUBCOMMANDS = re.compile(r"\{([a-z0-9_,-]+)\}")
+_REPO_PATH = re.compile(r"`((?:flightstack|sim_bullet|calibration|policies|tools|tests|docs|\.ci)/[^`\s]*)`")
+_PLACEHOLDER = re.compile(r"[<>*A-Z]")  # calibration/profiles/<airframe>.yaml, policies/NAME
 
 
 @dataclass(frozen=True)
@@ -146,3 +149,11 @@ def test_every_relative_link_resolves(page: Path) -> None:
         if not (page.parent / path).exists():
             missing.append(target)
     assert missing == [], f"{page.relative_to(REPO)}: links to files that do not exist"
+
+
+@pytest.mark.parametrize("page", [pytest.param(p, id=str(p.relative_to(REPO))) for p in PAGES])
+def test_every_repository_path_named_exists(page: Path) -> None:
+    prose = _FENCE.sub("", page.read_text())
+    named = [path for path in _REPO_PATH.findall(prose) if not _PLACEHOLDER.search(path)]
+    missing = [path for path in named if not (REPO / path).exists()]
+    assert missing == [], f"{page.relative_to(REPO)}: names repository paths that do not exist"
