@@ -1,4 +1,5 @@
-"""flightstack's one meeting point of the project's ENU/FLU with MAVLink's NED/FRD (DESIGN.md contract 1).
+"""flightstack's one meeting point of the project's ENU/FLU with MAVLink's NED/FRD (docs/architecture.md,
+Frames and units).
 
 World: ENU (x east, y north, z up) inside the project, NED (x north, y east, z down) on the wire.
 Body: FLU (x forward, y left, z up) inside, FRD (x forward, y right, z down) on the wire.

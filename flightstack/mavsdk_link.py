@@ -20,10 +20,10 @@ happen in `flightstack.frames` only.
 
 Errors: a command the vehicle refuses raises `CommandDenied` (MAVSDK's result name plus the vehicle's own
 reason when it sent one as STATUSTEXT), no answer or a condition not reached in time raises `VehicleTimeout`;
-every await is bounded (STYLE.md 7). Offboard: the first VELOCITY / POSITION / HOVER setpoint is set before
-`offboard.start()`, as PX4 requires; MAVSDK then repeats the newest one at 20 Hz. When the vehicle leaves
-offboard on its own (a failsafe, an operator's mode switch), the next setpoint enters it again. LAND commands
-PX4's land mode once; after that only a new `takeoff()` accepts setpoints again.
+every await is bounded, so a silent vehicle cannot hang the loop. Offboard: the first VELOCITY / POSITION /
+HOVER setpoint is set before `offboard.start()`, as PX4 requires; MAVSDK then repeats the newest one at
+20 Hz. When the vehicle leaves offboard on its own (a failsafe, an operator's mode switch), the next setpoint
+enters it again. LAND commands PX4's land mode once; after that only a new `takeoff()` accepts setpoints again.
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """The safety monitor: what overrides the policy when the estimator, the pose source, the peers, the geofence,
 the policy or the operator says the drone must not simply fly on.
 
-Small on purpose (STYLE principle 5): pure logic, no I/O, no threads, no clock of its own. The control loop
+Small on purpose, so that it is tested on its own and works when the policy, the link or the estimator does
+not: pure logic, no I/O, no threads, no clock of its own. The control loop
 calls `SafetyMonitor.step` once per tick with what it knows and sends the command of the decision instead of
 the policy's setpoint whenever that command is not `Command.NONE`.
 

@@ -1,4 +1,5 @@
-"""Scenario files (DESIGN.md contract 6): arena, swarm, sensors, physics switches, mission, episode.
+"""Scenario files (docs/architecture.md, Scenario file and mission brief): arena, swarm, sensors, physics
+switches, mission, episode.
 
 A scenario is read once into frozen dataclasses; every key is checked and an unknown one is an error, so a
 misspelt option fails at load time with the file and dotted key. Positions inside an area are given
@@ -98,7 +99,7 @@ class Spawn:
 
 @dataclass(frozen=True)
 class Zones:
-    """The seed report's regions around each drone, scaled to Crazyflie size."""
+    """The regions around each drone (docs/reward-design.md, Zones), scaled to Crazyflie size."""
 
     too_close_m: float
     good_inner_m: float

@@ -4,9 +4,9 @@ One interface, several backends: the in-process simulator (`sim_bullet.sim_vehic
 simulated world in one process, real time or lockstep) and MAVSDK talking MAVLink to PX4 or to the SITL
 vehicles (`flightstack.mavsdk_link`). The loop never knows which one it drives.
 
-Frames and units (DESIGN.md contract 1): world ENU, SI units. A backend that speaks NED/FRD converts at its
-own edge. Times are seconds on the clock the loop runs on (`Clock.now()`): the wall clock for real vehicles
-and real-time simulation, the simulated clock in lockstep.
+Frames and units (docs/architecture.md, Frames and units): world ENU, SI units. A backend that speaks NED/FRD
+converts at its own edge. Times are seconds on the clock the loop runs on (`Clock.now()`): the wall clock for
+real vehicles and real-time simulation, the simulated clock in lockstep.
 """
 
 from __future__ import annotations
@@ -138,11 +138,12 @@ async def sleep_until_monotonic(t_s: float, precise: bool = False) -> None:
     """Sleep until time.monotonic() reaches t_s; a t_s already passed still yields once to the event loop.
 
     asyncio waits in epoll, whose timeout is whole milliseconds rounded up, so an asyncio sleep wakes 0-1 ms
-    after its time on top of the kernel's own wake-up (on the development VM: 50 Hz loops woke 0.7 ms late
-    at the median, 1.3-1.6 ms at p99). precise: asyncio only until `PRECISE_WAIT_S` before t_s, then
-    `time.sleep` for the rest (a nanosecond timer; it releases the GIL, so the peer link's threads go on,
-    but this event loop waits with it for at most `PRECISE_WAIT_S`): 0.09 ms at the median, 0.2-0.35 ms
-    at p99 there. For tick deadlines only: a short poll would block the event loop for all of it."""
+    after its time on top of the kernel's own wake-up, jitter that a 50 Hz loop would carry into every tick.
+    precise: asyncio only until `PRECISE_WAIT_S` before t_s, then `time.sleep` for the rest (a nanosecond
+    timer, so only the kernel's wake-up is left; it releases the GIL, so the peer link's threads go on, but this event loop waits with it
+    for at most `PRECISE_WAIT_S`). How late each kind wakes on a given machine is what the onboard bench's
+    jitter job measures (docs/benchmarks.md). For tick deadlines only: a short poll would block the event
+    loop for all of it."""
     early = t_s - time.monotonic() - (PRECISE_WAIT_S if precise else 0.0)
     await asyncio.sleep(max(early, 0.0))
     if precise:

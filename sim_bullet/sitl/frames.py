@@ -1,4 +1,5 @@
-"""The simulator's side of the MAVLink edge, where the project's ENU/FLU meets NED/FRD (DESIGN.md contract 1).
+"""The simulator's side of the MAVLink edge, where the project's ENU/FLU meets NED/FRD (docs/architecture.md,
+Frames and units).
 The vector and yaw maps are `flightstack.frames`' (re-exported here); this module adds what only the
 simulator needs: its [x, y, z, w] quaternions, body-frame setpoints and geodetic positions.
 
