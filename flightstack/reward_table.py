@@ -12,8 +12,8 @@ from .config import ConfigError, Section
 
 REBOUND_FORMS = ("report", "code")
 
-# "<<" of the report's |R_ocp| << |R_iscp|, read as "at least this many times": the seed's own table has
-# |R_ocp| / |R_iscp| = 60 / 80, so a stricter reading would reject the seed's values.
+# "<<" of |R_ocp| << |R_iscp|, read as "at least this many times": the design's own table has
+# |R_ocp| / |R_iscp| = 60 / 80, so a stricter reading would reject its values (docs/reward-design.md, Priorities).
 MUCH_LESS = 1.25
 
 COLLISION_FIELDS = ("intra_swarm_collision", "obstacle_collision", "boundary_collision", "ground_collision")
@@ -21,7 +21,7 @@ SHAPING_FIELDS = ("alive_bonus", "lost_penalty", "sensed_count_change", "obstacl
 
 
 class RewardTableError(ValueError):
-    """A reward table breaks the report's priorities; `broken` lists every broken rule."""
+    """A reward table breaks the design's priorities; `broken` lists every broken rule."""
 
     def __init__(self, broken: list[str]) -> None:
         self.broken = tuple(broken)
@@ -30,7 +30,7 @@ class RewardTableError(ValueError):
 
 @dataclass(frozen=True)
 class RewardTable:
-    """Reward values (seed report Fig. 5, Unity `Drone_Agent.cs`) and the shaping switches.
+    """Reward values (docs/reward-design.md, Reward table: their sources) and the shaping switches.
 
     Every field is an optional key of a scenario's `rewards:` mapping, under the same name.
     """
@@ -42,7 +42,7 @@ class RewardTable:
     intra_swarm_collision: float = -80.0  # R_iscp: collision with another drone
     obstacle_collision: float = -60.0  # R_ocp
     boundary_collision: float = -60.0
-    ground_collision: float = -60.0  # not in the seed (no floor there): counts like a boundary
+    ground_collision: float = -60.0  # not in the Unity scene (no floor there): counts like a boundary
     too_close: float = -30.0  # R_tooclose: a member closer than r_tooclose
     bad_region: float = -10.0  # R_bad: a member in [r_tooclose, r_in]
     rebound_factor: float = 0.5  # rr_factor
@@ -78,7 +78,7 @@ def _value_fields(table: RewardTable) -> list[str]:
 
 
 def _magnitude_rules(table: RewardTable) -> list[tuple[str, bool]]:
-    """(rule, holds) for each ordering of the report (IV-B, IV-C); the ground counts as a collision."""
+    """(rule, holds) for each ordering (docs/reward-design.md, Priorities); the ground counts as a collision."""
     a = {name: abs(getattr(table, name)) for name in _value_fields(table)}
     collisions = COLLISION_FIELDS
     rules = [(f"|swarmation| > |{c}|", a["swarmation"] > a[c]) for c in collisions]
@@ -97,7 +97,7 @@ def _magnitude_rules(table: RewardTable) -> list[tuple[str, bool]]:
 
 
 def validate_priorities(table: RewardTable) -> None:
-    """Raise RewardTableError listing every broken rule: signs, the report's orderings, rebound settings."""
+    """Raise RewardTableError listing every broken rule: signs, the design's orderings, rebound settings."""
     broken = []
     values = {name: getattr(table, name) for name in _value_fields(table)}
     not_finite = [

@@ -1,27 +1,27 @@
-"""The seed's reward table and its per-step rewards, batched over G training areas of N drones.
+"""The reward table's per-step rewards, batched over G training areas of N drones (docs/reward-design.md).
 
-Zone terms (seed report IV-B, Unity `Drone_Agent.OnActionReceived`): each drone checks its own swarm
+Zone terms (as the Unity project's `Drone_Agent.OnActionReceived` counts them): each drone checks its own swarm
 members (not every drone it senses) once per step, and each of the four zone flags pays its reward once if
 any member lies in that zone (`flightstack.zones`). Swarmation pays once per addition to the drone's set
 (`flightstack.swarm`), with the rebound reward in one of two forms:
 
-- "report" (default, report IV-B: R_rebound = sum_i w_i R_swarm, w_i = 1): when drone i adds a drone,
+- "report" (default, the research report's R_rebound = sum_i w_i R_swarm, w_i = 1): when drone i adds a drone,
   every other alive member of i's set (after the addition) receives rebound_factor * R_swarm, and i
   receives R_swarm.
 - "code" (the Unity code): the joiner itself receives R_swarm + R_swarm * rebound_factor * (size - 1),
   size being its set size after the addition; nobody else receives anything.
 
-Leader group (`leader_group`, off by default): the report's GoodRegionReward is "a reward for staying within
-an optimal region around the leader" (IV-A), but its zone terms, as the seed code computes them, pay for
+Leader group (`leader_group`, off by default): the design's GoodRegionReward is "a reward for staying within
+an optimal region around the leader", but its zone terms, as the Unity code computes them, pay for
 any member nearby, so a group that leaves the leader behind is paid as well as one that follows it. With
 a value v > 0 every follower in the leader's connected group (alive drones linked within the sensing
 radius, true distances) receives v per step; no leader (before a takeover) pays nothing.
 
-A collision pays its penalty once, on the step it happens, together with that step's other terms. The seed
-has no floor; a crash into the ground here counts like a boundary collision.
+A collision pays its penalty once, on the step it happens, together with that step's other terms. The Unity
+scene has no floor; a crash into the ground here counts like a boundary collision.
 
-The seed's extra shaping (`Drone_Agent.AddNetReward`, not in the report) is off by default; each term has
-its own switch. As in the seed, the alive bonus, drone proximity, sensed-count change and obstacle
+The Unity code's extra shaping (`Drone_Agent.AddNetReward`, not part of the research report) is off by default;
+each term has its own switch. As in that code, the alive bonus, drone proximity, sensed-count change and obstacle
 proximity terms are divided by (sensed drones + ray count) when that is positive; the lost penalty is
 added after that division, undivided.
 """
@@ -37,7 +37,7 @@ from flightstack.zones import Zone, ZoneRadii, classify
 
 from .world import BOUNDARY, DRONE, GROUND, OBSTACLE
 
-# The seed's extra shaping constants (ananya183/Multi-Drone-RL, Assets/Scripts/Drone_Agent.cs, AddNetReward
+# The Unity code's extra shaping constants (ananya183/Multi-Drone-RL, Assets/Scripts/Drone_Agent.cs, AddNetReward
 # and the functions it calls).
 ALIVE_BONUS = 0.1  # AddSurvivalReward: every step alive
 LOST_PENALTY = -1.0  # AddLostReward: no drone sensed
