@@ -140,10 +140,10 @@ async def sleep_until_monotonic(t_s: float, precise: bool = False) -> None:
     asyncio waits in epoll, whose timeout is whole milliseconds rounded up, so an asyncio sleep wakes 0-1 ms
     after its time on top of the kernel's own wake-up, jitter that a 50 Hz loop would carry into every tick.
     precise: asyncio only until `PRECISE_WAIT_S` before t_s, then `time.sleep` for the rest (a nanosecond
-    timer, so only the kernel's wake-up is left; it releases the GIL, so the peer link's threads go on, but this event loop waits with it
-    for at most `PRECISE_WAIT_S`). How late each kind wakes on a given machine is what the onboard bench's
-    jitter job measures (docs/benchmarks.md). For tick deadlines only: a short poll would block the event
-    loop for all of it."""
+    timer, so only the kernel's wake-up is left; it releases the GIL, so the peer link's threads go on, but
+    this event loop waits with it for at most `PRECISE_WAIT_S`). How late each kind wakes on a given machine
+    is what the onboard bench's jitter job measures (docs/benchmarks.md). For tick deadlines only: a short
+    poll would block the event loop for all of it."""
     early = t_s - time.monotonic() - (PRECISE_WAIT_S if precise else 0.0)
     await asyncio.sleep(max(early, 0.0))
     if precise:
