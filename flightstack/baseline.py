@@ -91,8 +91,8 @@ class FlockingGains:
     leader_gain_per_s: float = 0.8
     """m/s of pull towards the leader per metre beyond the standoff."""
     leader_standoff_m: float = 0.6
-    """Followers are pulled to within this distance of the leader: the seed's good region around the
-    leader ends here (r_out)."""
+    """Followers are pulled to within this distance of the leader: the good region around the leader
+    ends here (r_out, docs/reward-design.md, Zones)."""
     waypoint_gain_m_s: float = 0.3
     """Feed-forward speed along the leader's course (from the leader to its next waypoint), so followers
     move with the leader instead of only chasing it; the pull supplies the rest."""

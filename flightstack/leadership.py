@@ -1,13 +1,13 @@
 """Leadership takeover when the leader fails: the decentralised rule every drone evaluates on its own.
 
-The seed report wants the swarm to recover from a failed leader without a coordinator. The rule here needs
-no negotiation: each drone keeps the current leader while it is alive (heard within a staleness timeout)
-and otherwise names, from its own peer list, the lowest-index drone of the largest connected group of
-living drones. Lowest index because it is deterministic, costs no extra messages (no votes, no bids, no
-rounds that can be lost on a lossy link) and uses only what every peer already has, the peer list and who
-is in range of whom; drones with the same view therefore pick the same leader in the same tick, and a view
-that differs only in who is absent still agrees on everybody it shares. The largest group wins because the
-mission continues with as many drones as can still follow.
+The swarm has to recover from a failed leader without a coordinator (docs/reward-design.md, Leader takeover).
+The rule here needs no negotiation: each drone keeps the current leader while it is alive (heard within a
+staleness timeout) and otherwise names, from its own peer list, the lowest-index drone of the largest
+connected group of living drones. Lowest index because it is deterministic, costs no extra messages (no votes,
+no bids, no rounds that can be lost on a lossy link) and uses only what every peer already has, the peer list
+and who is in range of whom; drones with the same view therefore pick the same leader in the same tick, and a
+view that differs only in who is absent still agrees on everybody it shares. The largest group wins because
+the mission continues with as many drones as can still follow.
 
 Everything is batched over G groups (training areas in simulation, one swarm on a vehicle) of N drones.
 """

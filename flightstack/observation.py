@@ -8,9 +8,10 @@ Every vector is expressed in the observer's heading frame (world ENU rotated by 
 estimated yaw), so a policy that sees it cannot depend on which way the drone happens to point. Two blocks
 stay in world terms on purpose: `boundary` (the geofence's sides are world axes) and `heading` itself.
 
-Neighbour slots follow the seed report: a variable number of sensed neighbours goes into K fixed slots,
-each sensed neighbour into one slot chosen at random on every call ("random-slots"), instead of zero-fill,
-which the report found misleads the network. "zero-fill" and "nearest-first" exist for comparison.
+Neighbour slots follow the reward design (docs/reward-design.md, Neighbour slots): a variable number of
+sensed neighbours goes into K fixed slots, each sensed neighbour into one slot chosen at random on every call
+("random-slots"), instead of zero-fill, which the design's authors found misleads the network. "zero-fill"
+and "nearest-first" exist for comparison.
 """
 
 from __future__ import annotations

@@ -1,14 +1,14 @@
-"""Who counts whom as a fellow swarm member: the seed's swarmation bookkeeping, batched over G groups
+"""Who counts whom as a fellow swarm member: the swarmation bookkeeping, batched over G groups
 (training areas) of N drones.
 
-As in the seed's Unity code (`Drone_Common.HasJustFormedSwarm`), each drone keeps its own set of swarm
-members, starting with itself. Each step a drone that senses drones outside its set adds one of them, the
-nearest, and that addition is its swarmation event. The seed names four cases by the two set sizes at that
-moment (`MergeCase`); in every case the sensed drone is added. Sets are not symmetric: j may count i while
-i does not yet count j. A set never shrinks within an episode, except that a drone removed from the
-episode (crashed) is dropped from every set.
+As in the Unity project's code (`Drone_Common.HasJustFormedSwarm`; docs/reward-design.md, Swarm sets), each
+drone keeps its own set of swarm members, starting with itself. Each step a drone that senses drones outside
+its set adds one of them, the nearest, and that addition is its swarmation event. The Unity code names four
+cases by the two set sizes at that moment (`MergeCase`); in every case the sensed drone is added. Sets are not
+symmetric: j may count i while i does not yet count j. A set never shrinks within an episode, except that a
+drone removed from the episode (crashed) is dropped from every set.
 
-Unlike the seed, where agents act one after another, every drone of a step sees the set sizes as they
+Unlike the Unity code, where agents act one after another, every drone of a step sees the set sizes as they
 were at the start of the step, so the outcome does not depend on the order of the drones.
 """
 
@@ -21,7 +21,7 @@ import numpy as np
 
 
 class MergeCase(IntEnum):
-    """The seed's four swarmation cases, by set size (1 = single) of this drone and of the sensed drone."""
+    """The Unity code's four swarmation cases, by set size (1 = single) of this drone and of the sensed drone."""
 
     NONE = 0
     BOTH_SINGLE = 1

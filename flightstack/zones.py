@@ -1,7 +1,7 @@
-"""The zone division around each drone (seed report sections III-B and IV): where a neighbour at a given
+"""The zone division around each drone (docs/reward-design.md, Zones): where a neighbour at a given
 distance lies.
 
-Boundaries are exactly those of the seed's Unity code (`Drone_Common.cs`): too close below r_tooclose; bad
+Boundaries are exactly those of the Unity project's code (`Drone_Common.cs`): too close below r_tooclose; bad
 region from r_tooclose to r_in, both ends included; good region above r_in up to r_out included; sensing
 zone above r_out up to r_sense included; outside beyond r_sense. A distance that is not finite (NaN for
 "no such drone", inf) is outside.
@@ -26,7 +26,7 @@ class Zone(IntEnum):
 
 @dataclass(frozen=True)
 class ZoneRadii:
-    """The four radii in metres, r_tooclose < r_in < r_out < r_sense (the seed's names in brackets).
+    """The four radii in metres, r_tooclose < r_in < r_out < r_sense (the design's names in brackets).
 
     Field names match the scenario file's `swarm.zones` keys, so `ZoneRadii(**asdict(scenario.swarm.zones))`
     builds one from a loaded scenario.
