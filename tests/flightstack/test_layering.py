@@ -1,24 +1,51 @@
-"""DESIGN.md's rule for the drone side: no flightstack module imports the simulator, torch or pybullet.
+"""The drone side's rule: flightstack never imports the simulator (sim_bullet, pybullet) or the trainer (torch,
+stable-baselines3), neither when its modules are imported nor when its commands run.
 
-A drone (or a ground station) installs flightstack alone; a module that pulled in sim_bullet would drag
-pybullet and torch onto it. Commands that drive the simulator on purpose (`flightstack fly --backend sim`,
-`flightstack demo`) import it inside the command, when they run, never at module import time.
+A drone (or a ground station) installs flightstack alone (`pip install .`); a module that pulled in
+sim_bullet would drag pybullet and torch onto it. Import time is checked for every module; run time for the
+two commands that matter, each recording `sys.modules` as its process exits: `flightstack onboard` flying a
+SITL vehicle (what a drone runs), and the ground-station process of `flightstack demo --short` (its SITL and
+onboard processes are children, started on purpose with the simulator). The ground station finds its
+simulator by entry point, which loads the registered backend object and nothing else of the simulator: that
+module (and its package) is the one allowed.
 """
 
 from __future__ import annotations
 
+import json
 import pkgutil
 import subprocess
 import sys
+from pathlib import Path
+
+import pytest
 
 import flightstack
+from flightstack.ground.backends import installed_backends
 
 FORBIDDEN = ("sim_bullet", "torch", "pybullet", "stable_baselines3")
+DEMO_TIMEOUT_S = 240
+
+RECORD_MODULES = (
+    "import atexit, json, sys\n"
+    "from flightstack.cli import main\n"
+    "def record():\n"
+    "    with open({path!r}, 'w') as f:\n"
+    "        json.dump(sorted(sys.modules), f)\n"
+    "atexit.register(record)\n"
+    "sys.exit(main(sys.argv[1:]))\n"
+)
+"""`python -c RECORD_MODULES.format(path=...) <flightstack arguments>`: the command, then its modules at exit."""
+
+
+def forbidden_in(modules: list[str], allowed: frozenset[str] = frozenset()) -> list[str]:
+    return sorted(m for m in modules if m.split(".")[0] in FORBIDDEN and m not in allowed)
 
 
 def test_importing_every_flightstack_module_loads_no_simulator_or_trainer() -> None:
-    modules = sorted(f"flightstack.{m.name}" for m in pkgutil.iter_modules(flightstack.__path__))
-    assert {"flightstack.loop", "flightstack.baseline", "flightstack.mavsdk_link", "flightstack.cli"} <= set(modules)
+    modules = sorted(m.name for m in pkgutil.walk_packages(flightstack.__path__, "flightstack."))
+    assert {"flightstack.loop", "flightstack.baseline", "flightstack.mavsdk_link", "flightstack.cli",
+            "flightstack.ground.demo", "flightstack.ground.backends"} <= set(modules)  # fmt: skip
     probe = (
         f"import importlib, sys\nfor name in {modules!r}:\n    importlib.import_module(name)\n"
         f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {FORBIDDEN!r})\n"
@@ -26,3 +53,37 @@ def test_importing_every_flightstack_module_loads_no_simulator_or_trainer() -> N
     )
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
+
+
+@pytest.mark.slow
+def test_flightstack_onboard_flying_loads_no_simulator_or_trainer(tmp_path: Path) -> None:
+    pytest.importorskip("mavsdk.asyncio")
+    from tests.one_drone_flight import fly_one_drone
+
+    record = tmp_path / "modules.json"
+    flight = fly_one_drone([sys.executable, "-c", RECORD_MODULES.format(path=str(record)), "onboard"], tmp_path)
+    assert flight.returncode == 0 and flight.summary["landed"], flight.output[-4000:]
+    modules = json.loads(record.read_text())
+    assert {"flightstack.onboard", "flightstack.mavsdk_link", "onnxruntime", "zenoh", "mavsdk"} <= set(modules)
+    assert forbidden_in(modules) == []
+
+
+def backend_modules() -> frozenset[str]:
+    """The registered backends' own modules and their packages: what loading an entry point imports."""
+    allowed = set()
+    for entry in installed_backends().values():
+        parts = entry.module.split(".")
+        allowed |= {".".join(parts[: i + 1]) for i in range(len(parts))}
+    return frozenset(allowed)
+
+
+@pytest.mark.slow
+def test_the_demo_ground_station_loads_no_simulator_or_trainer(tmp_path: Path) -> None:
+    pytest.importorskip("mavsdk.asyncio")
+    record, out = tmp_path / "modules.json", tmp_path / "demo"
+    command = [sys.executable, "-c", RECORD_MODULES.format(path=str(record)), "demo", "--short", "--out", str(out)]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=DEMO_TIMEOUT_S)
+    assert (out / "report.json").is_file(), done.stdout[-3000:] + done.stderr[-3000:]  # it ran to the report
+    modules = json.loads(record.read_text())
+    assert {"flightstack.ground.demo", "flightstack.ground.station", "zenoh"} <= set(modules)
+    assert forbidden_in(modules, allowed=backend_modules()) == []
