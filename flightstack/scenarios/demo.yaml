@@ -26,4 +26,4 @@ mission:
   speed_m_s: 0.5
 leader: {enabled: true, speed_m_s: 0.25, waypoints: mission, timeout_s: 0.5}
 events: {leader_failure_s: [24.0, 26.0]}
-rewards: {leader_group: 20.0}  # the report's good region "around the leader" (rewards.py)
+rewards: {leader_group: 20.0}  # the good region "around the leader" (docs/reward-design.md, Leader group)

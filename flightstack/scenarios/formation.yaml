@@ -1,7 +1,7 @@
 name: formation
 description: >
-  Phase 1 of the seed report's curriculum: drones spawn at random in an open arena with a few
-  obstacles and no leader; the swarm has to form.
+  Phase 1 of the design's curriculum (docs/reward-design.md, Curriculum): drones spawn at random in an
+  open arena with a few obstacles and no leader; the swarm has to form.
 seed: 0
 profile: cf21
 areas: 1

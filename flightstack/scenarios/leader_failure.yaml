@@ -17,4 +17,4 @@ swarm:
   zones: {too_close_m: 0.15, good_inner_m: 0.3, good_outer_m: 0.6, sense_m: 2.0}
 leader: {enabled: true, speed_m_s: 0.3, waypoints: random, random_count: 3, margin_m: 1.2, timeout_s: 0.5}
 events: {leader_failure_s: [8.0, 20.0]}
-rewards: {leader_group: 20.0}  # the report's good region "around the leader" (rewards.py)
+rewards: {leader_group: 20.0}  # the good region "around the leader" (docs/reward-design.md, Leader group)

@@ -22,4 +22,4 @@ mission:
   waypoints_m: [[-1.6, 0.0, 1.0], [1.6, 0.0, 1.0], [3.6, 0.0, 1.0]]
   speed_m_s: 0.5
 leader: {enabled: true, speed_m_s: 0.25, waypoints: mission}
-rewards: {leader_group: 20.0}  # the report's good region "around the leader" (rewards.py)
+rewards: {leader_group: 20.0}  # the good region "around the leader" (docs/reward-design.md, Leader group)

@@ -1,7 +1,7 @@
 name: waypoints
 description: >
-  Phase 2 of the seed report's curriculum: a scripted leader flies random waypoints across an open arena
-  and the followers keep formation around it.
+  Phase 2 of the design's curriculum (docs/reward-design.md, Curriculum): a scripted leader flies
+  random waypoints across an open arena and the followers keep formation around it.
 seed: 0
 areas: 1
 episode_s: 40.0
@@ -16,4 +16,4 @@ swarm:
   spawn: {center_m: [0.0, 0.0], size_m: [2.0, 2.0], altitude_m: 1.0, min_separation_m: 0.45}
   zones: {too_close_m: 0.15, good_inner_m: 0.3, good_outer_m: 0.6, sense_m: 2.0}
 leader: {enabled: true, speed_m_s: 0.3, waypoints: random, random_count: 3, margin_m: 1.2}
-rewards: {leader_group: 20.0}  # the report's good region "around the leader" (rewards.py)
+rewards: {leader_group: 20.0}  # the good region "around the leader" (docs/reward-design.md, Leader group)

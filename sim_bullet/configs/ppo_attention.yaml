@@ -1,7 +1,8 @@
-# Issue 4's training run, third version: the attention neighbour encoder (slots read with the drone's own
-# context, softmax heads, inverse distances), DAgger from the chain teacher on every scenario and swarm
-# size at once with a final cosine-decayed fit, a critic-only warm-up, then PPO with the teacher's pull.
-# 60 minutes on the 2-core machine in all.
+# The swarm-v3 training run (policies/swarm-v3/), third version: the attention neighbour encoder (slots read
+# with the drone's own context, softmax heads, inverse distances), DAgger from the chain teacher on every
+# scenario and swarm size at once with a final cosine-decayed fit, a critic-only warm-up, then PPO with the
+# teacher's pull. PPO stops at total_steps or max_wall_s, whichever comes first; the run's wall times are in
+# its model card.
 name: attention-teacher-mixed
 seed: 3
 curriculum: swarm_sizes

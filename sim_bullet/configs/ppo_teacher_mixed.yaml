@@ -1,6 +1,6 @@
-# Issue 4's training run: DAgger from the chain teacher on every scenario and swarm size at once, a
-# critic-only warm-up, then PPO with the teacher's pull decaying over the first 8M steps. 60 minutes on
-# the 2-core machine in all (about 8 of them imitation).
+# The swarm-ppo-v2 training run (docs/history/swarm-ppo-v2/): DAgger from the chain teacher on every scenario
+# and swarm size at once, a critic-only warm-up, then PPO with the teacher's pull decaying over the first 8M
+# steps. PPO stops at total_steps or max_wall_s, whichever comes first; the run's wall times are in its card.
 name: teacher-ppo-mixed
 seed: 2
 curriculum: swarm_sizes

@@ -1,6 +1,6 @@
 name: default
 description: >
-  The seed report's two-phase curriculum (free formation, then waypoint navigation behind a leader),
+  The design's two-phase curriculum (free formation, then waypoint navigation behind a leader),
   extended with the harder scenarios. A phase is left once every threshold holds on the evaluation
   episodes run after at least min_steps of training in it.
 phases:

@@ -1,9 +1,9 @@
 name: swarm_sizes
 description: >
   The default curriculum's phases plus free formation with 3 and with 12 drones, so that one policy
-  trains on the swarm sizes issue 4 evaluates it on. Every phase keeps 5 neighbour slots (the 6-drone
-  observation), so the phases share one observation spec; meant for `mixed: true`, where every phase
-  trains at once.
+  trains on the swarm sizes its model card evaluates it on (3, 6 and 12). Every phase keeps 5 neighbour
+  slots (the 6-drone observation), so the phases share one observation spec; meant for `mixed: true`,
+  where every phase trains at once.
 phases:
   - name: formation
     scenario: formation
