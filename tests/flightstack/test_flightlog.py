@@ -108,6 +108,7 @@ def test_an_existing_log_is_never_overwritten(tmp_path):
         log.write({"tick": 0})
 
 
+@pytest.mark.slow
 def test_a_flight_killed_with_sigkill_leaves_a_readable_log(tmp_path):
     """A real `flightstack fly` (two loops, real Zenoh, the simulator in real time) killed mid-flight."""
     out = tmp_path / "run"

@@ -1,9 +1,13 @@
-"""The classical baseline flown through the real environment: the issue's acceptance flight."""
+"""The classical baseline flown through the real environment: whole episodes of formation and of a leader failure."""
 
 from __future__ import annotations
 
+import pytest
+
 from flightstack.scenario import load_scenario
 from sim_bullet.eval import EVAL_SEED, baseline_policy, run_episodes, summarise
+
+pytestmark = pytest.mark.slow  # whole episodes through the environment
 
 
 def test_the_baseline_flies_formation_for_20_episodes_without_an_intra_swarm_collision() -> None:

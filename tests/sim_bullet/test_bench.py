@@ -32,6 +32,7 @@ def test_one_configuration_reports_consistent_numbers() -> None:
     assert result.peak_rss_mb > 0
 
 
+@pytest.mark.slow
 def test_run_bench_runs_each_configuration_in_its_own_process() -> None:
     """About 10 s: two 4 s configurations (quick) plus a process start each."""
     result = run_bench(quick=True, sizes=((2, 1), (2, 2)))

@@ -96,6 +96,7 @@ def fresh_observations(scenario: str, model: PPO, steps: int = 20) -> np.ndarray
     return np.concatenate(rows).astype(np.float32)
 
 
+@pytest.mark.slow
 def test_the_result_reports_parity_on_10k_recorded_observations(exported: dict[str, Any]) -> None:
     result = exported["result"]
     assert result["onnx"] == str(exported["onnx"])

@@ -40,6 +40,7 @@ def alley_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[int, dict, Path
     return code, json.loads(out), run
 
 
+@pytest.mark.slow
 def test_the_narrow_alley_mission_succeeds(alley_run: tuple[int, dict, Path]) -> None:
     code, summary, run = alley_run
     assert code == 0
@@ -119,6 +120,7 @@ def test_a_failed_mission_prints_a_one_line_verdict(tmp_path: Path) -> None:
     assert len(out.splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_render_rewrites_the_pictures_of_a_run(alley_run: tuple[int, dict, Path]) -> None:
     _, _, run = alley_run
     (run / "flight.gif").unlink()

@@ -62,6 +62,7 @@ def test_reset_and_step_have_the_shapes_and_dtypes_sb3_expects() -> None:
     env.close()
 
 
+@pytest.mark.slow
 def test_vec_env_seed_is_used_by_the_next_reset() -> None:
     env = SwarmVecEnv("formation", seed=0, **SMALL)
     env.seed(11)
@@ -93,6 +94,7 @@ def test_a_time_limit_ends_every_slot_with_episode_info_and_terminal_observation
     env.close()
 
 
+@pytest.mark.slow
 def test_a_crashed_slot_is_done_once_then_waits_with_zeros_until_its_area_restarts(tmp_path: Path) -> None:
     env = SwarmVecEnv(small_arena(tmp_path, episode_s=2.0), seed=0)  # 96 ticks
     env.reset()
@@ -126,6 +128,7 @@ def test_a_crashed_slot_is_done_once_then_waits_with_zeros_until_its_area_restar
     env.close()
 
 
+@pytest.mark.slow
 def test_ppo_learns_on_the_vec_env() -> None:
     from stable_baselines3 import PPO
 
@@ -142,6 +145,7 @@ def test_ppo_learns_on_the_vec_env() -> None:
     env.close()
 
 
+@pytest.mark.slow
 def test_a_mixed_env_steps_every_scenario_side_by_side() -> None:
     from sim_bullet.vec_env import MixedVecEnv
 

@@ -335,6 +335,7 @@ def differences(a: list[Snapshot], b: list[Snapshot], names=PHYSICS + READINGS) 
 OBSTACLES_2X3 = {"areas": 2, "swarm.drones": 3, "sensors.uwb": True}
 
 
+@pytest.mark.slow
 def test_same_seed_is_bit_identical_and_another_seed_is_not() -> None:
     first = SwarmSim("obstacles", seed=11, **OBSTACLES_2X3)
     second = SwarmSim("obstacles", seed=11, **OBSTACLES_2X3)
@@ -347,6 +348,7 @@ def test_same_seed_is_bit_identical_and_another_seed_is_not() -> None:
         assert not np.array_equal(a[-1][name], c[-1][name])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("new_seed", [11, 12])
 def test_reset_with_a_seed_reproduces_a_fresh_simulator_with_that_seed(new_seed: int) -> None:
     """After flying, `reset(seed)` must give the layouts, flight and readings of `SwarmSim(seed=seed)`."""
@@ -388,6 +390,7 @@ def test_reset_areas_regenerates_only_that_area() -> None:
     assert result.collision[4] == NONE
 
 
+@pytest.mark.slow
 def test_reset_areas_leaves_the_other_areas_flight_untouched() -> None:
     """Area 0's physics after area 1 is reset mid-run equals a run without that reset, bit for bit."""
     reset = SwarmSim("obstacles", seed=5, **OBSTACLES_2X3)
@@ -399,6 +402,7 @@ def test_reset_areas_leaves_the_other_areas_flight_untouched() -> None:
     assert differences(after_reset, without, PHYSICS) == []
 
 
+@pytest.mark.slow
 def test_reset_areas_leaves_the_other_areas_sensor_readings_untouched() -> None:
     """sim.py promises that a reset in one area never changes another area's random numbers: area 0's
     sensor readings after area 1 is reset must equal those of a run without the reset, bit for bit."""
@@ -409,6 +413,7 @@ def test_reset_areas_leaves_the_other_areas_sensor_readings_untouched() -> None:
     assert differences(run(reset, 20, slice(0, 3), start=40), run(plain, 20, slice(0, 3), start=40), READINGS) == []
 
 
+@pytest.mark.slow
 def test_a_crash_in_one_area_does_not_disturb_another() -> None:
     """Two sims, same seed, 2 areas of 3: in one, area 1's drones fly east into the wall and crash."""
     quiet = SwarmSim("formation", seed=2, **{"areas": 2, "swarm.drones": 3, "sensors.uwb": True})

@@ -9,6 +9,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from flightstack.scenario import load_scenario
 from tests.support import REPO
@@ -17,6 +18,7 @@ sys.path.insert(0, str(REPO / "tools"))
 import experiments
 
 
+@pytest.mark.slow
 def test_the_encoders_experiment_fits_every_encoder_to_the_same_labels_and_flies_it(tmp_path: Path) -> None:
     phases = [SimpleNamespace(scenario=load_scenario("formation", episode_s=2.0))]
     result = experiments.run_encoders(600, 2, 1, tmp_path, phases=phases, episode_s=2.0)

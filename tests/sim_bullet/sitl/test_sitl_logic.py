@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from flightstack.config import ConfigError
 from flightstack.profile import load_profile
 from sim_bullet.sitl import frames
 from sim_bullet.sitl.battery import BatteryModel
@@ -75,8 +76,24 @@ def test_params_encode_ints_bytewise(profile):
     assert store.get("MAV_SYS_ID") == 3
     assert store.set("MPC_XY_VEL_MAX", 100.0) and store.get("MPC_XY_VEL_MAX") == profile.controller.max_velocity_xy_m_s
     assert not store.set("COM_OF_LOSS_T", math.nan)
-    with pytest.raises(KeyError, match="unknown SITL parameter"):
-        ParamStore(default_params(profile, 1), {"NOT_A_PARAM": 1})
+
+
+@pytest.mark.parametrize(
+    ("overrides", "reason"),
+    [
+        ({"NOT_A_PARAM": 1}, "unknown SITL parameter"),
+        ({"MPC_XY_P": "abc"}, "must be a finite number"),
+        ({"MPC_XY_P": True}, "must be a finite number"),
+        ({"MPC_XY_P": math.inf}, "must be a finite number"),
+        ({"MPC_XY_P": 50.0}, r"must be in \[0, 2\]"),
+        ({"BAT_N_CELLS": 1.5}, "must be an integer"),
+    ],
+)
+def test_parameter_defaults_are_refused_naming_the_parameter_not_clamped(profile, overrides, reason):
+    """A default is what the user typed: out of range is an error (a ground station's PARAM_SET is clamped)."""
+    with pytest.raises(ConfigError, match=reason) as caught:
+        ParamStore(default_params(profile, 1), overrides)
+    assert caught.value.key == next(iter(overrides))
 
 
 def test_battery_drains_with_thrust(profile):

@@ -155,6 +155,7 @@ def test_garbage_and_malformed_mavlink_never_crash_a_vehicle(vehicle):
     assert {a.command for a in acks} >= {mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, mavlink2.MAV_CMD_DO_SET_MODE}
 
 
+@pytest.mark.slow
 def test_lost_offboard_stream_triggers_the_failsafe(vehicle):
     server, client = vehicle
     m = client.mav
