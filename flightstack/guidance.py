@@ -50,6 +50,12 @@ class WaypointGuidance:
         rows = np.arange(len(self.index))
         return self.waypoints_m[rows, np.minimum(self.index, last)]
 
+    def advance(self, pos_m: np.ndarray) -> None:
+        """Move each drone (D, 3) within accept_radius_m of its waypoint (horizontally) on to the next one:
+        `command`'s first step, alone for a drone that follows another's progress without flying it."""
+        distance = np.linalg.norm(self.targets()[:, :2] - pos_m[:, :2], axis=1)
+        self.index += (distance < self.config.accept_radius_m) & ~self.finished
+
     def command(
         self,
         pos_m: np.ndarray,
@@ -66,11 +72,7 @@ class WaypointGuidance:
         """
         cfg = self.config
         last = self.waypoints_m.shape[1] - 1
-        target = self.targets()
-        offset = target[:, :2] - pos_m[:, :2]
-        distance = np.linalg.norm(offset, axis=1)
-        reached = (distance < cfg.accept_radius_m) & ~self.finished
-        self.index += reached
+        self.advance(pos_m)
         target = self.targets()
         offset = target[:, :2] - pos_m[:, :2]
         distance = np.linalg.norm(offset, axis=1)

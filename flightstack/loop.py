@@ -23,11 +23,12 @@ crashed, motors cut) ends the loop: it stops publishing and closes its links.
 
 Scheduling: tick k is due at start_s + k / rate_hz on the loop's clock (absolute deadlines, so no drift);
 each tick records its lateness (wake-up time minus deadline) and its compute time (wall clock, without the
-waits inside the tick), and a tick that falls a whole period behind skips to the next deadline in the
-future, counting the missed ones. The peer link must stamp arrivals with the loop's clock
-(`PeerLink(clock=clock.now)`). The wait for a deadline is precise (`Clock.sleep_until(t, precise=True)`:
-asyncio alone wakes up to a millisecond late), and a runner may put the loop's thread at a real-time
-priority for the flight (`realtime`, `OnboardConfig.realtime_priority`).
+waits inside the tick; the newest tick's split by stage is `last_tick`, a `TickStages`), and a tick that
+falls a whole period behind skips to the next deadline in the future, counting the missed ones. The peer
+link must stamp arrivals with the loop's clock (`PeerLink(clock=clock.now)`). The wait for a deadline is
+precise (`Clock.sleep_until(t, precise=True)`: asyncio alone wakes up to a millisecond late), and a runner
+may put the loop's thread at a real-time priority for the flight (`realtime`,
+`OnboardConfig.realtime_priority`).
 
 Aligned ticks (`LoopConfig.tick_grid`): tick deadlines lie on the grid k / rate_hz of the clock's own epoch,
 so every drone on a common clock (the same host's monotonic clock, or synchronised clocks) ticks at the
@@ -204,16 +205,38 @@ class LoopStats:
         return out
 
 
+@dataclass(slots=True)
+class TickStages:
+    """Seconds one tick spent in each of its stages (wall clock, without the waits inside the tick); they add
+    up to the tick's compute time. A benchmark reads them to time the tick that flies, stage by stage."""
+
+    estimate_s: float
+    """Own-state estimator: predict with the accelerometer, fuse the pose fix and the downward range."""
+    neighbours_s: float
+    """Neighbour tracks from the peer link's newest states and the leadership rule (aligned ticks: also the
+    own state published before the wait)."""
+    observe_s: float
+    """The rays, the mission's progress and the observation (followers only)."""
+    policy_s: float
+    """The policy, its output's validation and the action mapping; the leader's waypoint guidance."""
+    output_s: float
+    """The safety monitor, the setpoint to the vehicle and the own state to the swarm."""
+
+    @property
+    def compute_s(self) -> float:
+        return self.estimate_s + self.neighbours_s + self.observe_s + self.policy_s + self.output_s
+
+
 def settle_heap() -> float:
     """Collect once, then freeze every surviving object out of the garbage collector (`gc.freeze()`); a
     runner calls it after start-up (imports, policy, links, filters) and before the first tick. Returns
     the seconds it took.
 
-    Why: a full collection walks every tracked object, and an onboard process holds about 80 000 of them
-    after start-up (onnxruntime, Zenoh, MAVSDK, numpy, the parts); one full collection of those took 15-22
-    ms on the development VM, a whole tick lost whenever the collector picks one in flight, and the first
-    young collection after start-up took up to 16 ms in a bench run. Frozen objects are never walked again
-    (a full collection then takes well under 1 ms); the collector stays on for what the flight allocates."""
+    Why: a full collection walks every tracked object, and an onboard process holds tens of thousands of
+    them after start-up (onnxruntime, Zenoh, MAVSDK, numpy, the parts); walking them all can take a whole
+    tick's period on a small computer, a tick lost whenever the collector picks one in flight, and the first
+    young collection after start-up is as slow. Frozen objects are never walked again, so a collection has
+    only the flight's own objects to walk; the collector stays on for what the flight allocates."""
     started = time.perf_counter()
     gc.collect()
     gc.freeze()
@@ -222,7 +245,7 @@ def settle_heap() -> float:
 
 REALTIME_PRIORITY_RANGE = (1, 98)
 """SCHED_FIFO priorities a loop may ask for: 99 is left to the kernel's own real-time threads and to
-`flightstack.hostprobe`'s probes, which must preempt whatever they measure."""
+`flightstack.bench.hostprobe`'s probes, which must preempt whatever they measure."""
 
 
 def check_realtime_priority(priority: int | None) -> None:
@@ -240,14 +263,13 @@ def realtime(priority: int | None) -> Iterator[str]:
     at ("SCHED_FIFO 50", or "normal" with the reason when None was asked for or the system refuses).
 
     A control loop on a companion computer runs at a real-time priority so that it wakes when its deadline
-    comes instead of when the normal scheduler gets to it: on the 2-CPU development VM, six one-drone
-    processes on one tick grid (all waking at once) woke within 1.5-3.0 ms p99 at normal priority and
-    0.96-1.7 ms at SCHED_FIFO 50 (three interleaved rounds, outside the host's own pauses); with
-    independent phases 0.18-0.26 and 0.16-0.20 ms. Only this thread changes: threads it starts inside the
-    block inherit the policy, the Zenoh and MAVSDK threads opened before it keep theirs. A loop that sleeps
-    between ticks takes the CPU only for its ticks, and Linux keeps 5 % of every second for normal tasks
-    (/proc/sys/kernel/sched_rt_runtime_us) whatever the real-time ones do. Refusal (no CAP_SYS_NICE and no
-    rtprio limit, or not Linux) is not an error: the loop flies at normal priority and says so."""
+    comes instead of when the normal scheduler gets to it; the gain matters most when many loops wake at
+    once (aligned ticks), and `flightstack bench --realtime-priority N` measures it on a given machine.
+    Only this thread changes: threads it starts inside the block inherit the policy, the Zenoh and MAVSDK
+    threads opened before it keep theirs. A loop that sleeps between ticks takes the CPU only for its
+    ticks, and Linux keeps a share of every second for normal tasks (/proc/sys/kernel/sched_rt_runtime_us)
+    whatever the real-time ones do. Refusal (no CAP_SYS_NICE and no rtprio limit, or not Linux) is not an
+    error: the loop flies at normal priority and says so."""
     check_realtime_priority(priority)
     if priority is None:
         yield "normal"
@@ -327,6 +349,8 @@ class DroneLoop:
         self._tick = 0
         self._stop_reason: str | None = None
         self.running = False
+        self.last_tick: TickStages | None = None
+        """What the newest completed tick spent in each stage; None before the first."""
         mission = config.mission
         self.leader_id = NO_LEADER
         self._guidance: WaypointGuidance | None = None
@@ -351,6 +375,16 @@ class DroneLoop:
     @property
     def mission_finished(self) -> bool:
         return bool(self._guidance is not None and self._guidance.finished[0])
+
+    @property
+    def sensed_neighbours(self) -> int:
+        """Neighbours within the sensing radius at the newest observation (what the policy's slots take)."""
+        return int(self._sensed_counts[0, self.drone_id, 1])
+
+    @property
+    def stop_reason(self) -> str | None:
+        """Why the loop was asked to stop; None while it flies on."""
+        return self._stop_reason
 
     def stop(self, reason: str = "stopped") -> None:
         """Ask the loop to end after the current tick (the first reason given is kept)."""
@@ -412,7 +446,8 @@ class DroneLoop:
         return self.stats
 
     async def tick(self, deadline_s: float, lateness_s: float = 0.0) -> None:
-        """One tick at the loop's clock time (see the module docstring for the order of the parts)."""
+        """One tick at the loop's clock time (see the module docstring for the order of the parts); what each
+        stage took is in `last_tick` afterwards."""
         cfg = self.config
         if self._pending is not None:  # lockstep: the last tick's state, computed while still flying
             self.peers.publish(self._pending)
@@ -426,6 +461,7 @@ class DroneLoop:
         started = time.perf_counter()
         now = self.clock.now()
         dt = self._estimate(telemetry, now)
+        estimated = time.perf_counter()
         waited_s = 0.0
         if cfg.tick_grid:  # publish first, then give the other drones' states of this tick time to arrive
             self._publish(now, self.estimator.position, self.estimator.velocity, self.safety.state)
@@ -434,24 +470,22 @@ class DroneLoop:
             waited_s = time.perf_counter() - waiting
         positions, velocities, present, heard, claims = self._neighbours(now)
         self._lead(now, dt, positions, present, heard, claims)
+        known = time.perf_counter()
         position, velocity = self.estimator.position, self.estimator.velocity
         yaw = float(telemetry.yaw_rad)
         rays = self._rays(telemetry)
+        # A position that is not finite flies nothing position-based: the monitor hovers on the estimator's cause.
+        finite = bool(np.isfinite(position).all())
+        follows = finite and not self.is_leader
         obs = action = None
+        if follows:
+            self._advance_mission(positions, present)
+            obs = self._observe(positions, velocities, present, yaw, rays)
+        observed = time.perf_counter()
         policy_error = ""
         candidate = None
         policy_ok = True
-        if not np.isfinite(position).all():
-            pass  # nothing position-based can be flown; the monitor hovers on the estimator's cause
-        elif self.is_leader:
-            neighbours = np.where(present[:, None], positions, np.nan)
-            neighbours = np.delete(neighbours, self.drone_id, axis=0)
-            dirs = np.stack([np.cos(self._ray_angles + yaw), np.sin(self._ray_angles + yaw), 0 * self._ray_angles], 1)
-            command, altitude = self._guidance.command(position[None], neighbours[None], rays[None], dirs[None])
-            candidate = Setpoint.velocity(command[0], altitude_m=float(altitude[0]))
-        else:
-            self._advance_mission(positions, present)
-            obs = self._observe(positions, velocities, present, yaw, rays)
+        if follows:
             try:
                 action = np.asarray(self.policy(obs[None]), dtype=float)
             except Exception as exc:  # a failing policy is a safety cause, never a crash of the loop
@@ -460,6 +494,13 @@ class DroneLoop:
             if policy_ok:
                 velocity_sp = action_to_velocity(cfg.action_spec, action[0], yaw)
                 candidate = Setpoint.velocity(velocity_sp, altitude_m=cfg.altitude_hold_m)
+        elif finite:  # the leader flies its waypoints
+            neighbours = np.where(present[:, None], positions, np.nan)
+            neighbours = np.delete(neighbours, self.drone_id, axis=0)
+            dirs = np.stack([np.cos(self._ray_angles + yaw), np.sin(self._ray_angles + yaw), 0 * self._ray_angles], 1)
+            command, altitude = self._guidance.command(position[None], neighbours[None], rays[None], dirs[None])
+            candidate = Setpoint.velocity(command[0], altitude_m=float(altitude[0]))
+        decided = time.perf_counter()
         decision = self.safety.step(
             now,
             estimator_diverged=self.estimator.diverged(),
@@ -478,7 +519,15 @@ class DroneLoop:
             return
         if not cfg.tick_grid:
             self._publish(now, position, velocity, decision.state)
-        compute_s = time.perf_counter() - started - waited_s
+        ended = time.perf_counter()
+        compute_s = ended - started - waited_s
+        self.last_tick = TickStages(
+            estimate_s=estimated - started,
+            neighbours_s=known - estimated - waited_s,
+            observe_s=observed - known,
+            policy_s=decided - observed,
+            output_s=ended - decided,
+        )
         self.stats.lateness_s.append(lateness_s)
         self.stats.compute_s.append(compute_s)
         self.stats.deadline_s.append(deadline_s)
@@ -623,7 +672,7 @@ class DroneLoop:
         """Follow the leader's progress along the waypoints from its broadcast position (its own rule)."""
         leader = self.leader_id
         if self._guidance is not None and leader >= 0 and present[leader]:
-            self._guidance.command(positions[leader][None], np.full((1, 1, 3), np.nan))
+            self._guidance.advance(positions[leader][None])
 
     def _rays(self, telemetry) -> np.ndarray:
         rays = self.config.obs_spec.rays
@@ -709,6 +758,7 @@ __all__ = [
     "LoopStats",
     "MissionConfig",
     "Policy",
+    "TickStages",
     "check_realtime_priority",
     "realtime",
     "settle_heap",
