@@ -366,7 +366,7 @@ class FlockingBaseline:
             return self._planar(np.where(leaderless[:, None], self._corner(blocks), 0.0))
         alone = (blocks["neighbour_mask"] < 0.5).all(axis=-1)
         search = self.gains.search_speed_m_s > 0.0
-        toward = np.where((search & alone)[:, None], self._search(blocks), heading_frame)
+        toward = np.where(np.logical_and(search, alone)[:, None], self._search(blocks), heading_frame)
         return self._planar(np.where(leaderless[:, None], toward, 0.0))
 
     def _corner(self, blocks: dict[str, np.ndarray]) -> np.ndarray:

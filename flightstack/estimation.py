@@ -119,7 +119,7 @@ class _RefilteredKalman:
     ever recorded after `_kf_t`, and the input in effect since `_kf_t` is `_input`.
     """
 
-    def __init__(self, x: np.ndarray, P: np.ndarray, t: float, input_: _Input) -> None:
+    def __init__(self, x: np.ndarray | tuple[float, ...], P: np.ndarray, t: float, input_: _Input) -> None:
         self._kf = KalmanFilter(dim_x=_STATE, dim_z=3)
         self._kf.x = np.asarray(x, dtype=float).reshape(_STATE, 1)
         self._kf.P = np.asarray(P, dtype=float).reshape(_STATE, _STATE)
@@ -205,6 +205,7 @@ class _RefilteredKalman:
 
     def _record(self, event: _Event) -> bool:
         if event.measurement is None:
+            assert event.input is not None  # an event without a measurement is an input change
             self._input = event.input
             accepted = True
         else:

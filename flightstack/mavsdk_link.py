@@ -261,6 +261,7 @@ class MavsdkLink:
                   "confirmation": 0, "param1": message_id, "param2": 1e6 / rate_hz, "param3": 0, "param4": 0,
                   "param5": 0, "param6": 0, "param7": 0}  # fmt: skip
         command = MavlinkMessage("COMMAND_LONG", 0, 0, self.system_id, 1, json.dumps(fields))
+        assert self._direct is not None  # set by connect before it asks for the rates
         await self._direct.send_command(command)
 
     async def _pump(self, name: str, stream: AsyncIterator, handle: Callable[[Any], None]) -> None:
@@ -543,7 +544,7 @@ class MavsdkLink:
     async def _offboard_call(self, what: str, call: Awaitable[Any]) -> None:
         await self._answered(what, call, OffboardError, _NO_ANSWER_OFFBOARD)
 
-    async def _answered(self, what: str, call: Awaitable[Any], error: type, no_answer: tuple) -> None:
+    async def _answered(self, what: str, call: Awaitable[Any], error: type[Any], no_answer: tuple) -> None:
         """Await a plugin call: refusal -> CommandDenied with the vehicle's reason, no answer -> VehicleTimeout."""
         sent_s = self.clock.now()
         try:

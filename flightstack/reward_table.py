@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import Any
 
 from .config import ConfigError, Section
 
@@ -56,7 +57,7 @@ class RewardTable:
     @classmethod
     def from_section(cls, section: Section) -> RewardTable:
         """Read a `rewards:` mapping (every key optional), reject unknown keys, and check the priorities."""
-        values = {}
+        values: dict[str, Any] = {}
         for f in fields(cls):
             if f.name == "rebound_form":
                 values[f.name] = section.string(f.name, f.default, choices=REBOUND_FORMS)

@@ -3,7 +3,7 @@ policy's metadata (string entries under a prefix, a version, one entry per field
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import fields
 from typing import Any
 
@@ -22,7 +22,7 @@ def spec_from_metadata(
     version: str,
     what: str,
     error: type[ValueError],
-    converters: dict[str, Callable[[str], Any]],
+    converters: Mapping[str, Callable[[str], Any]],
 ) -> tuple[Any, Callable[[str], str]]:
     """Build `cls` from `metadata`: the version must be `version`, every dataclass field must have an entry
     (converted by `converters`, str by default), and the stored spec id must match the rebuilt spec.
