@@ -1,9 +1,10 @@
 """`sim-bullet card RUN_DIR --policy FILE.onnx --out DIR`: the model card of a shipped policy.
 
-Writes the training curves the seed report shows (its figures 8-11: cumulative reward, episode length,
-learning rate, policy loss) as one PNG from the run's TensorBoard logs, evaluates the policy and the
-classical baseline on every scenario and on swarm sizes 3, 6 and 12 (evaluation seeds only), and writes
-`model_card.md` with the training config, steps, wall time and the results table, plus `evaluation.json`.
+Writes the four training curves the research report shows for its own run (docs/reward-design.md, The Unity
+training run: cumulative reward, episode length, learning rate, policy loss) as one PNG from the run's
+TensorBoard logs, evaluates the policy and the classical baseline on every scenario and on swarm sizes 3, 6
+and 12 (evaluation seeds only), and writes `model_card.md` with the training config, steps, wall time and the
+results table, plus `evaluation.json`.
 """
 
 from __future__ import annotations
@@ -103,7 +104,7 @@ BEATS_BASELINE = "narrow_alley: beats the baseline on alley passage and on intra
 
 
 def target_checks(results: dict, baseline: dict | None = None) -> list[tuple[str, bool]]:
-    """Issue 4's targets, each with whether the evaluation means meet it (a missing metric fails); with the
+    """The release targets, each with whether the evaluation means meet it (a missing metric fails); with the
     baseline's results also the comparison with it (more passage, no more collisions of either kind)."""
 
     def at_least(scenario, metric, bound):
@@ -263,13 +264,13 @@ def write_card(
         curriculum_line = f"phases reached {state['phase'] + 1}; promotions {promotions}"
     card = f"""# Model card: {shipped.stem}
 
-- **Status**: meets {sum(met for _, met in checks)} of {len(checks)} of issue 4's targets (checklist below)
+- **Status**: meets {sum(met for _, met in checks)} of {len(checks)} of the targets (checklist below)
 - **Policy file**: `{shipped.name}` (ONNX, dynamic batch; observation/action specs and config hash in its metadata)
 - **Training**: `sim-bullet train --config training_config.yaml` (config hash `{config["hash"]}`), PPO
   (Stable-Baselines3), one network shared by every drone of {config["areas"]} training areas,
   encoder `{config["policy"]["encoder"]}`, net {config["policy"]["net_arch"]}
-- **Steps**: the run trained {state["steps"]:,} agent steps in {state["wall_s"] / 60:.0f} min of PPO wall time on this
-  2-core machine; {shipped_checkpoint(shipped)}{pretrain_line}
+- **Steps**: the run trained {state["steps"]:,} agent steps in {state["wall_s"] / 60:.0f} min of PPO wall time;
+  {shipped_checkpoint(shipped)}{pretrain_line}
 - **Best evaluations kept** (in-training, {config["eval_episodes"]} episodes per scenario): {best_lines}
 - **Curriculum**: {curriculum_line}
 - **Evaluation**: {episodes} episodes per row, sensor noise on, seeds from {EVAL_SEED} (never used in training);
@@ -277,7 +278,7 @@ def write_card(
 
 ![training curves](training_curves.png)
 
-## Targets (issue 4)
+## Targets
 
 {chr(10).join(f"- [{'x' if met else ' '}] {label}" for label, met in checks)}
 
