@@ -1,13 +1,13 @@
 """`sim-bullet bench`: simulator throughput in drone decisions per second, one configuration per process.
 
-Configuration (issue 2): physics 240 Hz, policy 48 Hz, ground effect, drag and downwash on, every sensor
-on (12 horizontal rays, the down ray, IMU, pose, UWB), random obstacles, random velocity setpoints
-(towards a random point of the area, redrawn every second). The setpoints steer away from what the rays
-see and from the other drones, as any policy would, so crashes are rare but real: a crashed drone stops
-costing anything, only live drones' decisions are counted, and an area is reset when half its drones
-crashed or every `EPISODE_S` seconds (staggered across areas), as training episodes end. Only the time
-inside the simulator (stepping and resets) is counted; producing setpoints is the policy's. Each
-configuration runs in its own process so that its peak RSS is its own.
+Configuration (the one docs/benchmarks.md reports): physics 240 Hz, policy 48 Hz, ground effect, drag and
+downwash on, every sensor on (12 horizontal rays, the down ray, IMU, pose, UWB), random obstacles, random
+velocity setpoints (towards a random point of the area, redrawn every second). The setpoints steer away from
+what the rays see and from the other drones, as any policy would, so crashes are rare but real: a crashed
+drone stops costing anything, only live drones' decisions are counted, and an area is reset when half its
+drones crashed or every `EPISODE_S` seconds (staggered across areas), as training episodes end. Only the time
+inside the simulator (stepping and resets) is counted; producing setpoints is the policy's. Each configuration
+runs in its own process so that its peak RSS is its own.
 """
 
 from __future__ import annotations
@@ -165,8 +165,10 @@ def run_bench(quick: bool = False, sizes=SIZES, progress=None) -> dict:
     }
 
 
-GYM_PYBULLET_DRONES_8 = 3100  # REFERENCE.md section 5: 390 env steps/s x 8 drones, fewer effects, no sensors
-TARGETS = {(8, 8): 30_000.0, (8, 1): 10_000.0}  # issue 2: agent steps/s on this 2-core machine
+# A reference point, not a target: gym-pybullet-drones 2.1 (240 Hz physics, DSLPID at 48 Hz, 8 drones, no obstacles,
+# no sensors) ran 390 env steps/s, i.e. about 3,100 drone decisions/s, on a 2-core machine.
+GYM_PYBULLET_DRONES_8 = 3100
+TARGETS = {(8, 8): 30_000.0, (8, 1): 10_000.0}  # agent steps/s, set for a 2-core machine (docs/benchmarks.md)
 
 
 def _targets(results: list[dict], relative_cost: list[float]) -> list[dict]:

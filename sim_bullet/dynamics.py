@@ -1,9 +1,10 @@
 """Batched quadrotor dynamics and the PX4-style low-level controller, compiled with numba.
 
-Why numba: at 240 Hz physics and 8 drones a step has about 30 us, and a numpy formulation of motors,
-aerodynamics, four cascaded control loops and the rigid body costs about 150 small array operations,
-i.e. ~200 us of interpreter overhead alone. One compiled kernel that loops over drones and substeps costs
-well under 1 us per drone-substep, so the per-step budget goes to PyBullet's ray casts and contacts.
+Why numba: a numpy formulation of motors, aerodynamics, four cascaded control loops and the rigid body is
+about 150 small array operations per physics step, and at 240 Hz their interpreter overhead alone would
+use up the per-step budget that the throughput targets leave (`sim_bullet/bench.py`, docs/benchmarks.md).
+One compiled kernel that loops over drones and substeps pays no per-operation overhead, so the budget goes
+to PyBullet's ray casts and contacts (`tools/measure_integration.py` compares the two).
 The kernel is plain arithmetic on arrays; the Python-facing API (`DroneState`, `DynamicsModel.step`) is
 batched over every drone of every training area.
 

@@ -1,8 +1,8 @@
 """Episode metrics of the swarm environment, per training area, from ground truth.
 
-Formation (issue 3): at a tick the swarm is *in formation* when every alive drone has at least one alive
-neighbour in its good region (r_in < d <= r_out, the seed's boundaries) and the graph of alive drones
-linked within the sensing radius is connected. An episode is a *formation success* when the swarm is in
+Formation: at a tick the swarm is *in formation* when every alive drone has at least one alive neighbour in
+its good region (r_in < d <= r_out, the zone boundaries of docs/reward-design.md) and the graph of alive
+drones linked within the sensing radius is connected. An episode is a *formation success* when the swarm is in
 formation on at least `FORMATION_HOLD` of the ticks of its last `formation_window_s` seconds.
 """
 

@@ -1,7 +1,7 @@
 """The PyBullet world: K training areas side by side, their walls, alleys and random obstacles.
 
-PyBullet does the collision geometry here, not the integration (dynamics.py does that, measured to be
-cheaper; see the README). Each policy step the drones' collision spheres are moved to their integrated
+PyBullet does the collision geometry here, not the integration (dynamics.py does that, cheaper, as
+`tools/measure_integration.py` measures). Each policy step the drones' collision spheres are moved to their integrated
 poses, one `performCollisionDetection` finds every contact, and one `rayTestBatch` casts every range ray.
 Areas are far enough apart that nothing in one can touch or be seen from another, and each area is rebuilt
 on its own from its own random stream.
@@ -34,8 +34,8 @@ _PARK_Z = -100.0  # inactive drones wait here, out of every scene
 @contextmanager
 def _no_gc():
     """Pause the cyclic garbage collector: a ray batch hands PyBullet, and gets back, ~10^4 small lists and
-    tuples per step, which trigger collections that scan the whole heap (measured: a 256-drone step spent
-    1.6 ms there). Nothing made inside forms a cycle, so reference counting frees all of it."""
+    tuples per step, which trigger collections that scan the whole heap, a cost that grows with everything
+    else the process holds. Nothing made inside forms a cycle, so reference counting frees all of it."""
     enabled = gc.isenabled()
     gc.disable()
     try:
@@ -63,8 +63,8 @@ POOL_FACTOR = 3  # prototypes per requested obstacle: variety across resets with
 
 
 def draw_obstacle_pool(scenario: Scenario, rng: np.random.Generator) -> list[ObstaclePrototype]:
-    """Shapes an area draws its obstacles from. PyBullet bodies cannot be resized and creating one costs
-    about 0.27 ms (measured), so the world creates one body per prototype once and an area reset only
+    """Shapes an area draws its obstacles from. PyBullet bodies cannot be resized and creating a body is slow
+    compared with moving one, so the world creates one body per prototype once and an area reset only
     moves them."""
     gen = scenario.arena.obstacles
     if gen is None:
@@ -214,9 +214,9 @@ class _Scene:
 class World:
     """Every area's static geometry, twice: once for range rays, once with one sphere per drone for contacts.
 
-    Two PyBullet clients because a ray batch pays for every dynamic body the broad phase has seen move:
-    with the drone spheres in the ray scene a ray costs about 1.6 us instead of 1.0 us (measured here),
-    and ray hits on drones are computed exactly as spheres instead (`raycast.add_drone_hits`).
+    Two PyBullet clients because a ray batch pays for every dynamic body the broad phase has seen move: with
+    the drone spheres in the ray scene every ray would pay for all of them, so the ray scene holds only
+    static geometry and ray hits on drones are computed exactly as spheres instead (`raycast.add_drone_hits`).
     Walls, alleys and obstacle bodies are built once; an area reset moves its obstacles.
     """
 
@@ -229,7 +229,7 @@ class World:
         self.rays = _Scene()
         self.touch = _Scene()
         # The floor the down rays see: one thin box per area rather than an infinite plane, whose bounding
-        # box every horizontal ray would overlap (measured 7 % of the ray cost).
+        # box every horizontal ray would overlap, which every ray would then pay for.
         sx, sy = scenario.arena.size_m
         half = (sx / 2 + scenario.area_gap_m / 2, sy / 2 + scenario.area_gap_m / 2, 0.05)
         for ox, oy in self.origins:
@@ -307,7 +307,7 @@ class World:
         """Penetrating contacts of each active drone at `pos`: (kind, other) per drone.
 
         Drone-drone beats boundary beats obstacle when a drone touches several things at once, so that the
-        most severe collision is the one reported (the seed report's ordering of penalties). Inactive
+        most severe collision is the one reported (docs/reward-design.md, Priorities). Inactive
         drones are parked below the floor, out of everything.
         """
         client = self.touch.client
@@ -343,7 +343,7 @@ class World:
         is hit), and what was hit. `start` is a list of [x, y, z] rows: rays from one drone share its row
         object, which halves the cost of handing 10^4 floats to PyBullet."""
         with _no_gc():
-            # numThreads=0: every core (pybullet's default is one thread); measured 1.0 vs 1.6 us per ray.
+            # numThreads=0: every core (pybullet's default is one thread), since the rays are independent.
             hits = pb.rayTestBatch(start, end.tolist(), numThreads=0, physicsClientId=self.rays.client)
             ids = np.fromiter(map(_FIRST, hits), dtype=np.int64, count=len(hits))
             frac = np.fromiter(map(_THIRD, hits), dtype=np.float64, count=len(hits))
