@@ -7,7 +7,7 @@ auto-disarms (COM_DISARM_LAND, COM_DISARM_PRFLT), and turns the mode into one `G
 setpoint in world ENU plus a yaw rate, which is what the simulated low-level controller tracks. Everything
 here is ENU; the MAVLink edge (vehicle.py, frames.py) converts.
 
-PX4 custom_mode = main_mode << 16 | sub_mode << 24 (REFERENCE.md section 3). There is no RC in this SITL, so
+PX4 custom_mode = main_mode << 16 | sub_mode << 24 (PX4's px4_custom_mode.h). There is no RC in this SITL, so
 the manual modes (MANUAL, STABILIZED, ACRO) are refused, and POSCTL/ALTCTL hold position like AUTO.LOITER.
 """
 

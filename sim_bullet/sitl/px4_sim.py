@@ -1,4 +1,4 @@
-"""PX4's external simulator interface, served from the swarm world (issue 6).
+"""PX4's external simulator interface, served from the swarm world.
 
 PX4 SITL built for an external simulator (as jMAVSim and Gazebo classic are) runs its own estimator,
 controllers and mixer; the simulator owns physics and sensors. Vehicle i's PX4 connects as a TCP client to
@@ -380,7 +380,7 @@ class Px4SimulatorServer:
 
     def _load_kernel(self) -> None:
         """Load (or compile) the physics kernel now, with zero substeps on a copy, rather than on PX4's first
-        step: that takes about a second in a fresh process."""
+        step, which would otherwise wait for the compilation."""
         n = self.count
         self.sim.dynamics.step(
             self.sim.state.copy(), ControllerState.zeros(n), 0, self._zero_velocity, np.zeros(n), np.full(n, np.nan),
