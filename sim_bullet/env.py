@@ -1,6 +1,6 @@
-"""The seed report's swarm learning problem, batched over every drone of every training area.
+"""The swarm learning problem of docs/reward-design.md, batched over every drone of every training area.
 
-`SwarmEnvCore` owns a `SwarmSim` and adds what makes it the report's problem: each drone's observation
+`SwarmEnvCore` owns a `SwarmSim` and adds what makes it that problem: each drone's observation
 (built by flightstack's observation module from the noisy pose fixes, range rays and a velocity estimate,
 never from ground truth), the action mapping (flightstack's one function), the reward table with its zones,
 swarm membership and rebound, the scripted leader with its waypoints, the leader failure event and the

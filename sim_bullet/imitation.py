@@ -1,14 +1,14 @@
 """A warm start for PPO: imitate the classical baseline with DAgger before reinforcement learning begins.
 
-PPO from a random network spends most of its budget rediscovering what the flocking baseline already
-does (gather, keep the spacing, follow the leader); the report's 15 hours are largely that. The baseline
-reads exactly the policy's observation and answers in its action space (`flightstack/baseline.py`), so it can label
-any observation the student meets, which is what DAgger needs (Ross, Gordon and Bagnell, 2011): round 0
-flies the teacher, each later round flies a mixture that hands more and more ticks to the student,
-every follower's observation is labelled with the teacher's action, and the student is fitted to the
-aggregate by least squares on its action mean. Then PPO starts from a policy that flies like the
-baseline and improves on what the reward pays for and the baseline cannot do (queueing through an
-alley, no contact at all). The teacher is the baseline itself or the same flocking with its leader-follower
+PPO from a random network spends most of its budget rediscovering what the flocking baseline already does
+(gather, keep the spacing, follow the leader); the Unity project's 15-hour run (docs/reward-design.md) is
+largely that. The baseline reads exactly the policy's observation and answers in its action space
+(`flightstack/baseline.py`), so it can label any observation the student meets, which is what DAgger needs
+(Ross, Gordon and Bagnell, 2011): round 0 flies the teacher, each later round flies a mixture that hands more
+and more ticks to the student, every follower's observation is labelled with the teacher's action, and the
+student is fitted to the aggregate by least squares on its action mean. Then PPO starts from a policy that
+flies like the baseline and improves on what the reward pays for and the baseline cannot do (queueing through
+an alley, no contact at all). The teacher is the baseline itself or the same flocking with its leader-follower
 chain on (`TEACHERS`), which files through a gap rather than arriving side by side.
 
 Two details keep PPO from wrecking the warm start: the action noise is set small after fitting

@@ -36,7 +36,7 @@ class PPOConfig:
     batch_size: int = 4096
     n_epochs: int = 5
     learning_rate: float = 3e-4
-    linear_lr: bool = True  # decay the learning rate linearly to zero over total_steps (as the seed's run)
+    linear_lr: bool = True  # decay the learning rate linearly to zero over total_steps (as the Unity project's run)
     gamma: float = 0.99
     gae_lambda: float = 0.9
     ent_coef: float = 0.005

@@ -1,6 +1,6 @@
 """Stable-Baselines3 `VecEnv` over every drone of every training area: one slot per drone.
 
-One shared network acts for all slots, each with its own observation (the report's centralised learning,
+One shared network acts for all slots, each with its own observation (the design's centralised learning,
 decentralised execution). A crashed drone's slot reports `done` once, then waits with a zero observation
 and zero reward until its area's episode ends ("black death", as PettingZoo-to-SB3 wrappers do), so slots
 stay aligned with drones. Areas reset on their own when their episode ends. Each finished slot episode
