@@ -24,8 +24,9 @@ so a fix that arrives late but after every step already recorded (the common cas
 tick just predicted) is an ordinary forward step, with nothing to re-run.
 
 Every single-filter step is filterpy's: each filter is a filterpy `KalmanFilter` and is stepped with its
-`predict` and `update` (the issue and the mission name filterpy; its per-call bookkeeping costs about
-10 us a step, which the lazy prediction above keeps to one or two steps per tick).
+`predict` and `update` (filterpy is the project's filter library; its per-call bookkeeping is large next to
+the arithmetic of a 6-state filter, which is why the lazy prediction above keeps it to one or two steps per
+tick).
 
 Neighbour tracks are fused one message at a time through those predict and update steps, or a tick's worth
 at once (`update_many`, `update_ranges`), where the common case is one batched numpy step over all tracks

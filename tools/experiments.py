@@ -1,7 +1,8 @@
-"""The model card's experiments (issue 4): training runs on one budget per arm, and an imitation comparison:
+"""The model cards' experiments: training runs on one budget per arm, and an imitation comparison:
 
-- areas:   the report's figure 3 claim, 1 training area against 8 (success against wall time);
-- slots:   neighbour-slot policies random-slots (the report's), zero-fill, nearest-first, and the
+- areas:   the design's claim that several training areas converge faster (docs/reward-design.md, Training
+           areas), 1 training area against 8 (success against wall time);
+- slots:   neighbour-slot policies random-slots (the design's), zero-fill, nearest-first, and the
            permutation-invariant deep-set encoder;
 - rebound: the rebound reward on (report form) and off;
 - encoders: the policy network's neighbour encoders (plain MLP, deep set, attention) imitating the

@@ -1,6 +1,7 @@
 # Crazyflie 2.1 vehicle profile. Every leaf is {value, unit, source}; flightstack.profile.load_profile()
 # checks each unit against the unit it expects, converts to SI (deg -> rad) and checks the range.
-# Sources: REFERENCE.md section 2 (gym-pybullet-drones cf2x.urdf, Förster 2015, Bitcraze, Crazyswarm2).
+# Sources: gym-pybullet-drones cf2x.urdf, Förster 2015 (ETH system identification), Bitcraze, Crazyswarm2;
+# each leaf names its own.
 # Motor numbering is Bitcraze's: M1 front-right, M2 back-right, M3 back-left, M4 front-left.
 # Body frame is FLU (x forward, y left, z up).
 name: cf21
@@ -66,7 +67,7 @@ motors:
     value: 0.02
     unit: "s"
     source: >-
-      assumption: published first-order motor time constants range 5-70 ms (REFERENCE.md section 2);
+      assumption: published first-order motor time constants range 5-70 ms;
       20 ms is about their geometric mean; to be identified by calibration
   angles:
     value: [-45, -135, 135, 45]
@@ -293,7 +294,9 @@ sensors:
     count:
       value: 12
       unit: "1"
-      source: "assumption: the seed report's 12 obstacle rays (the Multi-ranger deck itself has 4 horizontal sensors)"
+      source: >-
+        assumption: the reward design's 12 obstacle rays (docs/reward-design.md; the Multi-ranger deck itself
+        has 4 horizontal sensors)
     max_range:
       value: 4.0
       unit: "m"

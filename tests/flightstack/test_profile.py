@@ -15,7 +15,7 @@ import yaml
 from flightstack.config import ConfigError
 from flightstack.profile import VehicleProfile, load_profile
 
-URDF_GRAVITY = 9.8  # gym-pybullet-drones; REFERENCE.md's rpm figures were computed with it
+URDF_GRAVITY = 9.8  # gym-pybullet-drones' g, which its HOVER_RPM and MAX_RPM are computed with
 
 
 @pytest.fixture(scope="module")
@@ -52,8 +52,8 @@ def test_unknown_profile_name_lists_the_shipped_ones() -> None:
 
 
 def test_hover_and_max_rpm_match_reference(profile: VehicleProfile) -> None:
-    # REFERENCE.md gives "about 14,470" and "about 21,700" rpm, rounded to 10 and 100 rpm and computed
-    # with the urdf's g = 9.8. The profile uses g = 9.81, which raises rpm by sqrt(9.81/9.8) - 1 = 0.05 %.
+    # gym-pybullet-drones' cf2x gives about 14,470 hover and 21,700 max rpm (rounded to 10 and 100 rpm),
+    # computed with the urdf's g = 9.8. The profile uses g = 9.81, which raises rpm by sqrt(9.81/9.8) - 1 = 0.05 %.
     assert profile.hover_rpm == pytest.approx(14_470, rel=1e-3)
     assert profile.max_rpm == pytest.approx(21_700, rel=1e-3)
     # Undoing the gravity difference must land within the reference's rounding.

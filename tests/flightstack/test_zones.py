@@ -1,6 +1,6 @@
-"""Zone classification at and around every boundary of the seed's code, the radii checks, and swarm
-membership: the four merge cases, one nearest addition per drone per step, removal and reset, each in a
-hand-built situation of drones on a line."""
+"""Zone classification at and around every boundary (the Unity code's, docs/reward-design.md, Zones), the
+radii checks, and swarm membership: the four merge cases, one nearest addition per drone per step, removal
+and reset, each in a hand-built situation of drones on a line."""
 
 from __future__ import annotations
 

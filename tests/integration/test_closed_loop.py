@@ -4,8 +4,8 @@ world in lockstep and reach the environment evaluation's metrics.
 Each case flies the same seed through the environment (`sim_bullet.eval.run_episodes`, the numbers
 `sim-bullet eval` reports) and through the loops, and compares them episode to episode. Lockstep makes the
 loops' flight repeat exactly, so each comparison is deterministic. Episodes are shortened to keep the file
-under a minute; the full-length comparison (20 paired episodes of each scenario, seeds EVAL_SEED + k) is in
-the issue report. The tolerances come from it: there the loops' episodes differed from the environment's
+under a minute. The tolerances come from a full-length comparison run when they were set (20 paired
+episodes of each scenario, seeds EVAL_SEED + k): there the loops' episodes differed from the environment's
 by at most 0.0065 in the followers' good-region fraction, two ticks in the time to formation, 0.034 m in
 the mean spacing and one waypoint (a leader arriving at the last one around the episode's end), and the
 takeover came exactly when the environment's did; the tolerances below are those bounds with some room.

@@ -23,7 +23,7 @@ from tests.support import free_udp_ports
 
 QUIET_ARENA = {"arena.obstacles": None, "sensors.noise": False}
 OFFBOARD, HOLD = 7.0, 3.0  # mavsdk FlightMode values, as Telemetry.extra["flight_mode"] carries them
-AUTO, LOITER, LAND_SUB = 4, 3, 6  # PX4 main mode and sub modes (REFERENCE.md section 3)
+AUTO, LOITER, LAND_SUB = 4, 3, 6  # PX4 main mode and sub modes (px4_custom_mode.h)
 TICK_S = 0.05
 
 

@@ -1,4 +1,4 @@
-"""Reward table checks and per-step rewards, each against numbers worked out by hand from the seed's table
+"""Reward table checks and per-step rewards, each against numbers worked out by hand from the design's table
 (swarmation 200, good 40, sensing 10, intra-swarm -80, obstacle -60, boundary -60, too close -30, bad -10,
 rebound factor 0.5) and zone radii 0.15 / 0.3 / 0.6 / 2.0 m, drones standing on a line."""
 
@@ -206,7 +206,7 @@ def test_total_is_the_sum_of_the_components_batched() -> None:
     assert np.count_nonzero(r["total"]) > 0
 
 
-# Three drones at 0, 0.5 and 1.5 m, each alone in its set, four rays each: the seed's shaping, by hand.
+# Three drones at 0, 0.5 and 1.5 m, each alone in its set, four rays each: the Unity code's shaping, by hand.
 # Divisor (sensed now + 4 rays) = [5, 6, 4]; the lost penalty is added undivided.
 SHAPING_INPUTS = {
     "sensed_prev": np.array([[0, 2, 1]]),
