@@ -7,15 +7,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
 from . import __version__
-from .config import ConfigError, run_cli
+from . import arguments as a
+from .config import parse_overrides, run_cli
+from .policy_runtime import POLICY_CHOICES
 from .profile import DEFAULT_PROFILE, load_profile
 
-POLICY_HELP = "'baseline' (classical flocking), 'chain' (the imitation teacher) or an exported .onnx"
+SET_HELP = "override a scenario key (dotted), e.g. --set swarm.drones=8; the value is read as YAML"
 
 
 def _cmd_profile(args: argparse.Namespace) -> int:
@@ -50,13 +51,6 @@ def _cmd_profile(args: argparse.Namespace) -> int:
             f"rays {profile.sensors.rays.count} x {profile.sensors.rays.max_range_m:g} m"
         )
     return 0
-
-
-def _seconds(text: str) -> float:
-    value = float(text)
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
-    return value
 
 
 REALTIME_HELP = (
@@ -108,11 +102,7 @@ def _cmd_hostcheck(args: argparse.Namespace) -> int:
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
-    if args.backend != "sim":
-        raise ConfigError("--backend", args.backend, "only 'sim' flies in this release")
     import asyncio
-
-    from sim_bullet.cli import _overrides
 
     from .ground.backends import BackendError, load_backend
 
@@ -121,7 +111,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     except BackendError as exc:
         print(f"flightstack fly: {exc}", file=sys.stderr)
         return 2
-    overrides = _overrides(args.set)
+    overrides = parse_overrides(args.set)
     if args.drones is not None:
         overrides["swarm.drones"] = args.drones
     if args.duration_s is not None:
@@ -151,8 +141,6 @@ def _cmd_fly(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from sim_bullet.cli import _overrides
-
     from .ground.demo import DemoOptions, run_demo
 
     options = DemoOptions(
@@ -161,7 +149,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         scenario=args.scenario,
         policy=args.policy,
         seed=args.seed,
-        overrides=_overrides(args.set),
+        overrides=parse_overrides(args.set),
         limit_s=args.limit_s,
         realtime_priority=args.realtime_priority,
     )
@@ -181,7 +169,7 @@ def _cmd_onboard(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="flightstack", description=__doc__)
+    parser = a.CommandLineParser(prog="flightstack", description=__doc__)
     parser.add_argument("--version", action="version", version=f"flightstack {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     profile = sub.add_parser("profile", help="load, validate and show a vehicle profile")
@@ -190,16 +178,16 @@ def build_parser() -> argparse.ArgumentParser:
     profile.set_defaults(func=_cmd_profile)
     fly = sub.add_parser("fly", help="fly a scenario: one onboard loop and Zenoh session per drone")
     fly.add_argument("--scenario", default="waypoints", help="shipped scenario name or YAML path")
-    fly.add_argument("--backend", default="sim", help="vehicle backend: 'sim' (in-process simulator)")
+    fly.add_argument("--backend", default="sim", choices=["sim"], help="vehicle backend: 'sim' (in-process simulator)")
     timing = fly.add_mutually_exclusive_group()
     timing.add_argument("--lockstep", action="store_true", help="simulated time, deterministic (the default)")
     timing.add_argument("--realtime", action="store_true", help="the world and the loops on the wall clock")
-    fly.add_argument("--drones", type=int, help="swarm size (default: the scenario's)")
-    fly.add_argument("--policy", default="baseline", help=POLICY_HELP)
-    fly.add_argument("--seed", type=int, help="episode seed (default: the scenario's)")
-    fly.add_argument("--duration-s", type=float, help="episode length (default: the scenario's)")
-    fly.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
-    fly.add_argument("--out", help="run directory: drone_<i>.jsonl flight logs and metrics.json")
+    fly.add_argument("--drones", type=a.count, help="swarm size (default: the scenario's)")
+    fly.add_argument("--policy", type=a.policy, default="baseline", help=POLICY_CHOICES)
+    fly.add_argument("--seed", type=a.seed, help="episode seed (default: the scenario's)")
+    fly.add_argument("--duration-s", type=a.positive_seconds, help="episode length (default: the scenario's)")
+    fly.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
+    fly.add_argument("--out", type=a.output_dir, help="run directory: drone_<i>.jsonl flight logs and metrics.json")
     fly.add_argument("--json", action="store_true", help="print the whole report as JSON")
     fly.set_defaults(func=_cmd_fly)
     bench = sub.add_parser(
@@ -210,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--policy", help="exported ONNX policy (default: the shipped policies/swarm-v3)")
     bench.add_argument("--profile", default=DEFAULT_PROFILE, help="vehicle profile for the simulated sensor noise")
     bench.add_argument("--quick", action="store_true", help="1 s per measurement instead of 10 s")
-    bench.add_argument("--duration", type=_seconds, help="seconds per measurement (overrides --quick)")
+    bench.add_argument("--duration", type=a.positive_seconds, help="seconds per measurement (overrides --quick)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--plot", help="also draw the wake-up lateness and age samples over time, with the host pauses")
     bench.add_argument(
@@ -220,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="no host pause probe (flightstack.hostprobe; by default every timing is also given without the "
         "samples a pause of the machine itself overlapped)",
     )
-    bench.add_argument("--out", help="also write the JSON to this file")
+    bench.add_argument("--out", type=a.output_file, help="also write the JSON to this file")
     bench.add_argument("--realtime-priority", type=_realtime_priority, metavar="N", help=REALTIME_HELP)
     bench.set_defaults(func=_cmd_bench)
     hostcheck = sub.add_parser(
@@ -228,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="is this machine punctual enough for 50 Hz loops: its own pauses and how late empty loops wake "
         "(exits 1 when not)",
     )
-    hostcheck.add_argument("--seconds", type=_seconds, default=10.0, help="how long to watch")
+    hostcheck.add_argument("--seconds", type=a.positive_seconds, default=10.0, help="how long to watch")
     hostcheck.add_argument("--json", action="store_true", help="print one JSON object")
     hostcheck.set_defaults(func=_cmd_hostcheck)
     demo = sub.add_parser(
@@ -236,21 +224,26 @@ def build_parser() -> argparse.ArgumentParser:
         help="the main job: the demo mission (a narrow alley, a leader failure) on SITL vehicles, one onboard "
         "process per drone (MAVSDK + Zenoh); writes report.md; exits 1 when the mission fails",
     )
-    demo.add_argument("--out", default="runs/demo", help="run directory (its earlier demo files are replaced)")
+    demo.add_argument(
+        "--out", type=a.output_dir, default="runs/demo", help="run directory (its earlier demo files are replaced)"
+    )
     demo.add_argument("--short", action="store_true", help="CI form: 3 drones, a shorter route (under 90 s)")
     demo.add_argument("--scenario", default="demo", help="shipped scenario name or YAML path")
     demo.add_argument(
         "--policy",
-        help=f"{POLICY_HELP} (default: the shipped policies/swarm-v3; the baseline with --short)",
+        type=a.policy,
+        help=f"{POLICY_CHOICES} (default: the shipped policies/swarm-v3; the baseline with --short)",
     )
-    demo.add_argument("--seed", type=int, help="scenario seed (default: the scenario's); draws the failure time")
-    demo.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
-    demo.add_argument("--limit-s", type=_seconds, default=170.0, help="wall-clock limit of the whole run")
+    demo.add_argument("--seed", type=a.seed, help="scenario seed (default: the scenario's); draws the failure time")
+    demo.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
+    demo.add_argument("--limit-s", type=a.positive_seconds, default=170.0, help="wall-clock limit of the whole run")
     demo.add_argument("--json", action="store_true", help="print the report as JSON (progress goes to stderr)")
     demo.add_argument("--realtime-priority", type=_realtime_priority, metavar="N", help=REALTIME_HELP)
     demo.set_defaults(func=_cmd_demo)
     onboard = sub.add_parser("onboard", help="one drone's onboard process (what `demo` starts per drone)")
-    onboard.add_argument("--config", required=True, help="the drone's onboard config (drone_<i>.json)")
+    onboard.add_argument(
+        "--config", type=a.existing_file, required=True, help="the drone's onboard config (drone_<i>.json)"
+    )
     onboard.set_defaults(func=_cmd_onboard)
     return parser
 

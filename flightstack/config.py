@@ -36,6 +36,8 @@ def load_yaml_mapping(path: str | Path) -> dict[str, Any]:
         text = path.read_text()
     except OSError as exc:
         raise ConfigError(path, "", f"cannot read file ({exc.strerror})") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(path, "", f"not a text file (byte {exc.start} is not UTF-8)") from exc
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -189,11 +191,42 @@ def apply_overrides(data: dict[str, Any], overrides: dict[str, Any], source: str
     return data
 
 
+def parse_overrides(pairs: Sequence[str], argument: str = "--set") -> dict[str, Any]:
+    """Command-line `KEY=VALUE` pairs (`--set swarm.drones=8`) as the mapping `apply_overrides` takes.
+
+    The value is read as YAML, so numbers, booleans and lists arrive typed (`8`, `true`, `[1, 2]`); the key
+    is a dotted path of non-empty parts. A later pair for the same key wins. Every refusal names `argument`
+    and the pair."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        key = key.strip()
+        if not sep:
+            raise ConfigError(argument, pair, "expected key=value")
+        if not key:
+            raise ConfigError(argument, pair, "empty key: expected key=value")
+        if any(not part.strip() for part in key.split(".")):
+            raise ConfigError(argument, pair, f"key {key!r} has an empty part between dots")
+        try:
+            out[key] = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            reason = getattr(exc, "problem", exc)
+            raise ConfigError(argument, key, f"value {value!r} is not valid YAML ({reason})") from exc
+    return out
+
+
 def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
-    """Parse, run the chosen subcommand (`func` default), and turn a ConfigError into exit code 2."""
+    """Parse, run the chosen subcommand (`func` default), and turn a ConfigError or a UsageError (a bad
+    command line found after parsing) into one line on stderr and exit code 2."""
+    from .arguments import UsageError, error_line
+
     args = parser.parse_args(argv)
     try:
         return args.func(args)
+    except UsageError as exc:
+        command = getattr(args, "command", None)
+        print(error_line(f"{parser.prog} {command}" if command else parser.prog, str(exc)), file=sys.stderr)
+        return 2
     except ConfigError as exc:
         print(f"{parser.prog}: configuration error: {exc}", file=sys.stderr)
         return 2

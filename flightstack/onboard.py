@@ -191,16 +191,10 @@ class OnboardConfig:
 
 
 def make_policy(config: OnboardConfig) -> Policy:
+    from .policy_runtime import load_policy
+
     loop = config.loop
-    from .baseline import FLOCKING_VARIANTS, FlockingBaseline
-
-    if config.policy in FLOCKING_VARIANTS:
-        return FlockingBaseline.from_zones(
-            loop.obs_spec, loop.action_spec, config.zones, FLOCKING_VARIANTS[config.policy]
-        )
-    from .policy_runtime import OnnxPolicy
-
-    return OnnxPolicy(config.policy, loop.obs_spec, loop.action_spec)
+    return load_policy(config.policy, loop.obs_spec, loop.action_spec, config.zones, argument="onboard config policy")
 
 
 class _LinkHeldOpen:

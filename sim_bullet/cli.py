@@ -8,31 +8,18 @@ import sys
 import time
 from pathlib import Path
 
-from flightstack.config import ConfigError, run_cli
+from flightstack import arguments
+from flightstack.arguments import UsageError
+from flightstack.baseline import FLOCKING_VARIANTS
+from flightstack.config import ConfigError, parse_overrides, run_cli
+from flightstack.policy_runtime import POLICY_CHOICES
 from flightstack.scenario import load_scenario, shipped_scenarios
-
-
-def _overrides(pairs: list[str]) -> dict:
-    """--set key=value pairs; values are parsed as YAML (numbers, lists, booleans)."""
-    import yaml
-
-    out = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep:
-            raise ConfigError("--set", pair, "expected key=value")
-        try:
-            out[key] = yaml.safe_load(value)
-        except yaml.YAMLError as exc:
-            reason = getattr(exc, "problem", exc)
-            raise ConfigError("--set", key, f"value {value!r} is not valid YAML ({reason})") from exc
-    return out
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
     from .fly import fly
 
-    scenario = load_scenario(args.scenario, **_overrides(args.set))
+    scenario = load_scenario(args.scenario, **parse_overrides(args.set))
     out = Path(args.out) if args.out else Path("runs") / f"fly-{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     summary = fly(scenario, out, seed=args.seed, duration_s=args.duration, gif=not args.no_gif)
     if args.json:
@@ -65,12 +52,16 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
+    run = args.run
+    if not (run / "flight.npz").is_file():
+        raise UsageError("run", f"{str(run)!r} holds no flight.npz: not a run directory written by fly")
+    scenario = load_scenario(run / "scenario.yaml")
+    if args.area >= scenario.areas:
+        raise UsageError("--area", f"the run has {scenario.areas} area(s): must be in [0, {scenario.areas - 1}]")
     from .geometry import FlightRecord
     from .render import render_gif, render_trajectories_png
     from .sim import SwarmSim
 
-    run = Path(args.run)
-    scenario = load_scenario(run / "scenario.yaml")
     with SwarmSim(scenario) as sim:  # rebuilds the layouts from the recorded scenario and its seed
         layouts = sim.layouts
     record = FlightRecord.load_npz(run / "flight.npz", layouts)
@@ -81,18 +72,11 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from flightstack.policy_runtime import PolicyFileError
-
     from .eval import HEADLINE, evaluate, markdown_table
 
-    out = Path(args.out) if args.out else None
-    try:
-        report = evaluate(
-            args.policy, args.scenario, args.episodes, seed=args.seed, overrides=_overrides(args.set), out_dir=out
-        )
-    except PolicyFileError as exc:
-        print(f"sim-bullet: policy refused: {exc}", file=sys.stderr)
-        return 2
+    report = evaluate(
+        args.policy, args.scenario, args.episodes, seed=args.seed, overrides=parse_overrides(args.set), out_dir=args.out
+    )
     if args.json:
         print(json.dumps({k: v for k, v in report.items() if k != "per_episode"}, indent=2))
     else:
@@ -110,12 +94,18 @@ def _cmd_train(args: argparse.Namespace) -> int:
     # explicitly: a run started with `nohup ... &` inherits SIGINT ignored, and Python then leaves it so.
     for number in (signal.SIGINT, signal.SIGTERM):
         signal.signal(number, signal.default_int_handler)
+    if args.resume is None and args.config is None:
+        raise UsageError("--config", "required unless --resume names a run to continue")
+    if args.resume is not None and args.out is not None:
+        raise UsageError("--out", "not with --resume: a resumed run continues in its own directory")
     if args.resume:
-        run = Path(args.resume)
-        config = load_train_config(args.config or run / "config.yaml", **_overrides(args.set))
+        run = args.resume
+        if not (run / "config.yaml").is_file():
+            raise UsageError("--resume", f"{str(run)!r} holds no config.yaml: not a training run directory")
+        config = load_train_config(args.config or run / "config.yaml", **parse_overrides(args.set))
     else:
-        config = load_train_config(args.config, **_overrides(args.set))
-        run = Path(args.out) if args.out else None
+        config = load_train_config(args.config, **parse_overrides(args.set))
+        run = args.out
     try:
         run = train(config, run, resume=bool(args.resume))
     except KeyboardInterrupt:
@@ -127,20 +117,47 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from .export import export
+    import zipfile
 
-    result = export(args.model, args.out)
+    from .export import ExportError, export, run_dir_of
+
+    if not zipfile.is_zipfile(args.model):
+        raise UsageError("model", f"{str(args.model)!r} is not a Stable-Baselines3 model (.zip)")
+    run = run_dir_of(args.model)
+    for name in ("config.json", "config.yaml"):
+        if not (run / name).is_file():
+            raise UsageError("model", f"{str(args.model)!r} is not in a training run directory (no {run / name})")
+    try:
+        result = export(args.model, args.out)
+    except ExportError as exc:
+        print(f"sim-bullet export: refused: {exc}", file=sys.stderr)
+        return 1
     print(json.dumps({k: v for k, v in result.items() if k != "metadata"}, indent=2))
     return 0
+
+
+def _saved_evaluation(path: Path) -> dict:
+    """A card's evaluation.json, checked for what `write_card` reads from it."""
+    try:
+        evaluation = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(path, "", f"not a JSON file ({exc})") from exc
+    if not isinstance(evaluation, dict):
+        raise ConfigError(path, "", f"top level must be a mapping, got {type(evaluation).__name__}")
+    for key in ("policy", "baseline", "episodes"):
+        if key not in evaluation:
+            raise ConfigError(path, key, "required key is missing (not an evaluation.json written by card)")
+    return evaluation
 
 
 def _cmd_card(args: argparse.Namespace) -> int:
     from .model_card import write_card
 
-    evaluation = json.loads(Path(args.from_evaluation).read_text()) if args.from_evaluation else None
-    card = write_card(
-        Path(args.run), Path(args.policy), Path(args.out), args.episodes, args.teacher, args.workers, evaluation
-    )
+    for name in ("config.json", "config.yaml", "checkpoints/state.json"):
+        if not (args.run / name).is_file():
+            raise UsageError("run", f"{str(args.run)!r} holds no {name}: not a training run directory")
+    evaluation = _saved_evaluation(args.from_evaluation) if args.from_evaluation else None
+    card = write_card(args.run, args.policy, args.out, args.episodes, args.teacher, args.workers, evaluation)
     print(f"wrote {card}")
     return 0
 
@@ -155,8 +172,33 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_home(home: list[float]) -> None:
+    lat, lon, _ = home
+    if not -90.0 <= lat <= 90.0:
+        raise UsageError("--home", f"latitude must be in [-90, 90] degrees, got {lat:g}")
+    if not -180.0 <= lon <= 180.0:
+        raise UsageError("--home", f"longitude must be in [-180, 180] degrees, got {lon:g}")
+
+
+def _check_port_range(argument: str, base: int, vehicles: int) -> None:
+    """Vehicle i uses port base + i: the last one must still be a port."""
+    if base and base + vehicles - 1 > arguments.MAX_PORT:
+        raise UsageError(
+            argument, f"{base} + {vehicles} vehicles needs ports up to {base + vehicles - 1} > {arguments.MAX_PORT}"
+        )
+
+
 def _cmd_px4_sim(args: argparse.Namespace) -> int:
     from .sitl.px4_sim import GeoReference, serve_px4
+
+    for given, flag, why in (
+        (args.param, "--param", "PX4 itself holds its parameters"),
+        (args.out, "--out", "the external-simulator interface records no flight"),
+        (args.lockstep, "--lockstep", "lockstep is the default there; --realtime runs it free"),
+    ):
+        if given:
+            raise UsageError(flag, f"not with --px4-sim: {why}")
+    _check_port_range("--px4-port", args.px4_port, args.vehicles)
 
     def listening(ports: list[int]) -> None:
         if not args.json:
@@ -170,35 +212,44 @@ def _cmd_px4_sim(args: argparse.Namespace) -> int:
         port_base=args.px4_port,
         host=args.host,
         lockstep=not args.realtime,
-        real_time_factor=args.speed,
+        real_time_factor=args.speed or 1.0,
         geo=GeoReference(lat_deg=args.home[0], lon_deg=args.home[1], alt_m=args.home[2]),
         seed=args.seed,
         max_wall_s=args.duration,  # in lockstep world time stands still until PX4 answers
         on_listening=listening,
-        **_overrides(args.set),
+        **parse_overrides(args.set),
     )
     print(json.dumps(summary, indent=2) if args.json else f"served {summary}")
     return 0
 
 
 def _cmd_sitl(args: argparse.Namespace) -> int:
-    from .sitl import GeoOrigin, SitlConfig, run_sitl
-
+    _check_home(args.home)
     if args.px4_sim:
         return _cmd_px4_sim(args)
+    if args.speed is not None and not args.lockstep:
+        raise UsageError("--speed", "only with --lockstep: in real time the world runs at the wall clock's rate")
+    _check_port_range("--offboard-port", args.offboard_port, args.vehicles)
+    scenario = load_scenario(args.scenario, **{**parse_overrides(args.set), "swarm.drones": args.vehicles, "areas": 1})
+    from flightstack.profile import load_profile
 
+    from .sitl import GeoOrigin, SitlConfig, run_sitl
+    from .sitl.params import check_overrides, default_params
+
+    params = check_overrides(
+        default_params(load_profile(scenario.profile), 1), parse_overrides(args.param, "--param"), "--param"
+    )
     config = SitlConfig(
         vehicles=args.vehicles,
-        scenario=args.scenario,
+        scenario=scenario,
         lockstep=args.lockstep,
-        speed=args.speed,
+        speed=args.speed or 1.0,
         host=args.host,
         offboard_port_base=args.offboard_port,
-        gcs_port=None if args.gcs_port <= 0 else args.gcs_port,
+        gcs_port=args.gcs_port or None,
         origin=GeoOrigin(args.home[0], args.home[1], args.home[2]),
-        params=_overrides(args.param),
+        params=params,
         seed=args.seed,
-        scenario_overrides=_overrides(args.set),
     )
     if not args.json:
         gcs = f", GCS link to {config.gcs_port}" if config.gcs_port else ""
@@ -219,21 +270,17 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sim-bullet", description=__doc__)
+    a = arguments
+    parser = a.CommandLineParser(prog="sim-bullet", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
+    set_help = "override a scenario key (dotted), e.g. --set swarm.drones=8; the value is read as YAML"
 
     fly = sub.add_parser("fly", help="fly a scenario with scripted guidance; writes GIF, PNG and JSON")
     fly.add_argument("--scenario", default="narrow_alley", help="shipped scenario name or YAML path")
-    fly.add_argument("--out", help="run directory (default runs/fly-<scenario>-<time>)")
-    fly.add_argument("--seed", type=int, help="override the scenario's seed")
-    fly.add_argument("--duration", type=float, help="seconds to fly (default: the scenario's episode_s)")
-    fly.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a scenario key, e.g. --set swarm.drones=8",
-    )
+    fly.add_argument("--out", type=a.output_dir, help="run directory (default runs/fly-<scenario>-<time>)")
+    fly.add_argument("--seed", type=a.seed, help="override the scenario's seed")
+    fly.add_argument("--duration", type=a.positive_seconds, help="seconds to fly (default: the scenario's episode_s)")
+    fly.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
     fly.add_argument("--no-gif", action="store_true", help="skip the animation")
     fly.add_argument("--json", action="store_true", help="print the summary as JSON")
     fly.set_defaults(func=_cmd_fly)
@@ -241,82 +288,111 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="simulator throughput (agent steps/s, peak RSS) for 8, 64 and 256 drones")
     bench.add_argument("--quick", action="store_true", help="4 s per configuration instead of 20 s")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
-    bench.add_argument("--out", help="also write the JSON to this file")
+    bench.add_argument("--out", type=a.output_file, help="also write the JSON to this file")
     bench.set_defaults(func=_cmd_bench)
 
     render = sub.add_parser("render", help="re-render the GIF and PNG of a run directory written by fly")
-    render.add_argument("run", help="run directory holding flight.npz and scenario.yaml")
-    render.add_argument("--area", type=int, default=0)
+    render.add_argument("run", type=a.existing_dir, help="run directory holding flight.npz and scenario.yaml")
+    render.add_argument("--area", type=a.integer(0), default=0, help="which training area of the run to draw")
     render.set_defaults(func=_cmd_render)
 
     evaluate = sub.add_parser("eval", help="fly a policy for N episodes; metrics with 95 %% intervals")
-    evaluate.add_argument(
-        "--policy",
-        default="baseline",
-        help="'baseline' (classical flocking), 'chain' (the imitation teacher) or an .onnx",
-    )
+    evaluate.add_argument("--policy", type=a.policy, default="baseline", help=POLICY_CHOICES)
     evaluate.add_argument("--scenario", default="formation", help="shipped scenario name or YAML path")
-    evaluate.add_argument("--episodes", type=int, default=20)
-    evaluate.add_argument("--seed", type=int, default=1_000_003, help="first evaluation seed (never used in training)")
-    evaluate.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
-    evaluate.add_argument("--out", help="also write eval.json and eval.md into this directory")
+    evaluate.add_argument("--episodes", type=a.count, default=20, help="how many episodes (at least 1)")
+    evaluate.add_argument(
+        "--seed", type=a.seed, default=1_000_003, help="first evaluation seed (never used in training)"
+    )
+    evaluate.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
+    evaluate.add_argument("--out", type=a.output_dir, help="also write eval.json and eval.md into this directory")
     evaluate.add_argument("--json", action="store_true", help="print the summary as JSON")
     evaluate.set_defaults(func=_cmd_eval)
 
     training = sub.add_parser("train", help="train the shared swarm policy with PPO through the curriculum")
-    training.add_argument("--config", help="training config YAML (e.g. sim_bullet/configs/ppo_curriculum.yaml)")
-    training.add_argument("--out", help="run directory (default runs/train-<name>-<time>)")
-    training.add_argument("--resume", help="continue the run in this directory from its latest checkpoint")
-    training.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    training.add_argument(
+        "--config",
+        type=a.existing_file,
+        help="training config YAML (e.g. sim_bullet/configs/ppo_curriculum.yaml); with --resume: instead of the "
+        "run's own",
+    )
+    training.add_argument("--out", type=a.output_dir, help="run directory (default runs/train-<name>-<time>)")
+    training.add_argument(
+        "--resume", type=a.existing_dir, help="continue the run in this directory from its latest checkpoint"
+    )
+    training.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (dotted)"
+    )
     training.set_defaults(func=_cmd_train)
 
     exporting = sub.add_parser("export", help="export a trained policy to ONNX (parity-checked against torch)")
-    exporting.add_argument("model", help="a run's final.zip or checkpoints/latest.zip")
-    exporting.add_argument("--out", required=True, help="the .onnx file to write")
+    exporting.add_argument("model", type=a.existing_file, help="a run's final.zip or checkpoints/latest.zip")
+    exporting.add_argument("--out", type=a.output_path, required=True, help="the .onnx file to write")
     exporting.set_defaults(func=_cmd_export)
 
     card = sub.add_parser("card", help="evaluate a policy and the baseline everywhere; write its model card")
-    card.add_argument("run", help="the training run directory")
-    card.add_argument("--policy", required=True, help="the exported .onnx policy")
-    card.add_argument("--out", required=True, help="directory to ship into, e.g. policies/NAME")
-    card.add_argument("--episodes", type=int, default=100)
-    card.add_argument("--teacher", help="also evaluate this imitation teacher (e.g. 'chain') and show its rows")
-    card.add_argument("--workers", type=int, default=1, help="evaluations run at a time (processes)")
-    card.add_argument("--from-evaluation", help="write the card from this evaluation.json instead of flying")
+    card.add_argument("run", type=a.existing_dir, help="the training run directory")
+    card.add_argument("--policy", type=a.policy_file, required=True, help="the exported .onnx policy")
+    card.add_argument("--out", type=a.output_dir, required=True, help="directory to ship into, e.g. policies/NAME")
+    card.add_argument("--episodes", type=a.count, default=100, help="episodes per scenario (at least 1)")
+    card.add_argument(
+        "--teacher",
+        choices=sorted(FLOCKING_VARIANTS),
+        help="also evaluate this imitation teacher (e.g. 'chain') and show its rows",
+    )
+    card.add_argument("--workers", type=a.count, default=1, help="evaluations run at a time (processes)")
+    card.add_argument(
+        "--from-evaluation",
+        type=a.existing_file,
+        help="write the card from this evaluation.json instead of flying",
+    )
     card.set_defaults(func=_cmd_card)
 
     sitl = sub.add_parser("sitl", help="PX4-style SITL vehicles speaking MAVLink 2, for MAVSDK and ground stations")
-    sitl.add_argument("--vehicles", type=int, default=1, help="vehicle i has sysid i+1")
+    sitl.add_argument("--vehicles", type=a.vehicles, default=1, help=f"vehicle i has sysid i+1 (1 to {a.MAX_VEHICLES})")
     sitl.add_argument("--scenario", default="formation", help="shipped scenario name or YAML path (arena, spawn)")
     clock = sitl.add_mutually_exclusive_group()
     clock.add_argument("--realtime", action="store_true", help="step the world at wall-clock rate (default)")
     clock.add_argument(
         "--lockstep", action="store_true", help="step the world only when told (here: at --speed x wall clock)"
     )
-    sitl.add_argument("--speed", type=float, default=1.0, help="lockstep: simulated seconds per wall second")
-    sitl.add_argument("--host", default="127.0.0.1", help="address the vehicles send to")
-    sitl.add_argument("--offboard-port", type=int, default=14540, help="vehicle i sends its offboard link here + i")
-    sitl.add_argument("--gcs-port", type=int, default=14550, help="every vehicle's GCS link (0: none)")
+    sitl.add_argument(
+        "--speed",
+        type=a.number(0.0, lo_open=True),
+        help="--lockstep or --px4-sim: simulated seconds per wall second (default 1)",
+    )
+    sitl.add_argument("--host", type=a.host, default="127.0.0.1", help="address the vehicles send to")
+    sitl.add_argument("--offboard-port", type=a.port, default=14540, help="vehicle i sends its offboard link here + i")
+    sitl.add_argument("--gcs-port", type=a.port_or_zero, default=14550, help="every vehicle's GCS link (0: none)")
     sitl.add_argument(
         "--home",
-        type=float,
+        type=a.number(),
         nargs=3,
         default=(47.397742, 8.545594, 488.0),
         metavar=("LAT", "LON", "ALT"),
         help="where the arena origin lies (degrees, degrees, m AMSL)",
     )
-    sitl.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="PX4 parameter default")
-    sitl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
-    sitl.add_argument("--seed", type=int, help="override the scenario's seed")
-    sitl.add_argument("--duration", type=float, help="serve this many seconds, then exit (default: until Ctrl-C)")
-    sitl.add_argument("--out", help="on exit, write the ground truth here: flight.npz, metrics.json, PNG, GIF")
+    sitl.add_argument(
+        "--param", action="append", default=[], metavar="NAME=VALUE", help="PX4 parameter default (within its range)"
+    )
+    sitl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
+    sitl.add_argument("--seed", type=a.seed, help="override the scenario's seed")
+    sitl.add_argument(
+        "--duration",
+        type=a.positive_seconds,
+        help="serve this many seconds, then exit (default: until Ctrl-C)",
+    )
+    sitl.add_argument(
+        "--out", type=a.output_dir, help="on exit, write the ground truth here: flight.npz, metrics.json, PNG, GIF"
+    )
     sitl.add_argument(
         "--px4-sim",
         action="store_true",
         help="instead of MAVLink vehicles, serve PX4's external-simulator interface (HIL_SENSOR/HIL_GPS in, "
         "HIL_ACTUATOR_CONTROLS out) on TCP --px4-port + i for a real PX4 SITL binary",
     )
-    sitl.add_argument("--px4-port", type=int, default=4560, help="--px4-sim: vehicle i listens on this + i")
+    sitl.add_argument(
+        "--px4-port", type=a.port_or_zero, default=4560, help="--px4-sim: vehicle i listens on this + i (0: any)"
+    )
     sitl.add_argument("--json", action="store_true", help="print the final summary as JSON")
     sitl.set_defaults(func=_cmd_sitl)
 

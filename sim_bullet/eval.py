@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flightstack.baseline import FLOCKING_VARIANTS, FlockingBaseline, FlockingGains
-from flightstack.config import ConfigError
+from flightstack.baseline import FlockingBaseline, FlockingGains
+from flightstack.policy_runtime import load_policy, resolve_policy
 from flightstack.scenario import Scenario, load_scenario
 
 from .env import LEADER, SwarmEnvCore
@@ -36,18 +36,13 @@ def baseline_policy(core: SwarmEnvCore, gains: FlockingGains | None = None) -> P
     )
 
 
-def policy_factory(policy: str) -> Callable[[SwarmEnvCore], Policy]:
-    """'baseline' (or another of FLOCKING_VARIANTS, such as the imitation teacher 'chain'), or a path to
-    an exported ONNX policy (refused unless its specs match the scenario's)."""
-    if policy in FLOCKING_VARIANTS:
-        return lambda core: baseline_policy(core, FLOCKING_VARIANTS[policy])
-    if policy.endswith(".onnx"):
-        from flightstack.policy_runtime import OnnxPolicy
-
-        return lambda core: OnnxPolicy(policy, core.obs_spec, core.action_spec)
-    raise ConfigError(
-        "--policy", policy, f"must be one of {sorted(FLOCKING_VARIANTS)} or a path to an exported .onnx policy"
-    )
+def policy_factory(policy: str, argument: str = "--policy") -> Callable[[SwarmEnvCore], Policy]:
+    """What `run_episodes` takes for a policy argument (`flightstack.policy_runtime.load_policy`: a flocking
+    variant such as 'baseline' or the imitation teacher 'chain', or an exported ONNX file, refused unless
+    its specs match the scenario's). An unknown name or a missing file is refused here, before any world is
+    built."""
+    source = resolve_policy(policy, argument)
+    return lambda core: load_policy(source, core.obs_spec, core.action_spec, core.radii, argument=argument)
 
 
 def run_episodes(

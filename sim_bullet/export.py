@@ -38,6 +38,12 @@ def record_observations(model, scenario, count: int, seed: int = 7) -> np.ndarra
     return np.concatenate(rows)[:count].astype(np.float32)
 
 
+def run_dir_of(model_path: str | Path) -> Path:
+    """The training run a model belongs to: its final.zip lies in the run directory, a checkpoint below it."""
+    model_path = Path(model_path)
+    return model_path.parent.parent if model_path.parent.name == "checkpoints" else model_path.parent
+
+
 def export(model_path: str | Path, out_path: str | Path, *, parity_observations: int = 10_000) -> dict:
     import torch
     from stable_baselines3 import PPO
@@ -45,7 +51,7 @@ def export(model_path: str | Path, out_path: str | Path, *, parity_observations:
     from .train import load_train_config, training_phases
 
     model_path, out_path = Path(model_path), Path(out_path)
-    run_dir = model_path.parent.parent if model_path.parent.name == "checkpoints" else model_path.parent
+    run_dir = run_dir_of(model_path)
     config = json.loads((run_dir / "config.json").read_text())
     model = PPO.load(model_path, device="cpu")
     # the resolved config the run trained with (overrides applied), not the YAML it started from

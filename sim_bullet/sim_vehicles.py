@@ -39,8 +39,9 @@ from flightstack.brief import MissionBrief
 from flightstack.config import ConfigError
 from flightstack.estimation import NeighbourConfig, NeighbourTracks, OwnStateConfig, OwnStateEstimator
 from flightstack.flightlog import FlightLog
-from flightstack.loop import DroneLoop, LoopConfig, LoopStats, Policy, settle_heap
+from flightstack.loop import DroneLoop, LoopConfig, LoopStats, settle_heap
 from flightstack.peer import PeerLink, zenoh_config
+from flightstack.policy_runtime import load_policy, resolve_policy
 from flightstack.ports import free_ports
 from flightstack.safety import SafetyMonitor
 from flightstack.scenario import Scenario, load_scenario, scenario_to_dict
@@ -350,21 +351,6 @@ class SimVehicleLink:
 # ---------------------------------------------------------------------------------------------- a mission
 
 
-def make_policy(policy: str, world: SimWorld) -> Policy:
-    """'baseline' (the classical flocking controller; or another of its FLOCKING_VARIANTS, such as 'chain')
-    or a path to an exported .onnx policy."""
-    from flightstack.baseline import FLOCKING_VARIANTS, FlockingBaseline
-
-    if policy in FLOCKING_VARIANTS:
-        core = world.core
-        return FlockingBaseline.from_zones(core.obs_spec, core.action_spec, core.radii, FLOCKING_VARIANTS[policy])
-    if policy.endswith(".onnx"):
-        from flightstack.policy_runtime import OnnxPolicy
-
-        return OnnxPolicy(policy, world.core.obs_spec, world.core.action_spec)
-    raise ConfigError("--policy", policy, "must be 'baseline' or a path to an exported .onnx policy")
-
-
 def loop_config(world: SimWorld, drone_id: int) -> LoopConfig:
     """Drone `drone_id`'s config from the world's brief; in lockstep each tick waits for its peers' states."""
     sync_s = LOCKSTEP_PEER_SYNC_S if world.mode == LOCKSTEP else 0.0
@@ -399,6 +385,7 @@ async def fly_swarm(
     and every loop's timing statistics."""
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
+    policy_source = resolve_policy(policy)
     if out_dir is not None:
         out_dir = Path(out_dir)
         if any(out_dir.glob("drone_*.jsonl")):
@@ -409,6 +396,12 @@ async def fly_swarm(
         resolved = scenario_to_dict(world.scenario) | {"seed": world.sim.episode_seed[0]}
         (out_dir / "scenario.yaml").write_text(yaml.safe_dump(resolved, sort_keys=False))
     n = world.n
+    core = world.core
+    try:  # before any peer link starts, so that a refused policy file costs nothing
+        policies = [load_policy(policy_source, core.obs_spec, core.action_spec, core.radii) for _ in range(n)]
+    except ConfigError:
+        world.close()
+        raise
     ports = free_ports(n)
     endpoints = [f"tcp/127.0.0.1:{port}" for port in ports]
     links: list[PeerLink] = []
@@ -446,7 +439,7 @@ async def fly_swarm(
                     config,
                     vehicle=world.vehicle(i),
                     peers=links[i],
-                    policy=make_policy(policy, world),
+                    policy=policies[i],
                     safety=SafetyMonitor(world.brief.safety_config()),
                     clock=world.clock,
                     estimator=OwnStateEstimator(OwnStateConfig.from_profile(profile)),
@@ -527,5 +520,4 @@ __all__ = [
     "consensus",
     "fly_swarm",
     "loop_config",
-    "make_policy",
 ]

@@ -176,8 +176,9 @@ def test_flightstack_version(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_no_subcommand_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
-    for main in (sim_cli.main, flightstack_cli.main):
+    for main, prog in ((sim_cli.main, "sim-bullet"), (flightstack_cli.main, "flightstack")):
         with pytest.raises(SystemExit) as exit_info:
             main([])
         assert exit_info.value.code == 2
-        assert "usage:" in capsys.readouterr().err
+        err = capsys.readouterr().err
+        assert err == f"{prog}: error: the following arguments are required: command (see {prog} --help)\n"

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from flightstack.config import ConfigError
 from flightstack.profile import VehicleProfile
 
 REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
@@ -76,15 +77,34 @@ def default_params(profile: VehicleProfile, sysid: int) -> list[Param]:
     ]
 
 
+def check_overrides(params: list[Param], overrides: dict[str, object], source: str = "params") -> dict[str, float]:
+    """Parameter defaults asked for (`sim-bullet sitl --param NAME=VALUE`), checked against `params`: every
+    name known, every value a finite number in the parameter's range, a whole number for an integer one.
+    A value out of range is refused, never clamped as a PARAM_SET from a ground station is: a default is
+    what the user typed. Errors name `source` and the parameter."""
+    known = {p.name: p for p in params}
+    checked: dict[str, float] = {}
+    for name, value in overrides.items():
+        p = known.get(name)
+        if p is None:
+            raise ConfigError(source, name, f"unknown SITL parameter; known: {sorted(known)}")
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise ConfigError(source, name, f"must be a finite number, got {value!r}")
+        if p.type == INT32 and value != int(value):
+            raise ConfigError(source, name, f"must be an integer, got {value!r}")
+        if not p.lo <= value <= p.hi:
+            raise ConfigError(source, name, f"must be in [{p.lo:g}, {p.hi:g}], got {value!r}")
+        checked[name] = float(value)
+    return checked
+
+
 class ParamStore:
     """The parameters of one vehicle, by name and by index (the order of PARAM_REQUEST_LIST)."""
 
     def __init__(self, params: list[Param], overrides: dict[str, float] | None = None) -> None:
         self._params = list(params)
         self._index = {p.name: i for i, p in enumerate(self._params)}
-        for name, value in (overrides or {}).items():
-            if name not in self._index:
-                raise KeyError(f"unknown SITL parameter {name!r}; known: {sorted(self._index)}")
+        for name, value in check_overrides(self._params, overrides or {}).items():
             self.set(name, value)
 
     def __len__(self) -> int:

@@ -68,6 +68,12 @@ class SitlServer:
             raise ValueError(f"need at least one vehicle, got {config.vehicles}")
         if config.offboard_ports is not None and len(config.offboard_ports) != config.vehicles:
             raise ValueError(f"offboard_ports names {len(config.offboard_ports)} ports for {config.vehicles} vehicles")
+        ports = config.offboard_ports or range(config.offboard_port_base, config.offboard_port_base + config.vehicles)
+        for port in [*ports, *([] if config.gcs_port is None else [config.gcs_port])]:
+            if not 1 <= port <= 65535:
+                raise ValueError(f"UDP port {port} is outside [1, 65535]")
+        if not (math.isfinite(config.speed) and config.speed > 0):
+            raise ValueError(f"speed must be a positive number (simulated s per wall s), got {config.speed}")
         overrides = {**config.scenario_overrides, "swarm.drones": config.vehicles, "areas": 1}
         if isinstance(config.scenario, Scenario):
             scenario = with_overrides(config.scenario, **overrides)
@@ -94,7 +100,7 @@ class SitlServer:
         try:
             for i in range(config.vehicles):
                 self.vehicles.append(self._make_vehicle(i))
-        except OSError:
+        except (OSError, ValueError):  # a socket that cannot be opened, a parameter default refused
             self.close()
             raise
         self._refresh_views()

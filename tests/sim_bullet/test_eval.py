@@ -141,7 +141,7 @@ def test_eval_cli_writes_json_and_markdown(tmp_path: Path, capsys: pytest.Captur
 
 
 def test_evaluate_rejects_an_unknown_policy() -> None:
-    with pytest.raises(ValueError, match=r"ppo-latest.*\['baseline', 'chain'\] or a path to an exported .onnx"):
+    with pytest.raises(ValueError, match=r"--policy: ppo-latest: .*\['baseline', 'chain'\].* or the path of an"):
         evaluate("ppo-latest", "formation", 1, overrides={"episode_s": 1.0})
 
 
