@@ -27,6 +27,7 @@ from flightstack.loop import (
     LoopConfig,
     LoopStats,
     MissionConfig,
+    TickStages,
     await_tick_states,
     realtime,
     settle_heap,
@@ -217,6 +218,22 @@ def test_a_nominal_tick_sends_the_policys_velocity_and_publishes_the_estimate():
     assert (state.drone_id, state.role, state.health, state.seq) == (1, "follower", "ok", 2)
     np.testing.assert_allclose(state.position_m, vehicle.position, atol=0.05)
     assert loop.policy.calls == 3
+
+
+def test_every_tick_leaves_its_split_by_stage_which_adds_up_to_its_compute_time():
+    loop, clock, vehicle, _ = make_loop()
+    assert loop.last_tick is None and loop.stop_reason is None
+    asyncio.run(fly_ticks(loop, clock, 3, NEIGHBOURS))
+    stages = loop.last_tick
+    assert isinstance(stages, TickStages)
+    assert min(stages.estimate_s, stages.neighbours_s, stages.observe_s, stages.policy_s, stages.output_s) > 0
+    assert stages.compute_s == pytest.approx(loop.stats.compute_s[-1], rel=0, abs=1e-9)
+    assert loop.sensed_neighbours == len(NEIGHBOURS)  # both within the sensing radius
+    # a tick that ends early (the vehicle is down) records nothing and leaves the last split as it was
+    vehicle.armed = False
+    asyncio.run(fly_ticks(loop, clock, 1))
+    assert loop.last_tick is stages and loop.stats.ticks == 3
+    assert loop.stop_reason == "vehicle down: disarmed"
 
 
 @pytest.mark.parametrize(

@@ -1,5 +1,6 @@
 """`flightstack bench --quick --json` run for real: the JSON's structure, its numbers' sanity, and that the
-targets block compares the right numbers.
+targets block compares the right numbers; rows that cannot measure (a lone drone that hears nobody, a
+process that fails, a policy that does not load) are reported with their reason and never stop the run.
 
 The shipped policy has 5 neighbour slots, so the 15-neighbour case is measured with a 15-slot policy built
 here: one tiny PPO rollout on a 16-drone formation scenario (the default 2 x 128 network, the shipped
@@ -20,7 +21,10 @@ import pytest
 import yaml
 
 from flightstack import cli
-from flightstack.bench import JITTER_DRONES, SWARM_PLAN, TARGETS_MS, table
+from flightstack.bench.jitter import JITTER_DRONES
+from flightstack.bench.report import PLOT_PANELS, swarm_line, table
+from flightstack.bench.swarm import SWARM_PLAN
+from flightstack.bench.targets import TARGETS_MS
 
 
 @pytest.fixture(scope="module")
@@ -78,12 +82,13 @@ def granted_or_refused(scheduling: str) -> bool:
 
 
 def check_percentiles(stats: dict[str, Any], what: str) -> None:
-    assert stats["count"] > 0, what
+    assert stats["count"] > 0, (what, stats.get("reason"))
     values = [stats[k] for k in ("p50_ms", "p99_ms", "max_ms", "mean_ms")]
     assert all(isinstance(v, float) and math.isfinite(v) for v in values), (what, stats)
     assert 0 < stats["p50_ms"] <= stats["p99_ms"] <= stats["max_ms"], (what, stats)
 
 
+@pytest.mark.slow
 def test_header_and_machine(result, policy_15):
     assert result["benchmark"] == "flightstack.tick"
     assert result["quick"] is True and result["seconds_per_config"] > 0
@@ -96,22 +101,33 @@ def test_header_and_machine(result, policy_15):
     assert len(machine["load_average_start"]) == 3 and len(machine["load_average_end"]) == 3
 
 
-def test_compute_rows(result):
+STAGES = ("own_state", "neighbour_tracks", "observation", "policy", "safety_and_output")
+
+
+@pytest.mark.slow
+def test_compute_rows_time_the_drone_loops_own_tick(result):
     rows = {row["neighbours"]: row for row in result["compute"]}
     assert sorted(rows) == [5, 15]
     for n, row in rows.items():
+        assert row["loop"] == "flightstack.loop.DroneLoop.tick" and "error" not in row
         assert row["policy_neighbour_slots"] == 15
         assert row["neighbours_tracked"] == n and row["neighbours_observed_median"] == n
         assert row["ticks"] > 0 and row["tick"]["count"] == row["ticks"]
         assert row["pose_fixes_fused"] > 0 and row["peer_messages_fused"] > 0
-        for part in ("tick", "tick_cpu", "estimators", "own_state", "neighbour_tracks", "observation", "policy"):
+        # the loop flew the policy: every recorded tick nominal, none held by the safety monitor
+        assert row["safety_states"] == {"nominal": row["ticks"]}
+        for part in ("tick", "tick_cpu", "estimators", *STAGES):
             check_percentiles(row[part], f"{n} neighbours {part}")
-        # every tick's total is the sum of its parts, so the means add up (to the rounding)
-        parts = row["estimators"]["mean_ms"] + row["observation"]["mean_ms"] + row["policy"]["mean_ms"]
+        # the loop's stages add up to its own compute time, so the means add up (to the rounding)
+        parts = sum(row[stage]["mean_ms"] for stage in STAGES)
         assert row["tick"]["mean_ms"] == pytest.approx(parts, abs=1e-3)
+        assert row["estimators"]["mean_ms"] == pytest.approx(
+            row["own_state"]["mean_ms"] + row["neighbour_tracks"]["mean_ms"], abs=1e-3
+        )
     assert rows[15]["neighbour_tracks"]["mean_ms"] > 0
 
 
+@pytest.mark.slow
 def test_scheduler_floor(result):
     floor = result["scheduler_floor"]
     assert floor["loops"] == JITTER_DRONES
@@ -120,6 +136,7 @@ def test_scheduler_floor(result):
     assert lateness["count"] > 0 and 0 <= lateness["p50_ms"] <= lateness["p99_ms"] <= lateness["max_ms"]
 
 
+@pytest.mark.slow
 def test_swarm_rows(result):
     rows = {(r["drones"], r["schedule"], r["tick"], r["processes"]): r for r in result["swarm"]}
     assert list(rows) == list(SWARM_PLAN)
@@ -145,13 +162,15 @@ def test_swarm_rows(result):
         # every process of the row reported what its loops ran at
         assert row["scheduling"] and all(granted_or_refused(s) for s in row["scheduling"]), key
     for key, row in rows.items():
-        assert row["loop"] == ("flightstack.loop.DroneLoop" if key[2] == "full" else "flightstack.bench.link_drone")
+        link_loop = "flightstack.bench.swarm.link_drone"
+        assert row["loop"] == ("flightstack.loop.DroneLoop" if key[2] == "full" else link_loop)
         assert (row["use_offset_ms"] > 0) is (key[1] == "aligned")
         if key[3] > 1:  # spawned processes: every drone heard its neighbours from the other processes
             assert "frozen" in row["gc"], key
             assert row["neighbour_state_uses"] > row["ticks"] * (key[0] - 1) // 2, key
 
 
+@pytest.mark.slow
 def test_targets_compare_the_right_numbers(result):
     compute = {row["neighbours"]: row for row in result["compute"]}
     swarm = {(r["drones"], r["schedule"], r["tick"], r["processes"]): r for r in result["swarm"]}
@@ -177,6 +196,7 @@ def test_targets_compare_the_right_numbers(result):
     assert all("one process per drone" in rows[i]["what"] for i in (4, 6, 7))
 
 
+@pytest.mark.slow
 def test_host_pauses_and_the_numbers_outside_them(result):
     host = result["host_pauses"]
     assert host["priority"] in ("normal", "SCHED_FIFO 99") and host["window_s"] > 5
@@ -195,10 +215,9 @@ def test_host_pauses_and_the_numbers_outside_them(result):
         assert row["met_outside_host_pauses"] is (row["measured_outside_host_pauses_ms"] <= row["target_ms"])
 
 
+@pytest.mark.slow
 def test_the_plot_has_one_panel_per_timeline(result, plot_png):
     from PIL import Image
-
-    from flightstack.bench import PLOT_PANELS
 
     with Image.open(plot_png) as image:
         width, height = image.size
@@ -208,6 +227,7 @@ def test_the_plot_has_one_panel_per_timeline(result, plot_png):
     assert (pixels < 128).mean() > 0.01  # samples, axes and text, not a blank page
 
 
+@pytest.mark.slow
 def test_human_table(result):
     text = table(result)
     assert "15 neighbours" in text and "16 aligned link x1" in text and "16 aligned full x16" in text
@@ -216,6 +236,7 @@ def test_human_table(result):
     assert "host pauses (" in text and text.count("outside host pauses") == len(result["targets"])
 
 
+@pytest.mark.slow
 def test_the_table_without_the_probe(result):
     import copy
 
@@ -239,7 +260,7 @@ def test_foreign_policy_is_refused(tmp_path, capsys):
 
 
 def test_one_drones_formation_state_equals_the_array_path():
-    from flightstack.bench import Formation
+    from flightstack.bench.inputs import Formation
 
     formation = Formation(16)
     rng = np.random.default_rng(3)
@@ -250,3 +271,94 @@ def test_one_drones_formation_state_equals_the_array_path():
         for a, b in zip(one, batched, strict=True):
             np.testing.assert_allclose(a, b[k], rtol=0, atol=1e-12)
             assert a.shape == (3,)
+
+
+# -- rows that could not measure -------------------------------------------------------------------------
+
+
+def test_a_lone_drone_hears_nobody_and_its_row_says_so() -> None:
+    """A real swarm row whose peers deliver nothing: one drone on its own Zenoh session ticks, but no
+    neighbour state ever arrives; the row reports the empty age with why, and every line renders it."""
+    from flightstack.bench.swarm import run_swarm
+    from flightstack.bench.targets import target_rows
+    from flightstack.profile import DEFAULT_PROFILE, load_profile
+
+    row = run_swarm("unused by link ticks", 1, 0.2, "aligned", "link", load_profile(DEFAULT_PROFILE))
+    assert "error" not in row and row["ticks"] > 0 and row["neighbour_state_uses"] == 0
+    for name in ("age", "transport"):
+        assert row[name]["count"] == 0 and row[name]["p99_ms"] is None
+        assert row[name]["reason"].startswith(f"no neighbour state was used in {row['ticks']} ticks")
+    check_percentiles(row["jitter"], "lone drone jitter")
+    line = swarm_line(row)
+    assert "age p50 n/a ms, p99 n/a ms" in line and "no neighbour state was used" in line
+
+    result = _result_with(swarm=[row | {"drones": 16}])
+    targets = target_rows(result["compute"], result["swarm"], result["scheduler_floor"])
+    age = next(t for t in targets if t["target"] == "age_p99_16_drones")
+    assert age["measured_ms"] is None and age["met"] is False and age["reason"] == row["age"]["reason"]
+    text = table(result | {"targets": targets})
+    assert "n/a" in text and "no samples, age: no neighbour state was used" in text
+    assert f"n/a ms ({row['age']['reason']}) (<= 10 ms) NOT met" in text
+
+
+@pytest.mark.slow
+def test_a_swarm_process_that_fails_gives_a_row_with_its_error(tmp_path) -> None:
+    """Spawned DroneLoop processes that cannot load their policy: the row keeps its shape, names the
+    failing process and why, and has no samples anywhere; the run it belongs to goes on."""
+    from flightstack.bench.swarm import run_swarm
+    from flightstack.profile import DEFAULT_PROFILE, load_profile
+
+    missing = tmp_path / "gone.onnx"
+    row = run_swarm(missing, 2, 0.2, "independent", "full", load_profile(DEFAULT_PROFILE), processes=2)
+    assert row["error"].startswith("swarm process ") and "gone.onnx" in row["error"], row["error"]
+    assert row["ticks"] == 0 and row["processes"] == 2 and "frozen" in row["gc"]
+    for name in ("age", "transport", "jitter", "tick_compute"):
+        assert row[name]["count"] == 0 and row[name]["reason"] == f"not measured: {row['error']}"
+    assert swarm_line(row).endswith(f"(failed: {row['error']})")
+    assert f"    failed: {row['error']}" in table(_result_with(swarm=[row]))
+
+
+def test_a_compute_row_whose_policy_fails_says_why(tmp_path) -> None:
+    from flightstack.bench.compute import STAGES, run_compute
+    from flightstack.bench.report import compute_line
+    from flightstack.profile import DEFAULT_PROFILE, load_profile
+
+    bogus = tmp_path / "bogus.onnx"
+    bogus.write_bytes(b"not an onnx model")
+    row = run_compute(bogus, 5, 0.1, load_profile(DEFAULT_PROFILE), pauses=lambda: np.zeros((0, 2)))
+    assert "bogus.onnx" in row["error"] and row["ticks"] == 0 and row["policy_neighbour_slots"] is None
+    for name in ("tick", "tick_cpu", "estimators", *STAGES):
+        assert row[name]["count"] == 0 and row[name]["reason"] == f"not measured: {row['error']}"
+    assert row["outside_host_pauses"]["tick"]["reason"] == f"not measured: {row['error']}"
+    assert compute_line(row) == f"tick p50 n/a ms, p99 n/a ms (0 ticks) (failed: {row['error']})"
+    text = table(_result_with(compute=[row]))
+    assert f"    failed: {row['error']}" in text and "n/a" in text
+
+
+def test_a_probe_that_cannot_start_is_reported_and_the_bench_goes_on() -> None:
+    from flightstack.bench.host import start_probe
+    from flightstack.bench.report import host_pauses_line
+
+    probe, reason = start_probe(cpus=[10**6])  # no such CPU: the probe process exits at once
+    assert probe is None and reason.startswith("the host pause probe did not start: ")
+    assert host_pauses_line({"error": reason}) == f"host pauses: not measured ({reason})"
+    assert "host pauses: not measured" in table(_result_with(host_pauses={"error": reason}))
+
+
+def _result_with(**parts: Any) -> dict[str, Any]:
+    """A minimal bench result around the given rows, for the report functions."""
+    from flightstack.bench.common import percentiles_ms
+
+    floor = {"loops": 6, "rate_hz": 50.0, "seconds": 1.0, "missed_deadlines": 0, "lateness": percentiles_ms([1e-4])}
+    result = {
+        "rate_hz": 50.0,
+        "seconds_per_config": 1.0,
+        "policy": "policy.onnx",
+        "machine": {"load_average_start": [0.0, 0.0, 0.0], "cpu_pressure_start": None, "memory_monitor": None},
+        "host_pauses": None,
+        "compute": [],
+        "scheduler_floor": floor,
+        "swarm": [],
+        "targets": [],
+    }
+    return result | parts

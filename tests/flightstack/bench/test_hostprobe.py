@@ -12,8 +12,11 @@ import time
 import numpy as np
 import pytest
 
-from flightstack.bench import LoopRecord, _swarm_outside_pauses, _target, memory_monitor, outside_pauses
-from flightstack.hostprobe import PROBE_SLEEP_S, PauseProbe, intersect, overlapping, probe_cpus
+from flightstack.bench.common import outside_pauses, read_pauses
+from flightstack.bench.host import hostcheck_verdict, memory_monitor
+from flightstack.bench.hostprobe import PROBE_SLEEP_S, PauseProbe, intersect, overlapping, probe_cpus
+from flightstack.bench.swarm import LoopRecord, swarm_outside_pauses
+from flightstack.bench.targets import target_row
 
 
 def test_overlapping_marks_exactly_the_samples_a_pause_touches() -> None:
@@ -42,6 +45,19 @@ def test_outside_pauses_leaves_out_the_overlapped_samples() -> None:
     assert stats["excluded_share"] == 0.25
     none_left = outside_pauses(values, starts, starts + values, np.array([[-1.0, 10.0]]))
     assert none_left["count"] == 0 and none_left["p99_ms"] is None and none_left["excluded_share"] == 1.0
+    assert none_left["reason"] == "every sample overlapped a host pause"
+
+
+def test_a_probe_that_stops_answering_leaves_a_reason_not_a_crash() -> None:
+    def dead_probe() -> np.ndarray:
+        raise RuntimeError("the host pause probe of CPU 0 died (exit code -9)")
+
+    pauses = read_pauses(dead_probe)
+    assert pauses == "host pauses unavailable: RuntimeError: the host pause probe of CPU 0 died (exit code -9) " + (
+        f"(at test_hostprobe.py:{dead_probe.__code__.co_firstlineno + 1})"
+    )
+    stats = outside_pauses([0.001], [0.0], [0.001], pauses)
+    assert stats["count"] == 0 and stats["reason"] == pauses and stats["excluded_share"] is None
 
 
 def test_swarm_rows_place_ages_from_publish_to_use_and_ticks_from_deadline() -> None:
@@ -52,23 +68,25 @@ def test_swarm_rows_place_ages_from_publish_to_use_and_ticks_from_deadline() -> 
     record.lateness_s, record.deadlines_s, record.tick_ends_s = [0.0005, 0.02], [100.0, 100.1], [100.001, 100.121]
     record.compute_s = [0.0005, 0.001]
     # a pause after tick 2 woke: its compute and the second age are left out, its lateness is not
-    out = _swarm_outside_pauses([record], np.array([[100.1202, 100.1207]]))
+    out = swarm_outside_pauses([record], np.array([[100.1202, 100.1207]]))
     assert out["age"]["count"] == 1 and out["age"]["max_ms"] == pytest.approx(4.0)
     assert out["jitter"]["count"] == 2 and out["jitter"]["max_ms"] == pytest.approx(20.0)
     assert out["tick_compute"]["count"] == 1 and out["tick_compute"]["max_ms"] == pytest.approx(0.5)
     # a pause before it woke: its lateness is left out
-    late = _swarm_outside_pauses([record], np.array([[100.105, 100.118]]))
+    late = swarm_outside_pauses([record], np.array([[100.105, 100.118]]))
     assert late["jitter"]["count"] == 1 and late["jitter"]["max_ms"] == pytest.approx(0.5)
     assert late["tick_compute"]["count"] == 2
 
 
 def test_targets_are_met_on_everything_and_say_the_share_left_out() -> None:
     measured = {"p99_ms": 14.0}
-    row = _target("jitter_p99_6_loops", "jitter", measured, {"p99_ms": 1.5, "excluded_share": 0.04})
+    row = target_row("jitter_p99_6_loops", "jitter", measured, {"p99_ms": 1.5, "excluded_share": 0.04})
     assert row["met"] is False and row["met_outside_host_pauses"] is True
     assert row["measured_ms"] == 14.0 and row["measured_outside_host_pauses_ms"] == 1.5
     assert row["excluded_share"] == 0.04
-    assert "met_outside_host_pauses" not in _target("jitter_p99_6_loops", "jitter", measured, None)
+    assert "met_outside_host_pauses" not in target_row("jitter_p99_6_loops", "jitter", measured, None)
+    unmeasured = target_row("jitter_p99_6_loops", "jitter", {"p99_ms": None, "reason": "no tick was recorded"}, None)
+    assert unmeasured["met"] is False and unmeasured["reason"] == "no tick was recorded"
 
 
 def _stop_for(processes, seconds: float) -> tuple[float, float]:
@@ -127,7 +145,7 @@ def test_one_cpu_stopping_is_no_host_pause() -> None:
     first_cpu = result.cpu_stops_s[0]
     assert ((first_cpu[:, 0] <= stopped + 1e-3) & (first_cpu[:, 1] >= resumed - 1e-3)).any()
     # the other CPU ran on: of the stop's 150 ms only what the machine itself paused counts, not the whole
-    # stop (this VM pauses 4 to 12 % of the time, once in a while for up to about 100 ms at a stretch)
+    # stop (a virtual machine may pause on its own meanwhile, so a little of it can count)
     paused = intersect(result.pauses_s, np.array([[stopped, resumed]]))
     assert (paused[:, 1] - paused[:, 0]).sum() < 0.12
 
@@ -167,6 +185,7 @@ def test_the_kernel_memory_monitor_is_read_from_sysfs(tmp_path) -> None:
     assert memory_monitor(tmp_path / "absent") is None
 
 
+@pytest.mark.slow
 def test_hostcheck_reports_the_pauses_the_floor_and_a_verdict(capsys) -> None:
     import json
 
@@ -183,11 +202,12 @@ def test_hostcheck_reports_the_pauses_the_floor_and_a_verdict(capsys) -> None:
 
 
 def test_the_hostcheck_verdict_names_the_cause() -> None:
-    from flightstack.bench import hostcheck_verdict
-
     host = {"paused_share": 0.06, "pause_max_ms": 64.0}
     assert hostcheck_verdict(1.2, 1.1, host, 2.0).startswith("fit: empty loops wake within 1.20 ms")
     stops = hostcheck_verdict(12.0, 1.2, host, 2.0)
     assert stops.startswith("not fit: the machine itself stops (6.0 % of the time, longest 64 ms)")
     assert hostcheck_verdict(12.0, 5.0, host, 2.0).startswith("not fit: loops wake 5.00 ms late p99 even between")
     assert "12.00 ms" in hostcheck_verdict(12.0, None, host, 2.0)
+    assert hostcheck_verdict(None, None, {"error": "no probe"}, 2.0, "no deadline was waited for") == (
+        "not measured: no deadline was waited for"
+    )

@@ -11,17 +11,16 @@ interrupts, long non-preemptible kernel sections. A host pause is a time in whic
 stopped (the intersection of the CPUs' stops): nothing of the machine ran, whichever CPU a sample was on.
 At normal priority the stops also hold the machine's own load.
 
-Measured on the 2-core development VM: two busy loops pinned to its two CPUs saw both stopped at once for
-4 to 9 % of the wall time, in stops of 5 to 100 ms; an empty 50 Hz sleep loop there has a p99 lateness of
-7 to 53 ms. The long pauses fall on the 500 ms sampling grid of the kernel's DAMON memory monitor there
-(physical memory, pageout scheme; 19 of 23 pauses over 10 ms in one 50 ms phase bin), and a CPU left idle
-often wakes milliseconds late (its host runs a halted virtual CPU again when it gets to it). No
-scheduling inside the machine can hide such stops; the benchmark reports its numbers with and without the
-samples a pause overlaps (`overlapping`).
+Why a benchmark needs this: a virtual machine can stand still for whole ticks at a time, all its CPUs at
+once (its host runs something else, or the kernel's memory monitor sweeps on its sampling grid), and a CPU
+left idle can wake late because its host runs a halted virtual CPU again only when it gets to it. No
+scheduling inside the machine can hide such stops, so the benchmark reports its numbers with and without
+the samples a pause overlaps (`overlapping`); how often and how long a given machine pauses is in its
+results file (calibration/bench/).
 
-Each probe costs about 60 us of CPU per wake-up on that VM, and preempts whatever runs on its CPU: at
-`PROBE_SLEEP_S` 3 ms that is about 2.5 % of each CPU, and the bench's compute p50 rises by about a tenth
-(at 1 ms it rose by a quarter). `flightstack bench --no-host-probe` measures without.
+Each probe costs some CPU per wake-up and preempts whatever runs on its CPU, so it raises the figures it
+sits beside a little; its own share is reported (`probe_cpu_share`), a longer `PROBE_SLEEP_S` costs less
+but bounds a pause's interval more loosely, and `flightstack bench --no-host-probe` measures without.
 """
 
 from __future__ import annotations
