@@ -182,3 +182,229 @@ def test_no_subcommand_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> N
         assert exit_info.value.code == 2
         err = capsys.readouterr().err
         assert err == f"{prog}: error: the following arguments are required: command (see {prog} --help)\n"
+
+
+# -- bad command lines: exit 2, one line naming the argument, no traceback ------------------------------------
+@pytest.fixture
+def paths(tmp_path: Path) -> dict[str, str]:
+    """Files and folders the bad command lines below name, by placeholder: the name with '_' for '.'."""
+    import zipfile
+
+    import numpy as np
+
+    noise = np.random.default_rng(0).bytes(4096)
+    (tmp_path / "garbage.onnx").write_bytes(noise)
+    (tmp_path / "random.yaml").write_bytes(noise)
+    (tmp_path / "a_file").write_text("not a directory\n")
+    (tmp_path / "empty").mkdir()
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    for name in ("config.json", "config.yaml", "checkpoints/state.json"):
+        (run / name).write_text("{}\n")
+    (tmp_path / "evaluation.json").write_text("{}\n")
+    (tmp_path / "not_a_zip.zip").write_text("not a zip\n")
+    (tmp_path / "loose").mkdir()
+    with zipfile.ZipFile(tmp_path / "loose" / "final.zip", "w") as archive:
+        archive.writestr("data", "{}")
+    from flightstack.policy_runtime import SHIPPED_POLICY
+
+    found = {p.name.replace(".", "_"): str(p) for p in tmp_path.rglob("*")}
+    return {**found, "tmp": str(tmp_path), "shipped_policy": str(SHIPPED_POLICY)}
+
+
+def run_command(command: str, argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    """The command line in process: argparse's refusals exit, the commands' own return the code."""
+    main = {"sim-bullet": sim_cli.main, "flightstack": flightstack_cli.main}[command]
+    try:
+        code = main(argv)
+    except SystemExit as exc:
+        code = exc.code
+    return code, capsys.readouterr().err
+
+
+SITL = ["sitl", "--duration", "0.5"]
+CARD = ["card", "{run}", "--policy", "{shipped_policy}", "--out", "{tmp}/card"]
+BAD_COMMAND_LINES = [
+    # sim-bullet sitl
+    ("sim-bullet", [*SITL, "--vehicles", "0"], "--vehicles", "[1, 254]"),
+    ("sim-bullet", [*SITL, "--vehicles", "-1"], "--vehicles", "[1, 254]"),
+    ("sim-bullet", [*SITL, "--vehicles", "255"], "--vehicles", "[1, 254]"),
+    ("sim-bullet", [*SITL, "--vehicles", "two"], "--vehicles", "'two'"),
+    ("sim-bullet", [*SITL, "--offboard-port", "70000"], "--offboard-port", "[1, 65535]"),
+    ("sim-bullet", [*SITL, "--offboard-port", "0"], "--offboard-port", "[1, 65535]"),
+    ("sim-bullet", [*SITL, "--offboard-port", "65535", "--vehicles", "2"], "--offboard-port", "65536 > 65535"),
+    ("sim-bullet", [*SITL, "--gcs-port", "-5"], "--gcs-port", "[0, 65535]"),
+    ("sim-bullet", [*SITL, "--param", "NOPE=1"], "--param", "unknown SITL parameter"),
+    ("sim-bullet", [*SITL, "--param", "MPC_XY_P=abc"], "--param", "must be a finite number"),
+    ("sim-bullet", [*SITL, "--param", "MPC_XY_P=50"], "--param", "must be in [0, 2]"),
+    ("sim-bullet", [*SITL, "--param", "MPC_XY_P"], "--param", "expected key=value"),
+    ("sim-bullet", [*SITL, "--scenario", "/bin/ls"], "/bin/ls", "not a text file"),
+    ("sim-bullet", [*SITL, "--scenario", "{random_yaml}"], "{random_yaml}", "not a text file"),
+    ("sim-bullet", ["sitl", "--duration", "-1"], "--duration", "> 0"),
+    ("sim-bullet", ["sitl", "--duration", "0"], "--duration", "> 0"),
+    ("sim-bullet", [*SITL, "--lockstep", "--speed", "0"], "--speed", "> 0"),
+    ("sim-bullet", [*SITL, "--lockstep", "--speed", "inf"], "--speed", "> 0"),
+    ("sim-bullet", [*SITL, "--speed", "2"], "--speed", "only with --lockstep"),
+    ("sim-bullet", [*SITL, "--home", "100", "8", "488"], "--home", "[-90, 90]"),
+    ("sim-bullet", [*SITL, "--home", "47", "200", "488"], "--home", "[-180, 180]"),
+    ("sim-bullet", [*SITL, "--home", "47", "8", "nan"], "--home", "finite"),
+    ("sim-bullet", [*SITL, "--seed", "-1"], "--seed", "[0, 4294967295]"),
+    ("sim-bullet", [*SITL, "--host", "nowhere.invalid"], "--host", "nowhere.invalid"),
+    ("sim-bullet", [*SITL, "--out", "{a_file}"], "--out", "not a directory"),
+    ("sim-bullet", [*SITL, "--px4-sim", "--px4-port", "70000"], "--px4-port", "[0, 65535]"),
+    ("sim-bullet", [*SITL, "--px4-sim", "--px4-port", "65535", "--vehicles", "3"], "--px4-port", "> 65535"),
+    ("sim-bullet", [*SITL, "--px4-sim", "--param", "MPC_XY_P=1"], "--param", "not with --px4-sim"),
+    ("sim-bullet", [*SITL, "--px4-sim", "--out", "{tmp}"], "--out", "not with --px4-sim"),
+    ("sim-bullet", [*SITL, "--px4-sim", "--lockstep"], "--lockstep", "not with --px4-sim"),
+    # sim-bullet eval
+    ("sim-bullet", ["eval", "--episodes", "0"], "--episodes", ">= 1"),
+    ("sim-bullet", ["eval", "--episodes", "-1"], "--episodes", ">= 1"),
+    ("sim-bullet", ["eval", "--seed", "-5"], "--seed", "[0, 4294967295]"),
+    ("sim-bullet", ["eval", "--policy", "ppo-latest"], "--policy", "'baseline', 'chain'"),
+    ("sim-bullet", ["eval", "--policy", "{garbage_onnx}"], "--policy", "not a loadable ONNX model"),
+    ("sim-bullet", ["eval", "--policy", "{empty}"], "--policy", "a directory"),
+    ("sim-bullet", ["eval", "--set", "swarm.drones"], "--set", "expected key=value"),
+    ("sim-bullet", ["eval", "--set", "=3"], "--set", "empty key"),
+    ("sim-bullet", ["eval", "--set", "swarm..drones=3"], "--set", "empty part"),
+    ("sim-bullet", ["eval", "--out", "{a_file}"], "--out", "not a directory"),
+    ("sim-bullet", ["eval", "--out", "{a_file}/eval"], "--out", "is a file"),
+    # sim-bullet fly, bench, render, scenarios
+    ("sim-bullet", ["fly", "--duration", "0"], "--duration", "> 0"),
+    ("sim-bullet", ["fly", "--duration", "-1"], "--duration", "> 0"),
+    ("sim-bullet", ["fly", "--seed", "-1"], "--seed", "[0, 4294967295]"),
+    ("sim-bullet", ["fly", "--scenario", "{random_yaml}"], "{random_yaml}", "not a text file"),
+    ("sim-bullet", ["bench", "--out", "{tmp}/missing/bench.json"], "--out", "no such directory"),
+    ("sim-bullet", ["bench", "--out", "{tmp}"], "--out", "is a directory"),
+    ("sim-bullet", ["render", "{tmp}/missing"], "run", "no such directory"),
+    ("sim-bullet", ["render", "{empty}"], "run", "no flight.npz"),
+    ("sim-bullet", ["render", "{empty}", "--area", "-1"], "--area", ">= 0"),
+    ("sim-bullet", ["scenarios", "--all"], "--all", "unrecognized arguments"),
+    # sim-bullet train, export, card
+    ("sim-bullet", ["train"], "--config", "required unless --resume"),
+    ("sim-bullet", ["train", "--config", "{tmp}/missing.yaml"], "--config", "no such file"),
+    ("sim-bullet", ["train", "--config", "{random_yaml}"], "{random_yaml}", "not a text file"),
+    ("sim-bullet", ["train", "--resume", "{tmp}/missing"], "--resume", "no such directory"),
+    ("sim-bullet", ["train", "--resume", "{empty}"], "--resume", "no config.yaml"),
+    ("sim-bullet", ["train", "--resume", "{run}", "--out", "{tmp}/other"], "--out", "not with --resume"),
+    ("sim-bullet", ["export", "{tmp}/missing.zip", "--out", "{tmp}/p.onnx"], "model", "no such file"),
+    ("sim-bullet", ["export", "{not_a_zip_zip}", "--out", "{tmp}/p.onnx"], "model", "not a Stable-Baselines3"),
+    ("sim-bullet", ["export", "{final_zip}", "--out", "{tmp}/p.onnx"], "model", "not in a training run"),
+    ("sim-bullet", ["export", "{final_zip}", "--out", "{tmp}"], "--out", "is a directory"),
+    ("sim-bullet", ["card", "{tmp}/missing", "--policy", "{shipped_policy}", "--out", "{tmp}/c"], "run", "no such"),
+    ("sim-bullet", ["card", "{empty}", "--policy", "{shipped_policy}", "--out", "{tmp}/c"], "run", "config.json"),
+    ("sim-bullet", ["card", "{run}", "--policy", "{garbage_onnx}", "--out", "{tmp}/c"], "--policy", "refused"),
+    ("sim-bullet", ["card", "{run}", "--policy", "baseline", "--out", "{tmp}/c"], "--policy", "no such file"),
+    ("sim-bullet", ["card", "{run}", "--policy", "{shipped_policy}", "--out", "{a_file}"], "--out", "not a dir"),
+    ("sim-bullet", [*CARD, "--episodes", "0"], "--episodes", ">= 1"),
+    ("sim-bullet", [*CARD, "--workers", "0"], "--workers", ">= 1"),
+    ("sim-bullet", [*CARD, "--teacher", "ppo"], "--teacher", "invalid choice"),
+    ("sim-bullet", [*CARD, "--from-evaluation", "{tmp}/missing.json"], "--from-evaluation", "no such file"),
+    ("sim-bullet", [*CARD, "--from-evaluation", "{evaluation_json}"], "{evaluation_json}: policy", "key is missing"),
+    # flightstack fly
+    ("flightstack", ["fly", "--policy", "{garbage_onnx}"], "--policy", "not a loadable ONNX model"),
+    ("flightstack", ["fly", "--policy", "ppo-latest"], "--policy", "'baseline', 'chain'"),
+    ("flightstack", ["fly", "--backend", "px4"], "--backend", "invalid choice"),
+    ("flightstack", ["fly", "--drones", "0"], "--drones", ">= 1"),
+    ("flightstack", ["fly", "--seed", "-1"], "--seed", "[0, 4294967295]"),
+    ("flightstack", ["fly", "--duration-s", "0"], "--duration-s", "> 0"),
+    ("flightstack", ["fly", "--set", "episode_s"], "--set", "expected key=value"),
+    ("flightstack", ["fly", "--out", "{a_file}"], "--out", "not a directory"),
+    ("flightstack", ["fly", "--lockstep", "--realtime"], "--realtime", "not allowed with argument --lockstep"),
+    # flightstack demo, onboard, bench, hostcheck, profile
+    ("flightstack", ["demo", "--policy", "{garbage_onnx}"], "--policy", "not a loadable ONNX model"),
+    ("flightstack", ["demo", "--policy", "ppo-latest"], "--policy", "'baseline', 'chain'"),
+    ("flightstack", ["demo", "--limit-s", "0"], "--limit-s", "> 0"),
+    ("flightstack", ["demo", "--seed", "-1"], "--seed", "[0, 4294967295]"),
+    ("flightstack", ["demo", "--set", "=1"], "--set", "empty key"),
+    ("flightstack", ["demo", "--out", "{a_file}"], "--out", "not a directory"),
+    ("flightstack", ["demo", "--realtime-priority", "99"], "--realtime-priority", "99"),
+    ("flightstack", ["onboard", "--config", "{tmp}/missing.json"], "--config", "no such file"),
+    ("flightstack", ["onboard"], "--config", "required"),
+    ("flightstack", ["bench", "--duration", "0"], "--duration", "> 0"),
+    ("flightstack", ["bench", "--out", "{tmp}/missing/bench.json"], "--out", "no such directory"),
+    ("flightstack", ["bench", "--realtime-priority", "0"], "--realtime-priority", "0"),
+    ("flightstack", ["hostcheck", "--seconds", "0"], "--seconds", "> 0"),
+    ("flightstack", ["hostcheck", "--seconds", "nan"], "--seconds", "finite"),
+    ("flightstack", ["profile", "{random_yaml}"], "{random_yaml}", "not a text file"),
+]
+
+
+@pytest.mark.parametrize(
+    ("command", "argv", "argument", "reason"), BAD_COMMAND_LINES, ids=[" ".join(c[1]) for c in BAD_COMMAND_LINES]
+)
+def test_a_bad_command_line_exits_2_with_one_line_naming_the_argument(
+    paths: dict[str, str],
+    capsys: pytest.CaptureFixture[str],
+    command: str,
+    argv: list[str],
+    argument: str,
+    reason: str,
+) -> None:
+    argv = [word.format(**paths) for word in argv]
+    argument, reason = argument.format(**paths), reason.format(**paths)
+    code, err = run_command(command, argv, capsys)
+    assert code == 2, err
+    assert "Traceback" not in err
+    assert err.count("\n") == 1 and err.startswith(f"{command}"), err
+    assert argument in err and reason in err, err
+
+
+@pytest.mark.parametrize(
+    ("module", "argv", "argument"),
+    [
+        ("sim_bullet.cli", ["sitl", "--vehicles", "0"], "--vehicles"),
+        ("sim_bullet.cli", ["sitl", "--scenario", "/bin/ls", "--duration", "1"], "/bin/ls"),
+        ("sim_bullet.cli", ["eval", "--episodes", "0"], "--episodes"),
+        ("flightstack.cli", ["fly", "--policy", "{garbage_onnx}"], "--policy"),
+    ],
+)
+def test_the_installed_command_lines_refuse_in_one_line(
+    paths: dict[str, str], module: str, argv: list[str], argument: str
+) -> None:
+    """The same refusals from a fresh interpreter, where nothing of the test process is imported yet."""
+    import subprocess
+    import sys
+
+    argv = [word.format(**paths) for word in argv]
+    done = subprocess.run([sys.executable, "-m", module, *argv], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert done.stdout == "" and "Traceback" not in done.stderr
+    assert len(done.stderr.splitlines()) == 1 and argument in done.stderr, done.stderr
+
+
+def test_set_pairs_are_read_as_yaml_values_under_dotted_keys() -> None:
+    from flightstack.config import parse_overrides
+
+    pairs = ["swarm.drones=8", "sensors.noise=false", "arena.size_m=[3, 2.5]", "name=a=b", " episode_s =4", "x="]
+    assert parse_overrides(pairs) == {
+        "swarm.drones": 8,
+        "sensors.noise": False,
+        "arena.size_m": [3, 2.5],
+        "name": "a=b",
+        "episode_s": 4,
+        "x": None,
+    }
+    assert parse_overrides(["seed=1", "seed=2"]) == {"seed": 2}  # the later pair wins
+
+
+@pytest.mark.parametrize(
+    ("pair", "reason"),
+    [("swarm.drones", "expected key=value"), ("=3", "empty key"), (".drones=3", "empty part"), ("a=[1,", "YAML")],
+)
+def test_a_bad_pair_names_the_argument_and_the_pair(pair: str, reason: str) -> None:
+    from flightstack.config import ConfigError, parse_overrides
+
+    with pytest.raises(ConfigError, match=reason) as caught:
+        parse_overrides([pair], "--param")
+    assert caught.value.source == "--param" and caught.value.key in (pair, pair.partition("=")[0])
+
+
+def test_the_argument_types_accept_their_whole_range() -> None:
+    from flightstack import arguments
+
+    assert arguments.vehicles("1") == 1 and arguments.vehicles("254") == 254
+    assert arguments.port("65535") == 65535 and arguments.port_or_zero("0") == 0
+    assert arguments.seed("0") == 0 and arguments.seed(str(2**32 - 1)) == 2**32 - 1
+    assert arguments.positive_seconds("1e-9") == 1e-9
+    assert arguments.number(-90, 90)("-90") == -90.0
+    assert arguments.policy("baseline") == "baseline" and arguments.policy("chain") == "chain"

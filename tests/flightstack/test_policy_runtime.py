@@ -1,5 +1,7 @@
 """The onboard ONNX runtime refuses files it cannot fly (garbage, foreign, unknown or mismatching spec) and
-runs the ones it can on one thread; `sim-bullet eval --policy FILE.onnx` refuses a mismatching scenario."""
+runs the ones it can on one thread; `load_policy`, which every command uses, turns a name or a file into a
+policy with one kind of refusal; `sim-bullet eval` and `flightstack fly --policy FILE.onnx` refuse a file
+built for another scenario's specs."""
 
 from __future__ import annotations
 
@@ -11,9 +13,19 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from flightstack.action import ActionSpec
+from flightstack.baseline import FLOCKING_VARIANTS, FlockingBaseline
+from flightstack.config import ConfigError
 from flightstack.observation import ObservationSpec
-from flightstack.policy_runtime import POLICY_FORMAT, OnnxPolicy, PolicyFileError
+from flightstack.policy_runtime import (
+    POLICY_FORMAT,
+    OnnxPolicy,
+    PolicyFileError,
+    check_policy,
+    load_policy,
+    resolve_policy,
+)
 from flightstack.scenario import load_scenario
+from flightstack.zones import ZoneRadii
 from sim_bullet import cli
 from sim_bullet.env import SwarmEnvCore
 
@@ -131,7 +143,76 @@ def test_no_expected_spec_takes_the_files_own(tmp_path: Path) -> None:
     assert policy.obs_spec.spec_id == SPEC.spec_id and policy.action_spec.spec_id == ACTION.spec_id
 
 
-# -- sim-bullet eval --policy FILE.onnx -------------------------------------------------------------------
+# -- load_policy: a name or a file, one kind of refusal -----------------------------------------------------
+ZONES = ZoneRadii(too_close_m=0.15, good_inner_m=0.3, good_outer_m=0.6, sense_m=2.0)
+
+
+@pytest.mark.parametrize("name", sorted(FLOCKING_VARIANTS))
+def test_a_flocking_variant_loads_by_name_with_its_gains_and_spacing(name: str) -> None:
+    policy = load_policy(name, SPEC, ACTION, ZONES)
+    assert isinstance(policy, FlockingBaseline) and policy.gains == FLOCKING_VARIANTS[name]
+    expected = FlockingBaseline.from_zones(SPEC, ACTION, ZONES, FLOCKING_VARIANTS[name])
+    obs = np.random.default_rng(1).uniform(-1, 1, (4, SPEC.size))
+    np.testing.assert_array_equal(policy(obs), expected(obs))
+
+
+def test_an_exported_file_loads_as_the_runtime_and_its_path_resolves(tmp_path: Path, monkeypatch) -> None:
+    write_policy(tmp_path / "ok.onnx", policy_metadata())
+    monkeypatch.chdir(tmp_path)
+    assert resolve_policy("ok.onnx") == str(tmp_path / "ok.onnx")  # valid from another working directory
+    policy = load_policy("ok.onnx", SPEC, ACTION, ZONES)
+    assert isinstance(policy, OnnxPolicy) and policy.obs_spec == SPEC
+
+
+@pytest.mark.parametrize(
+    ("given", "reason"),
+    [
+        ("ppo-latest", "neither a policy name nor an existing file"),
+        ("{tmp}/absent.onnx", "neither a policy name nor an existing file"),
+        ("{tmp}", "a directory"),
+    ],
+)
+def test_an_unknown_name_or_missing_file_says_what_is_accepted(tmp_path: Path, given: str, reason: str) -> None:
+    given = given.format(tmp=tmp_path)
+    with pytest.raises(ConfigError) as caught:
+        load_policy(given, SPEC, ACTION, ZONES, argument="--policy")
+    error = caught.value
+    assert (error.source, error.key) == ("--policy", given)
+    assert reason in error.reason and "['baseline', 'chain']" in error.reason and ".onnx" in error.reason
+
+
+@pytest.mark.parametrize(
+    ("write", "reason"),
+    [
+        (lambda path: path.write_bytes(np.random.default_rng(0).bytes(4096)), "not a loadable ONNX model"),
+        (lambda path: write_policy(path, {**policy_metadata(), "format": "someone-elses-v1"}), "someone-elses-v1"),
+        (lambda path: write_policy(path, policy_metadata(ObservationSpec(2, 12)), ObservationSpec(2, 12).size), "/K2/"),
+    ],
+)
+def test_a_file_the_runtime_refuses_is_one_error_with_the_runtimes_reason(tmp_path: Path, write, reason) -> None:
+    path = tmp_path / "policy.onnx"
+    write(path)
+    with pytest.raises(ConfigError) as caught:
+        load_policy(str(path), SPEC, ACTION, ZONES, argument="onboard config policy")
+    error = caught.value
+    assert (error.source, error.key) == ("onboard config policy", str(path))
+    assert error.reason.startswith("policy refused: ") and reason in error.reason
+    assert isinstance(error.__cause__, PolicyFileError)
+
+
+def test_check_policy_refuses_a_bad_file_but_not_a_foreign_spec(tmp_path: Path) -> None:
+    """Before a command starts: the file must open; whether its specs fit is known only once the drones are."""
+    other = ObservationSpec(neighbour_slots=2, rays=12)
+    fits_elsewhere = write_policy(tmp_path / "k2.onnx", policy_metadata(other), obs_size=other.size)
+    assert check_policy(str(fits_elsewhere)) == str(fits_elsewhere)
+    assert check_policy("chain") == "chain"
+    garbage = tmp_path / "garbage.onnx"
+    garbage.write_bytes(b"\x00" * 64)
+    with pytest.raises(ConfigError, match="not a loadable ONNX model"):
+        check_policy(str(garbage))
+
+
+# -- sim-bullet eval and flightstack fly --policy FILE.onnx -------------------------------------------------
 @pytest.fixture(scope="module")
 def formation_policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny ONNX policy built for the shipped formation scenario's specs (6 drones: K = 5)."""
@@ -151,8 +232,23 @@ def test_eval_refuses_a_policy_built_for_another_spec(
     code = cli.main([*args, "--set", "swarm.drones=3", "--set", "episode_s=1"])
     captured = capsys.readouterr()
     assert code == 2
-    assert "policy refused" in captured.err and "/K5/" in captured.err and "/K2/" in captured.err
+    assert captured.err.startswith(f"sim-bullet: configuration error: --policy: {formation_policy}: policy refused:")
+    assert "/K5/" in captured.err and "/K2/" in captured.err
     assert "episodes" not in captured.out
+
+
+def test_fly_refuses_a_policy_built_for_another_spec_before_any_drone_flies(
+    formation_policy: Path, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    from flightstack import cli as flightstack_cli
+
+    out = tmp_path / "run"
+    argv = ["fly", "--scenario", "formation", "--drones", "3", "--policy", str(formation_policy), "--out", str(out)]
+    assert flightstack_cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"flightstack: configuration error: --policy: {formation_policy}: policy refused:")
+    assert "/K5/" in err and "/K2/" in err and "Traceback" not in err
+    assert not list(out.glob("drone_*.jsonl"))
 
 
 def test_eval_flies_a_matching_policy_and_prints_metrics(
