@@ -200,7 +200,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--quick", action="store_true", help="1 s per measurement instead of 10 s")
     bench.add_argument("--duration", type=a.positive_seconds, help="seconds per measurement (overrides --quick)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
-    bench.add_argument("--plot", help="also draw the wake-up lateness and age samples over time, with the host pauses")
+    bench.add_argument(
+        "--plot",
+        type=a.output_file,
+        help="also draw the wake-up lateness and age samples over time, with the host pauses",
+    )
     bench.add_argument(
         "--no-host-probe",
         dest="host_probe",

@@ -230,7 +230,14 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     if args.speed is not None and not args.lockstep:
         raise UsageError("--speed", "only with --lockstep: in real time the world runs at the wall clock's rate")
     _check_port_range("--offboard-port", args.offboard_port, args.vehicles)
-    scenario = load_scenario(args.scenario, **{**parse_overrides(args.set), "swarm.drones": args.vehicles, "areas": 1})
+    overrides = parse_overrides(args.set)
+    for key, instead in (
+        ("swarm.drones", "--vehicles sets the swarm's size"),
+        ("areas", "the vehicles share one area"),
+    ):
+        if key in overrides:
+            raise UsageError("--set", f"{key} is not a SITL override: {instead}")
+    scenario = load_scenario(args.scenario, **overrides, **{"swarm.drones": args.vehicles, "areas": 1})
     from flightstack.profile import load_profile
 
     from .sitl import GeoOrigin, SitlConfig, run_sitl
