@@ -111,6 +111,7 @@ class LoopRecord:
     sent_s: list[float] = field(default_factory=list)
     missed_deadlines: int = 0
     reused_states: int = 0  # uses of a neighbour state an earlier tick had already used
+    woke_after_window: bool = False  # the loop first woke when its recording window had already ended
     last_used_seq: dict[int, int] = field(default_factory=dict)
 
     def use(self, peer_id: int, seq: int, age_s: float, transport_s: float, sent_s: float) -> bool:
@@ -150,6 +151,7 @@ async def link_drone(
     while True:
         k, deadline, woke, skipped = await next_tick(start_s + phase_s, k, period)
         if deadline > stop_s:
+            record.woke_after_window = seq == 0
             return record
         recording = deadline >= record_from_s
         position, velocity, _ = formation.state(woke - start_s, index)
@@ -310,7 +312,13 @@ def empty_reasons(records: list[LoopRecord], drops: dict[str, int], error: str =
         return dict.fromkeys(("age", "transport", "jitter", "tick_compute"), f"not measured: {error}")
     ticks = sum(len(r.lateness_s) for r in records)
     missed = sum(r.missed_deadlines for r in records)
+    late = sum(r.woke_after_window for r in records)
     no_ticks = f"no tick was recorded ({missed} deadlines missed)"
+    if late:
+        no_ticks = (
+            f"no tick was recorded: {late} of {len(records)} loops first woke after their window had ended "
+            "(the machine was too busy to start them in time; a longer --duration leaves more room)"
+        )
     unused = no_ticks if not ticks else f"no neighbour state was used in {ticks} ticks (link drops {drops or 'none'})"
     return {"age": unused, "transport": unused, "jitter": no_ticks, "tick_compute": no_ticks}
 
@@ -345,6 +353,7 @@ def swarm_row(
         "rate_hz": RATE_HZ,
         "seconds": seconds,
         "ticks": sum(len(r.lateness_s) for r in records),
+        "loops_without_ticks": sum(not r.lateness_s for r in records),
         "missed_deadlines": sum(r.missed_deadlines for r in records),
         "neighbour_state_uses": sum(len(r.ages_s) for r in records),
         "reused_states": sum(r.reused_states for r in records),

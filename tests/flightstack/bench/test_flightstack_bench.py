@@ -301,6 +301,21 @@ def test_a_lone_drone_hears_nobody_and_its_row_says_so() -> None:
     assert f"n/a ms ({row['age']['reason']}) (<= 10 ms) NOT met" in text
 
 
+def test_loops_that_woke_after_their_window_are_the_reason_for_an_empty_row() -> None:
+    """What a loaded machine does to the 16-process row of a quick run: every process gets the CPU only
+    after the row's window has passed, so no loop ticks; the row and its progress line say so."""
+    from flightstack.bench.swarm import LoopRecord, swarm_row
+
+    records = [LoopRecord(woke_after_window=True) for _ in range(16)]
+    row = swarm_row(16, "aligned", "link", 16, 1.0, records, {}, lambda: np.zeros((0, 2)), {})
+    assert row["ticks"] == 0 and row["loops_without_ticks"] == 16 and "error" not in row
+    reason = "no tick was recorded: 16 of 16 loops first woke after their window had ended"
+    for name in ("age", "transport", "jitter", "tick_compute"):
+        assert row[name]["count"] == 0 and row[name]["reason"].startswith(reason), name
+    assert row["outside_host_pauses"]["jitter"]["reason"] == row["jitter"]["reason"]
+    assert f"jitter: {reason}" in swarm_line(row)
+
+
 @pytest.mark.slow
 def test_a_swarm_process_that_fails_gives_a_row_with_its_error(tmp_path) -> None:
     """Spawned DroneLoop processes that cannot load their policy: the row keeps its shape, names the
