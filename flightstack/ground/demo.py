@@ -45,11 +45,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..baseline import FLOCKING_VARIANTS
 from ..config import ConfigError
 from ..control import Progress
 from ..onboard import OnboardConfig
-from ..policy_runtime import SHIPPED_POLICY
+from ..policy_runtime import SHIPPED_POLICY, load_policy, resolve_policy
 from ..ports import free_ports, free_udp_range
 from .backends import Backend, BackendError, load_backend
 from .processes import Child
@@ -142,19 +141,14 @@ def make_plan(options: DemoOptions) -> DemoPlan:
     scenario = load_scenario(options.scenario, **overrides)
     if not scenario.leader.enabled:
         raise ConfigError(scenario.source, "leader.enabled", "the demo flies a leader's mission")
-    policy = demo_policy(options)
-    if policy not in FLOCKING_VARIANTS and not Path(policy).is_file():
-        raise ConfigError(
-            "--policy",
-            policy,
-            f"no such file (expected one of {sorted(FLOCKING_VARIANTS)} or an exported .onnx)",
-        )
+    policy = resolve_policy(demo_policy(options))  # a file as its absolute path, for every drone's process
     seed = scenario.seed if options.seed is None else options.seed
     brief = make_brief(scenario, seed)
     n = brief.drones
     loops = [brief.loop_config(i) for i in range(n)]
     safety = brief.safety_config()
     zones = brief.zones
+    load_policy(policy, loops[0].obs_spec, loops[0].action_spec, zones)  # refused here, not in n processes
     fail_at_s = brief.leader_failure_s
     resolved = scenario_to_dict(scenario) | {"seed": seed}
     out = options.out
@@ -178,7 +172,7 @@ def make_plan(options: DemoOptions) -> DemoPlan:
             listen=(mesh[i],),
             connect=tuple(mesh[:i]),
             control=control,
-            policy=policy if policy in FLOCKING_VARIANTS else str(Path(policy).resolve()),
+            policy=policy,
             zones=zones,
             takeoff_altitude_m=scenario.swarm.spawn.altitude_m,
             duration_s=scenario.episode_s,

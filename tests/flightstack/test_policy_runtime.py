@@ -259,3 +259,15 @@ def test_eval_flies_a_matching_policy_and_prints_metrics(
     out = capsys.readouterr().out
     assert f"formation / {formation_policy}, 2 episodes" in out
     assert "| formation_success |" in out and "| drones_lost_fraction |" in out
+
+
+def test_the_demo_refuses_a_policy_built_for_another_spec_before_any_process_starts(
+    formation_policy: Path, tmp_path: Path
+) -> None:
+    from flightstack.ground.demo import DemoOptions, make_plan
+
+    out = tmp_path / "demo"
+    with pytest.raises(ConfigError, match=r"policy refused: built for observation spec .*/K5/.*/K2/") as caught:
+        make_plan(DemoOptions(out=out, short=True, policy=str(formation_policy)))  # 3 drones: K = 2
+    assert caught.value.source == "--policy"
+    assert not out.exists()
