@@ -14,7 +14,13 @@ this one gets from strict decoding: a payload over `MAX_MESSAGE_BYTES`, text tha
 Infinity, a repeated name, a missing or unknown field, a field of the wrong type (a bool is no number) or
 out of range, another schema version or another message type is refused with a `ControlMessageError` whose
 `reason` names the fault. Receivers count refusals (`DropCounts`) and drop the message; they never raise in
-a Zenoh callback. A new schema is a new `v`, never a silent reinterpretation of a field.
+a Zenoh callback. One exception, on the safe side: a drone treats a refused message on the stop key as a
+stop all the same (`flightstack.onboard.ControlLink`). A new schema is a new `v`, never a silent
+reinterpretation of a field.
+
+The swarm's emergency stop is not a message here: it lives on the peer mesh (`flightstack.peer.estop_key`,
+`PeerLink.send_estop`), where every drone hears it without the ground station, and any sample on its key
+latches, readable or not. `Stop.emergency` is how the ground station asks for it.
 
 Keys, under the swarm's prefix beside the peer state: `swarm/v1/<swarm>/ready/<id>`, `.../progress/<id>`,
 `.../go` and `.../stop`. A ready or progress message names its drone twice, in the key and in the body; the
@@ -239,7 +245,7 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M], key: str 
     version = data.pop("v", None)
     if type(version) is not int or version != CONTROL_VERSION:
         raise ControlMessageError(
-            ControlDropReason.WRONG_VERSION, f"schema version {version!r}, this drone speaks {CONTROL_VERSION}"
+            ControlDropReason.WRONG_VERSION, f"schema version {version!r}, this receiver reads {CONTROL_VERSION}"
         )
     kind = data.pop("type", None)
     if kind != expected.TYPE:

@@ -220,7 +220,7 @@ def test_wrong_typed_fields_are_refused(payload, kind):
 
 def test_another_schema_version_is_refused_naming_both():
     future = encode(Ready(drone_id=1)).replace(b'"v":1', b'"v":2')
-    with pytest.raises(ControlMessageError, match=r"schema version 2, this drone speaks 1"):
+    with pytest.raises(ControlMessageError, match=r"schema version 2, this receiver reads 1"):
         decode(future, Ready)
 
 
