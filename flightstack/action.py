@@ -103,7 +103,7 @@ def _finite_rows(name: str, values: np.ndarray, vector: bool) -> None:
         raise ValueError(f"{name}: {count} of {bad.size} rows are not finite")
 
 
-def _yaw_for(yaw_rad: np.ndarray, lead: tuple[int, ...]) -> np.ndarray:
+def _yaw_for(yaw_rad: np.ndarray | float, lead: tuple[int, ...]) -> np.ndarray:
     yaw = np.asarray(yaw_rad, dtype=float)
     try:
         yaw = np.broadcast_to(yaw, lead)
@@ -113,7 +113,7 @@ def _yaw_for(yaw_rad: np.ndarray, lead: tuple[int, ...]) -> np.ndarray:
     return yaw
 
 
-def action_to_velocity(spec: ActionSpec, action: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+def action_to_velocity(spec: ActionSpec, action: np.ndarray, yaw_rad: np.ndarray | float) -> np.ndarray:
     """World ENU velocity setpoints (..., 3) in m/s for actions (..., dims) of drones with yaws (...).
 
     Components are clipped to [-1, 1]; the horizontal part, scaled by max_speed_xy and limited to that

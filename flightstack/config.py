@@ -117,7 +117,7 @@ class Section:
         lo: float | None = None,
         hi: float | None = None,
         lo_open: bool = False,
-    ) -> tuple[float, ...]:
+    ) -> Any:  # a tuple of `length` floats: Any, so that it fills a fixed-length tuple field
         value = self.raw(name, default)
         return check_vector(value, length, self.source, self.key(name), lo=lo, hi=hi, lo_open=lo_open)
 
@@ -170,7 +170,7 @@ def check_vector(
     lo: float | None = None,
     hi: float | None = None,
     lo_open: bool = False,
-) -> tuple[float, ...]:
+) -> Any:  # a tuple of `length` floats: Any, so that it fills a fixed-length tuple field
     if not isinstance(value, list | tuple) or len(value) != length:
         raise ConfigError(source, key, f"must be a list of {length} numbers, got {value!r}")
     return tuple(check_number(v, source, f"{key}[{i}]", lo=lo, hi=hi, lo_open=lo_open) for i, v in enumerate(value))

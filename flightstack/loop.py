@@ -53,7 +53,7 @@ import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, cast
 
 import numpy as np
 
@@ -82,7 +82,7 @@ PEER_POLL_S = 0.0002  # how often a wait for peers' states looks again
 class Policy(Protocol):
     """Observations (M, size) -> actions (M, dims) in [-1, 1]; `OnnxPolicy` and the flocking baseline are."""
 
-    def __call__(self, obs: np.ndarray) -> np.ndarray: ...
+    def __call__(self, obs: np.ndarray, /) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -486,15 +486,17 @@ class DroneLoop:
         candidate = None
         policy_ok = True
         if follows:
+            assert obs is not None  # built above whenever the drone follows
             try:
-                action = np.asarray(self.policy(obs[None]), dtype=float)
+                action = np.asarray(self.policy(obs[None]), dtype=np.float64)
             except Exception as exc:  # a failing policy is a safety cause, never a crash of the loop
                 policy_error = repr(exc)
             policy_ok = action is not None and self._action_ok(action)
-            if policy_ok:
+            if policy_ok and action is not None:
                 velocity_sp = action_to_velocity(cfg.action_spec, action[0], yaw)
                 candidate = Setpoint.velocity(velocity_sp, altitude_m=cfg.altitude_hold_m)
         elif finite:  # the leader flies its waypoints
+            assert self._guidance is not None  # a drone leads only on a mission
             neighbours = np.where(present[:, None], positions, np.nan)
             neighbours = np.delete(neighbours, self.drone_id, axis=0)
             dirs = np.stack([np.cos(self._ray_angles + yaw), np.sin(self._ray_angles + yaw), 0 * self._ray_angles], 1)
@@ -631,7 +633,7 @@ class DroneLoop:
         positions = np.zeros((n, 3))
         velocities = np.zeros((n, 3))
         present = np.zeros(n, dtype=bool)
-        for row, i in enumerate(ids):
+        for row, i in enumerate(cast("tuple[int, ...]", ids)):  # a swarm's tracks are keyed by drone id
             if i in fresh and i in alive:
                 positions[i], velocities[i], present[i] = predicted_positions[row], predicted_velocities[row], True
         positions[self.drone_id] = self.estimator.position
@@ -666,6 +668,7 @@ class DroneLoop:
         if new != self.leader_id and self.log is not None:
             self.log.write({"event": "leader", "t_s": now, "leader": new, "previous": self.leader_id, "why": why})
         self.leader_id = new
+        assert self._monitor is not None  # leaders change only on a mission
         self._monitor.reset(np.ones(1, dtype=bool))
 
     def _advance_mission(self, positions: np.ndarray, present: np.ndarray) -> None:

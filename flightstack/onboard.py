@@ -103,7 +103,7 @@ def loop_config_from_dict(data: dict[str, Any]) -> LoopConfig:
     mission = data.get("mission")
     if mission is not None:
         data["mission"] = MissionConfig(
-            waypoints_m=tuple(tuple(float(v) for v in w) for w in mission["waypoints_m"]),
+            waypoints_m=tuple(tuple(float(v) for v in w) for w in mission["waypoints_m"]),  # type: ignore[misc]
             guidance=GuidanceConfig(**mission["guidance"]),
             leader_timeout_s=float(mission["leader_timeout_s"]),
             initial_leader=int(mission["initial_leader"]),

@@ -193,7 +193,8 @@ class _CpuProbe:
 def probe_cpus() -> list[int | None]:
     """The CPUs this process may run on (at most MAX_PROBED_CPUS); [None] where the OS does not say."""
     try:
-        return sorted(os.sched_getaffinity(0))[:MAX_PROBED_CPUS]
+        cpus: list[int | None] = [*sorted(os.sched_getaffinity(0))]
+        return cpus[:MAX_PROBED_CPUS]
     except AttributeError:  # not Linux
         return [None]
 

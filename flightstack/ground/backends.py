@@ -10,7 +10,7 @@ Without a backend installed, the commands that need one stop with a `BackendErro
 
 from __future__ import annotations
 
-from collections.abc import Awaitable, Callable, Sequence
+from collections.abc import Callable, Coroutine, Sequence
 from dataclasses import dataclass
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any
@@ -28,7 +28,7 @@ class Backend:
 
     name: str
     description: str
-    fly: Callable[..., Awaitable[dict[str, Any]]]
+    fly: Callable[..., Coroutine[Any, Any, dict[str, Any]]]
     """`flightstack fly`, in process: `await fly(scenario, *, seed, realtime, policy, out_dir, overrides)`
     flies one episode of the scenario (a name or YAML path; seed None: the scenario's) on the wall clock
     (realtime) or in lockstep, with one onboard loop and Zenoh session per drone, and returns the report

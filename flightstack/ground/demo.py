@@ -179,7 +179,7 @@ def make_plan(options: DemoOptions) -> DemoPlan:
             log_path=str(out / f"drone_{i}.jsonl"),
             summary_path=str(out / f"drone_{i}.summary.json"),
             profile=scenario.profile,
-            fail_at_s=fail_at_s if i == loops[i].mission.initial_leader else None,
+            fail_at_s=fail_at_s if i == brief.initial_leader else None,
             header={"scenario": scenario.name, "seed": seed},
             realtime_priority=options.realtime_priority,
         )
@@ -194,7 +194,7 @@ def make_plan(options: DemoOptions) -> DemoPlan:
         drones=n,
         episode_s=scenario.episode_s,
         fail_at_s=fail_at_s,
-        waypoints_total=len(loops[0].mission.waypoints_m),
+        waypoints_total=len(brief.waypoints_m),
         alley_exit_x_m=brief.alley_exit_x_m,
         offboard_base=offboard_base,
         control_endpoint=control,
@@ -360,8 +360,8 @@ class Demo:
                 raise SetupError(f"drones {waiting} not airborne within {READY_TIMEOUT_S:g} s (phases {phases}); "
                                  f"see {self.options.out}/drone_<i>.log")  # fmt: skip
             if time.monotonic() >= next_line:
-                phases = Counter(p.phase for p in progress.values())
-                text = ", ".join(f"{k} {v}" for k, v in sorted(phases.items())) or "starting"
+                seen = Counter(p.phase for p in progress.values())
+                text = ", ".join(f"{k} {v}" for k, v in sorted(seen.items())) or "starting"
                 self.say(f"[{self.elapsed():6.1f} s] takeoff  ready {len(ready)}/{plan.drones} ({text})")
                 next_line += PROGRESS_EVERY_S
             time.sleep(0.05)

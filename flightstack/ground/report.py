@@ -114,7 +114,7 @@ def build_report(
 ) -> dict[str, Any]:
     """report.md and the report's data (returned; the caller writes report.json)."""
     n = plan.drones
-    summaries = {i: _read_json(out / f"drone_{i}.summary.json") for i in range(n)}
+    summaries: dict[int, Any] = {i: _read_json(out / f"drone_{i}.summary.json") for i in range(n)}
     logs = {i: _drone_log(out / f"drone_{i}.jsonl") for i in range(n)}
     sitl = _read_json(out / "sitl" / "metrics.json")
     truth = _ground_truth(out, n, plan.alley_exit_x_m)
@@ -128,10 +128,12 @@ def build_report(
     if kill_s is not None:
         # The first surviving drone to tick as leader after the kill took over; the swarm agreed once every
         # drone still flying at the end follows the acting leader.
-        firsts = {i: next((r[0] for r in logs[i]["ticks"] if r[3] == "leader" and r[0] >= kill_s), None) for i in flown}
+        firsts: dict[int, Any] = {
+            i: next((r[0] for r in logs[i]["ticks"] if r[3] == "leader" and r[0] >= kill_s), None) for i in flown
+        }
         firsts = {i: t for i, t in firsts.items() if t is not None}
         if firsts:
-            takeover_by = min(firsts, key=firsts.get)
+            takeover_by = min(firsts, key=firsts.__getitem__)
             takeover_s = firsts[takeover_by] - kill_s
         adopted = [
             next((r[0] for r in logs[i]["ticks"] if r[0] >= kill_s and r[4] == acting), None)
@@ -139,7 +141,7 @@ def build_report(
             if summaries[i] and summaries[i].get("landed")
         ]
         if adopted and all(t is not None for t in adopted):
-            agreed_s = max(adopted) - kill_s
+            agreed_s = max(t for t in adopted if t is not None) - kill_s
     reached = acting_summary["waypoints_reached"] if acting_summary else 0
     finished = bool(acting_summary and acting_summary.get("mission_finished"))
     rows, lost = [], []
