@@ -20,7 +20,7 @@ from .zones import ZoneRadii
 
 POLICY_FORMAT = "swarm-policy-onnx-v1"
 SHIPPED_POLICY = Path(__file__).resolve().parents[1] / "policies" / "swarm-v3" / "swarm-v3.onnx"
-"""The trained policy this release flies by default (issue 4's, shipped with its model card)."""
+"""The trained policy this release flies by default (shipped with its model card)."""
 
 
 POLICY_CHOICES = (
@@ -97,10 +97,7 @@ def check_policy(policy: str | Path, argument: str = "--policy") -> str:
     the drones it will fly is `load_policy`'s check, once those are known."""
     resolved = resolve_policy(policy, argument)
     if resolved not in FLOCKING_VARIANTS:
-        try:
-            OnnxPolicy(resolved)
-        except PolicyFileError as exc:
-            raise ConfigError(argument, str(policy), f"policy refused: {exc.reason}") from exc
+        _open_onnx(resolved, policy, argument)
     return resolved
 
 
@@ -121,7 +118,17 @@ def load_policy(
     resolved = resolve_policy(policy, argument)
     if resolved in FLOCKING_VARIANTS:
         return FlockingBaseline.from_zones(obs_spec, action_spec, zones, FLOCKING_VARIANTS[resolved])
+    return _open_onnx(resolved, policy, argument, obs_spec, action_spec)
+
+
+def _open_onnx(
+    path: str,
+    given: str | Path,
+    argument: str,
+    obs_spec: ObservationSpec | None = None,
+    action_spec: ActionSpec | None = None,
+) -> OnnxPolicy:
     try:
-        return OnnxPolicy(resolved, obs_spec, action_spec)
+        return OnnxPolicy(path, obs_spec, action_spec)
     except PolicyFileError as exc:
-        raise ConfigError(argument, str(policy), f"policy refused: {exc.reason}") from exc
+        raise ConfigError(argument, str(given), f"policy refused: {exc.reason}") from exc
