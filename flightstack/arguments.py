@@ -2,9 +2,9 @@
 
 Each type refuses a bad value while the command line is parsed, before any work starts, with one line
 that names the argument and what it allows (`sim-bullet sitl: error: argument --vehicles: must be an
-integer in [1, 254], got '0'`), exit code 2. Checks that need two arguments at once, or a file's contents,
-raise `UsageError` (or `ConfigError`, for a file's contents) naming the argument instead, which `run_cli`
-turns into the same one line and exit code.
+integer in [1, 254], got '0'`), exit code 2. A check that needs two arguments at once, or a look inside a
+folder, raises `UsageError` naming the argument (a malformed file: `ConfigError` naming the file and key),
+which `flightstack.config.run_cli` turns into one line and exit code 2 as well.
 """
 
 from __future__ import annotations
