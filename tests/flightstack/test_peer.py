@@ -359,12 +359,17 @@ def test_two_links_exchange_states(pair):
 
 def test_latest_state_wins_and_old_sequence_numbers_are_dropped(pair):
     first, second = pair
-    for seq in (1, 2, 5):
+    seq = 0
+    while not wait_for_short(lambda: first.received >= 1):  # a fresh link's first puts can precede its routes
+        seq += 1
         second.publish(sample_state(seq=seq, stamp_s=float(seq)))
-    wait_for(lambda: first.received == 3)
-    second.publish(sample_state(seq=3))
+    latest = seq + 3
+    for newer in (seq + 1, latest):
+        second.publish(sample_state(seq=newer, stamp_s=float(newer)))
+    wait_for(lambda: first.peers()[2][0].seq == latest)
+    second.publish(sample_state(seq=latest - 1))
     wait_for(lambda: first.drops().get("out_of_order") == 1)
-    assert first.peers()[2][0].seq == 5
+    assert first.peers()[2][0].seq == latest
 
 
 def test_publish_refuses_another_drones_state(pair):
