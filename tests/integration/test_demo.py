@@ -76,9 +76,12 @@ def test_short_demo_flies_the_mission_with_a_takeover(tmp_path):
     markdown = (out / "report.md").read_text()
     assert "](sitl/flight.gif)" in markdown and "](sitl/trajectories.png)" in markdown
     assert "takeover time" in markdown and "Success means" in markdown
+    assert report["control_drops"] == {}  # the ground station refused no ready or progress message
     for i in range(3):
-        scheduling = json.loads((out / f"drone_{i}.summary.json").read_text())["scheduling"]
+        summary = json.loads((out / f"drone_{i}.summary.json").read_text())
+        scheduling = summary["scheduling"]
         assert scheduling == "SCHED_FIFO 20" or scheduling.startswith("normal (SCHED_FIFO 20 refused"), scheduling
+        assert summary["control_drops"] == {}  # nor any drone a go or a stop
     assert_nothing_left(out)
 
 
