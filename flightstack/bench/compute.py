@@ -27,6 +27,7 @@ import numpy as np
 
 from ..estimation import NeighbourConfig, NeighbourTracks, OwnStateConfig, OwnStateEstimator
 from ..loop import DroneLoop, LoopConfig, MissionConfig, TickStages
+from ..peer import PeerLink
 from ..policy_runtime import OnnxPolicy
 from ..profile import VehicleProfile
 from ..safety import Geofence, SafetyConfig, SafetyMonitor
@@ -70,7 +71,7 @@ class ComputeSamples:
 
 
 def compute_loop(
-    policy: OnnxPolicy, neighbours: int, profile: VehicleProfile, seed: int, link
+    policy: OnnxPolicy, neighbours: int, profile: VehicleProfile, seed: int, link: PeerLink
 ) -> tuple[DroneLoop, SteppedClock, BenchVehicle, SimulatedPeers]:
     """Drone 0 of a formation of neighbours + 1 as `DroneLoop` with its parts, on a stepped clock; its own
     states go out on `link`."""

@@ -149,7 +149,9 @@ def test_swarm_rows(result):
     }
     for key, row in rows.items():
         drones = row["drones"]
-        assert row["ticks"] > 0 and row["jitter"]["count"] == row["ticks"], key
+        # a row that could not measure names why (a failure, or what its loops did record)
+        assert row["ticks"] > 0, (key, row.get("error"), row["jitter"].get("reason"))
+        assert row["jitter"]["count"] == row["ticks"], key
         assert 0 < row["neighbour_state_uses"] == row["age"]["count"] <= row["ticks"] * (drones - 1), key
         check_percentiles(row["age"], f"{key} age")
         check_percentiles(row["transport"], f"{key} transport")
@@ -188,7 +190,8 @@ def test_targets_compare_the_right_numbers(result):
     assert [(r["target"], r["measured_ms"]) for r in rows] == expected
     for row in rows:
         assert row["target_ms"] == TARGETS_MS[row["target"]]
-        assert row["met"] is (row["measured_ms"] <= row["target_ms"])
+        assert row["met"] is met(row["measured_ms"], row["target_ms"])
+        assert ("reason" in row) is (row["measured_ms"] is None)
     assert TARGETS_MS == {"compute_p99_15_neighbours": 1.0, "age_p99_16_drones": 10.0, "jitter_p99_6_loops": 2.0}
     assert "note" not in rows[0]  # a 15-slot policy: the full 15-neighbour case
     for row in rows[5:]:
@@ -207,12 +210,20 @@ def test_host_pauses_and_the_numbers_outside_them(result):
         placed += [(row[name], row["outside_host_pauses"][name]) for name in ("age", "jitter", "tick_compute")]
     for everything, outside in placed:
         # a subset: no more samples, no larger maximum, and the share left out says how many
+        if not everything["count"]:  # nothing measured (the row says why): nothing to leave out either
+            assert outside["count"] == 0 and outside["reason"] == everything["reason"]
+            continue
         assert 0 <= outside["excluded_share"] <= 1 and outside["count"] <= everything["count"]
         assert outside["count"] == pytest.approx(everything["count"] * (1 - outside["excluded_share"]), abs=1)
         if outside["count"]:
             assert outside["max_ms"] <= everything["max_ms"]
     for row in result["targets"]:
-        assert row["met_outside_host_pauses"] is (row["measured_outside_host_pauses_ms"] <= row["target_ms"])
+        assert row["met_outside_host_pauses"] is met(row["measured_outside_host_pauses_ms"], row["target_ms"])
+
+
+def met(measured_ms: float | None, target_ms: float) -> bool:
+    """The targets' rule: a figure is met when it was measured and lies within the target."""
+    return measured_ms is not None and measured_ms <= target_ms
 
 
 @pytest.mark.slow
