@@ -91,8 +91,9 @@ def test_the_fly_command_writes_logs_and_metrics(tmp_path, capsys):
     assert json.loads((out / "metrics.json").read_text()) == report
     assert [len(read_log(out / f"drone_{i}.jsonl").ticks()) for i in range(3)] == [48, 48, 48]
     assert (out / "scenario.yaml").exists()
-    assert cli.main(["fly", "--backend", "mavsdk"]) == 2
-    assert "--backend" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as refused:
+        cli.main(["fly", "--backend", "mavsdk"])
+    assert refused.value.code == 2 and "--backend" in capsys.readouterr().err
     assert cli.main(["fly", "--drones", "3", "--duration-s", "1", "--out", str(out)]) == 2  # never overwritten
     assert "already holds flight logs" in capsys.readouterr().err
 
