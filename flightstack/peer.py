@@ -1,5 +1,6 @@
-"""The peer link: one drone's broadcast state (DESIGN contract 5), its wire codec, its key expressions, and
-`PeerLink`, the Zenoh session that publishes it and keeps the latest state of every neighbour.
+"""The peer link: one drone's broadcast state (docs/architecture.md, contract "Peer message"), its wire codec,
+its key expressions, and `PeerLink`, the Zenoh session that publishes it and keeps the latest state of every
+neighbour.
 
 Wire format (`PEER_SCHEMA` "swarm.state.v1"): a header, one length byte followed by the schema id in ASCII,
 then the fixed little-endian body `BODY` (drone_id int32, seq int64, stamp_s float64, position_m 3 x
@@ -12,9 +13,9 @@ reason, and a new version is a new id (and a new `swarm/vN` key), never a silent
 Integers are signed so that a sender's negative sequence number or id arrives as what it is and is
 rejected, instead of wrapping into a huge valid-looking one.
 
-Presence is two signals (DESIGN contract 5): the Zenoh liveliness token each link declares (gone at once
-on a clean close, after the lease on a crash; `zenoh_config` shortens the lease) and the age of a peer's
-last message (`PeerLink.fresh_peers`), which also catches a peer whose session lives but whose loop died.
+Presence is two signals: the Zenoh liveliness token each link declares (gone at once on a clean close,
+after the lease on a crash; `zenoh_config` shortens the lease) and the age of a peer's last message
+(`PeerLink.fresh_peers`), which also catches a peer whose session lives but whose loop died.
 
 Threads: Zenoh runs the subscriber callbacks on its own threads. They decode, then hold one lock only to
 store the result or count a drop, never block on anything else and never raise. The `PeerLink` methods
@@ -88,7 +89,7 @@ class PeerMessageError(ValueError):
 def _vector(name: str, value: Any, limit: float) -> tuple[float, float, float]:
     if type(value) is tuple and len(value) == 3 and all(type(x) is float for x in value):
         # What decode unpacks and loops send: three Python floats, checked without numpy (a Zenoh callback
-        # builds one state per message; the numpy path below costs about four times as much).
+        # builds one state per message; the numpy path below is much slower for three floats).
         if all(abs(x) <= limit for x in value):  # False for NaN as for anything beyond the limit
             return value
         if not all(math.isfinite(x) for x in value):
@@ -237,7 +238,8 @@ def drone_id_of_key(key: str) -> int | None:
 def zenoh_config(
     listen: Sequence[str] = (), connect: Sequence[str] = (), mode: str = "peer", lease_ms: int = 1000
 ) -> zenoh.Config:
-    """A Zenoh config with explicit endpoints and no multicast scouting (REFERENCE section 4).
+    """A Zenoh config with explicit endpoints and no multicast scouting (loopback, and many radio links, carry
+    no multicast: peers find each other only through the endpoints they are given).
 
     mode "peer": listen on `listen` and connect to `connect` (e.g. "tcp/127.0.0.1:7447"), peer to peer.
     mode "client": connect to the router(s) in `connect`; a client does not listen.
