@@ -278,7 +278,8 @@ class ControlLink:
 class Onboard:
     """One drone's flight (module docstring), composed of its vehicle link, peer link, control link and loop."""
 
-    def __init__(self, config: OnboardConfig) -> None:
+    def __init__(self, config: OnboardConfig, policy: Policy | None = None) -> None:
+        """`policy`: the one `config.policy` names, already loaded (`make_policy`); None loads it here."""
         from .mavsdk_link import MavsdkLink
 
         self.config = config
@@ -317,7 +318,7 @@ class Onboard:
             loop_config,
             vehicle=_LinkHeldOpen(self.vehicle),
             peers=self.peers,
-            policy=make_policy(config),
+            policy=make_policy(config) if policy is None else policy,
             safety=SafetyMonitor(config.safety),
             clock=self.clock,
             estimator=OwnStateEstimator(OwnStateConfig.from_profile(profile)),
@@ -501,9 +502,9 @@ class Onboard:
                 self.control.publish_progress(self.progress())
 
 
-async def run_onboard(config: OnboardConfig) -> int:
+async def run_onboard(config: OnboardConfig, policy: Policy | None = None) -> int:
     """Fly one drone; writes the summary JSON (config.summary_path) whatever happens. Returns the exit code."""
-    onboard = Onboard(config)
+    onboard = Onboard(config, policy)
     code = 1
     try:
         code = await onboard.fly()
@@ -526,12 +527,13 @@ def main(argv: list[str] | None = None) -> int:
 def onboard_main(config_path: str) -> int:
     try:
         config = OnboardConfig.read(config_path)
+        policy = make_policy(config)  # a policy it cannot fly is refused before anything connects
     except ValueError as exc:
         print(f"flightstack onboard: {exc}", file=sys.stderr)
         return 2
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # the ground station's terminate lands cleanly
     try:
-        return asyncio.run(run_onboard(config))
+        return asyncio.run(run_onboard(config, policy))
     except KeyboardInterrupt:
         return 1
 

@@ -411,3 +411,22 @@ def test_the_argument_types_accept_their_whole_range() -> None:
     assert arguments.positive_seconds("1e-9") == 1e-9
     assert arguments.number(-90, 90)("-90") == -90.0
     assert arguments.policy("baseline") == "baseline" and arguments.policy("chain") == "chain"
+
+
+def test_an_onboard_config_naming_a_policy_it_cannot_fly_exits_2_before_connecting(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A valid onboard config (the demo's plan writes one) whose policy file is garbage: one line naming the
+    config's policy key and the file, exit 2, and no summary written, because nothing was flown."""
+    from flightstack.ground.demo import DemoOptions, make_plan
+
+    plan = make_plan(DemoOptions(out=tmp_path / "plan", short=True))
+    garbage = tmp_path / "garbage.onnx"
+    garbage.write_bytes(b"\x00not a model\xff" * 8)
+    config = json.loads(plan.config_paths[0].read_text())
+    config["policy"] = str(garbage)
+    plan.config_paths[0].write_text(json.dumps(config))
+    assert flightstack_cli.main(["onboard", "--config", str(plan.config_paths[0])]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "policy" in err and "garbage.onnx" in err and "Traceback" not in err
+    assert not Path(config["summary_path"]).exists()
