@@ -23,7 +23,6 @@ deterministically on formation and narrow_alley (`--episodes` each, the evaluati
 
 from __future__ import annotations
 
-import argparse
 import io
 import json
 import sys
@@ -32,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flightstack.arguments import CommandLineParser, count, number
 from sim_bullet.train import load_train_config, train
 
 CONFIG = Path(__file__).resolve().parents[1] / "sim_bullet" / "configs" / "ppo_curriculum.yaml"
@@ -218,12 +218,13 @@ def _plot(results: dict, path: Path, title: str) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = CommandLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("experiment", choices=[*sorted(EXPERIMENTS), "encoders"])
-    parser.add_argument("--minutes", type=float, default=15.0, help="training runs: wall time per arm")
-    parser.add_argument("--decisions", type=int, default=60_000, help="encoders: labelled decisions per phase")
-    parser.add_argument("--epochs", type=int, default=15, help="encoders: passes over the labelled data")
-    parser.add_argument("--episodes", type=int, default=48, help="encoders: closed-loop episodes per scenario")
+    minutes = number(0.0, lo_open=True)
+    parser.add_argument("--minutes", type=minutes, default=15.0, help="training runs: wall time per arm")
+    parser.add_argument("--decisions", type=count, default=60_000, help="encoders: labelled decisions per phase")
+    parser.add_argument("--epochs", type=count, default=15, help="encoders: passes over the labelled data")
+    parser.add_argument("--episodes", type=count, default=48, help="encoders: closed-loop episodes per scenario")
     parser.add_argument("--out", default="runs/experiments")
     args = parser.parse_args()
     if args.experiment == "encoders":

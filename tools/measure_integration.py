@@ -9,13 +9,13 @@ also runs the whole cascaded controller. Both at 240 Hz, 5 substeps per policy s
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 
 import numpy as np
 import pybullet as pb
 
+from flightstack.arguments import CommandLineParser, positive_seconds
 from flightstack.profile import load_profile
 from sim_bullet.dynamics import DynamicsModel
 
@@ -64,8 +64,8 @@ def kernel_steps_per_s(drones: int, seconds: float) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=3.0)
+    parser = CommandLineParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=positive_seconds, default=3.0, help="how long each integrator runs")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     rows = []
