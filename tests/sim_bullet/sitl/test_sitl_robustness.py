@@ -4,11 +4,13 @@ steps only when told, and the `sim-bullet sitl` command has a headless short for
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import socket
 import struct
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -81,12 +83,11 @@ class RawClient:
         self.sock.close()
 
 
-@pytest.fixture
-def vehicle():
+@contextlib.contextmanager
+def running_vehicle(overrides: dict) -> Iterator[tuple[SitlServer, RawClient]]:
     client = RawClient()
-    server = SitlServer(
-        SitlConfig(offboard_ports=(client.port,), gcs_port=None, scenario_overrides=NO_OBSTACLES, params={})
-    )
+    config = SitlConfig(offboard_ports=(client.port,), gcs_port=None, scenario_overrides=overrides, params={})
+    server = SitlServer(config)
     server.start()
     try:
         client.wait_for(lambda m: m.get_type() == "HEARTBEAT")
@@ -94,6 +95,20 @@ def vehicle():
     finally:
         client.close()
         server.close()
+
+
+@pytest.fixture
+def vehicle():
+    with running_vehicle(NO_OBSTACLES) as running:
+        yield running
+
+
+@pytest.fixture
+def vehicle_near_the_east_wall():
+    """The formation arena's only drone spawned 1.2 m west of the east wall (6 m arena), within ray range."""
+    spawn = {"swarm.drones": 1, "swarm.spawn.center_m": [1.8, 0.0], "swarm.spawn.size_m": [0.0, 0.0]}
+    with running_vehicle({**NO_OBSTACLES, **spawn}) as running:
+        yield running
 
 
 def _frame_v2(msg_id: int, payload: bytes, crc_extra: int | None = None, seq: int = 0) -> bytes:
@@ -222,8 +237,8 @@ def test_cli_sitl_headless(capsys):
     assert all(v["landed"] and not v["armed"] for v in summary["vehicles"])
 
 
-def test_message_intervals_and_obstacle_distance_frame(vehicle):
-    server, client = vehicle
+def test_message_intervals_and_obstacle_distance_frame(vehicle_near_the_east_wall):
+    server, client = vehicle_near_the_east_wall
     ack = client.command(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink2.MAVLINK_MSG_ID_ATTITUDE, 20_000)  # 50 Hz
     assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
     off = client.command(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink2.MAVLINK_MSG_ID_DISTANCE_SENSOR, -1)
