@@ -209,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-host-probe",
         dest="host_probe",
         action="store_false",
-        help="no host pause probe (flightstack.hostprobe; by default every timing is also given without the "
+        help="no host pause probe (flightstack.bench.hostprobe; by default every timing is also given without the "
         "samples a pause of the machine itself overlapped)",
     )
     bench.add_argument("--out", type=a.output_file, help="also write the JSON to this file")
