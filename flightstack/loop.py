@@ -133,7 +133,8 @@ class LoopConfig:
     read_offset_s: float = 0.005
     """tick_grid only: how long after the deadline the neighbours are read at the latest (earlier once every
     live neighbour's state of the tick has arrived). Assumption: room for every drone's wake-up and
-    estimator (well under 1 ms each) and the loopback or radio transport."""
+    estimator (small next to this offset; `flightstack bench` measures both on a given machine) and the
+    loopback or radio transport."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.drone_id < self.swarm_size:
