@@ -26,12 +26,13 @@ from tests.integration.test_train import ROLLOUT, read_lines, scalar_tags, tiny_
 
 
 def held_out(scenario, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Follower observations of baseline flights on seeds pretraining never saw, with the baseline's actions."""
-    core = SwarmEnvCore(scenario, seed=seed, auto_reset=True, areas=2)
+    """Follower observations of baseline flights on seeds pretraining never saw, with the baseline's actions:
+    8 whole episodes (8 areas for the 2 s episode), so that the measure does not hang on one start."""
+    core = SwarmEnvCore(scenario, seed=seed, auto_reset=True, areas=8)
     teacher = baseline_policy(core)
     observations, labels = [], []
     obs = core.observe()
-    for _ in range(60):
+    for _ in range(core.episode_ticks):
         action = teacher(obs)
         live = core.sim.active & (core.role.reshape(-1) == FOLLOWER)
         observations.append(obs[live])
@@ -62,7 +63,9 @@ def test_dagger_fits_the_baseline_on_observations_it_never_saw(scenario) -> None
     summary = pretrain(model.policy, config, [scenario], areas=2, seed=3, progress=io.StringIO())
     after = mean_error(model, obs, labels)
     env.close()
-    assert after < 0.3 * before, (before, after)
+    # An untrained actor's error is about the labels' variance. Two short DAgger rounds leave 15-31 % of it on
+    # 8 unseen episodes (four held-out seeds tried); a fit that failed leaves all of it.
+    assert after < 0.4 * before, (before, after)
     assert [r["teacher_share"] for r in summary["rounds"]] == [1.0, 0.5]
     # 5 % of each round's decisions are kept out of the fit; their error is the fit's honest measure
     assert summary["rounds"][1]["dataset"] > summary["rounds"][0]["dataset"] >= 0.9 * 3000

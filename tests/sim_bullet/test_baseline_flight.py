@@ -21,7 +21,8 @@ def test_the_baseline_flies_formation_for_20_episodes_without_an_intra_swarm_col
 
 
 def test_the_baseline_follows_a_leader_and_survives_its_failure() -> None:
-    episodes = run_episodes(load_scenario("leader_failure"), baseline_policy, 4, seed=EVAL_SEED, batch=4)
+    episodes = run_episodes(load_scenario("leader_failure"), baseline_policy, 16, seed=EVAL_SEED, batch=16)
+    assert len(episodes) == 16
     for metrics in episodes:
         assert metrics["intra_swarm_collisions"] == 0
         assert metrics["leader_failed_s"] is not None
