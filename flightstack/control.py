@@ -2,12 +2,12 @@
 expressions, defined here once for every sender and receiver (`flightstack.onboard` on a drone,
 `flightstack.ground.station` at the ground station).
 
-Ground to drone: `Go` (the common start time and the mission's length) and `Stop` (land now; `emergency`
+Ground to drone: `Go` (the delay to the common start and the mission's length) and `Stop` (land now; `emergency`
 also asks the drone to relay the swarm's emergency stop to its peers). Drone to ground: `Ready` (airborne,
 meshed, waiting for the go) and `Progress` (where its flight stands, twice a second).
 
 Wire format: one JSON object in UTF-8, the schema version first, then the message's type and its fields,
-e.g. `{"v":1,"type":"go","start_s":1234.5,"duration_s":34.0}`. Why JSON here when the peer state is packed
+e.g. `{"v":1,"type":"go","start_in_s":0.8,"duration_s":34.0}`. Why JSON here when the peer state is packed
 binary (`flightstack.peer`): these messages are few (a handful a second per drone), their fields grow with
 the mission, and an operator reads them with any Zenoh tool. What the binary codec gets from its fixed size,
 this one gets from strict decoding: a payload over `MAX_MESSAGE_BYTES`, text that is not JSON, NaN or
@@ -47,6 +47,8 @@ CONTROL_VERSION = 1
 """The schema version every message carries as "v"."""
 MAX_MESSAGE_BYTES = 1024
 """Larger payloads are refused before parsing; every valid message is well under it."""
+MAX_START_IN_S = 60.0
+"""A go further ahead than this is refused: a start that far off is a mistake, not a mission."""
 MAX_TEXT_CHARS = 160
 """The longest free text (a stop's reason); with JSON escapes it still fits MAX_MESSAGE_BYTES."""
 PHASES = ("starting", "connecting", "taking_off", "ready", "flying", "landing", "landed", "failed", "error")
@@ -141,15 +143,23 @@ class Ready:
 
 @dataclass(frozen=True)
 class Go:
-    """The ground station's start: every drone's loop starts at start_s and flies duration_s at most."""
+    """The ground station's start: every drone's loop starts start_in_s after it hears the go and flies
+    duration_s at most.
+
+    Why a delay and not a time: drones and the ground station do not share a clock, so a start time on the
+    ground station's clock means nothing to a drone. Each drone turns the first go it hears into a start
+    on its own clock (hearing time + start_in_s); the ground station repeats the go with the delay that is
+    left, so a drone that hears a later copy starts at the same moment, to within the link's latency."""
 
     TYPE: ClassVar[str] = "go"
-    start_s: float
-    """CLOCK_MONOTONIC seconds, the clock every process of the ground station's machine shares."""
+    start_in_s: float
+    """Seconds from this message to the start, in [0, MAX_START_IN_S]; 0: start now."""
     duration_s: float
 
     def __post_init__(self) -> None:
-        _check_float(self, "start_s")
+        _check_float(self, "start_in_s", 0.0)
+        if self.start_in_s > MAX_START_IN_S:
+            raise _bad(self, "start_in_s", f"at most {MAX_START_IN_S:g} s", self.start_in_s)
         _check_float(self, "duration_s", 0.0, low_open=True)
 
 

@@ -36,7 +36,9 @@ import os
 import signal
 import sys
 import threading
+import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -215,17 +217,22 @@ class _LinkHeldOpen:
 class ControlLink:
     """This drone's Zenoh session to the ground station: progress and readiness out, go and stop in.
 
-    The callbacks decode strictly and never raise. The first valid go fixes the start time (the ground
-    station repeats the same go until every drone flies); a refused one is counted and dropped. A message on
+    The callbacks decode strictly and never raise. The first valid go fixes the start time on this drone's
+    clock (the ground station repeats the go, with the delay left, until every drone flies); a refused one
+    is counted and dropped. A message on
     the stop key stops this drone even when it cannot be read (the refusal is counted too): a stop lost to a
     parse error would leave the drone flying, a landing is the safe side.
     """
 
-    def __init__(self, swarm: str, drone_id: int, endpoint: str, lease_ms: int = 500) -> None:
-        """endpoint: the ground station's control endpoint (`OnboardConfig.control`)."""
+    def __init__(
+        self, swarm: str, drone_id: int, endpoint: str, lease_ms: int = 500, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        """endpoint: the ground station's control endpoint (`OnboardConfig.control`); clock: the drone's own
+        clock, which the go's delay is turned into a start time on (`start_s`)."""
         import zenoh
 
         self.swarm, self.drone_id = swarm, drone_id
+        self._clock = clock
         self.go = threading.Event()
         self.stop = threading.Event()
         self.start_s = math.nan
@@ -248,7 +255,7 @@ class ControlLink:
             self.drops.count(exc)
             return
         if not self.go.is_set():
-            self.start_s = go.start_s
+            self.start_s = self._clock() + go.start_in_s
             self.go.set()
 
     def _on_stop(self, sample) -> None:
@@ -370,7 +377,9 @@ class Onboard:
         """The whole flight (module docstring); returns the exit code."""
         reporter = None
         try:
-            self.control = ControlLink(self.config.swarm, self.drone_id, self.config.control, self.config.lease_ms)
+            self.control = ControlLink(
+                self.config.swarm, self.drone_id, self.config.control, self.config.lease_ms, clock=self.clock.now
+            )
             reporter = asyncio.create_task(self._report_progress())
             self.peers.start()
             self.phase = "connecting"

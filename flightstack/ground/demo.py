@@ -11,7 +11,8 @@ backend's SITL (`flightstack.ground.backends`) and the N onboard processes, each
 
 1. setup: free ports, configs, the SITL, the onboard processes (their output in `drone_<i>.log`);
 2. takeoff: every drone connects, arms, takes off and meshes on its own, then announces `ready/<id>`;
-3. mission: the go message carries the common start time (CLOCK_MONOTONIC, shared by every process here);
+3. mission: the go message carries the delay to the common start, which each drone turns into a start on
+   its own clock;
    drone 0 cuts its motors at the brief's failure time (drawn from `events.leader_failure_s` by the brief,
    as for every training episode);
 4. end: when the acting leader has finished the mission (plus `SETTLE_S`), or at the episode's end, the
@@ -63,7 +64,7 @@ DEMO_POLICY = SHIPPED_POLICY
 DEFAULT_LIMIT_S = 170.0
 SWARM = "demo"
 SETTLE_S = 3.0  # after the mission's end, before the landing
-GO_DELAY_S = 1.0  # the go's start time lies this far ahead, so that every drone hears it in time
+GO_DELAY_S = 1.0  # the start lies this far ahead of the first go, so that every drone hears it in time
 READY_TIMEOUT_S = 75.0  # from launch: import, connect, arm, take off, mesh
 LAND_GRACE_S = 25.0  # after the stop: landing and the summaries
 RECORD_GRACE_S = 60.0  # the SITL writing its record (the GIF takes longest)

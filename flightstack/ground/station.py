@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
+import time
 
 import zenoh
 
@@ -75,7 +76,10 @@ class GroundStation:
             return set(self._ready), dict(self._progress)
 
     def go(self, start_s: float, duration_s: float) -> None:
-        self._go.put(encode(Go(start_s=start_s, duration_s=duration_s)))
+        """Start at `start_s` on this station's monotonic clock: sent as the delay left until then (a drone
+        has a clock of its own), none once it has passed. A start further ahead than the schema allows
+        (`MAX_START_IN_S`) is refused here (ValueError), not sent early."""
+        self._go.put(encode(Go(start_in_s=max(start_s - time.monotonic(), 0.0), duration_s=duration_s)))
 
     def stop(self, reason: str, emergency: bool = False) -> None:
         self._stop.put(encode(Stop(reason=reason, emergency=emergency)))

@@ -19,6 +19,7 @@ import zenoh
 from flightstack.control import (
     CONTROL_VERSION,
     MAX_MESSAGE_BYTES,
+    MAX_START_IN_S,
     MAX_TEXT_CHARS,
     PHASES,
     SAFETY_STATES,
@@ -81,9 +82,13 @@ def progress(**changes: Any) -> Progress:
     return Progress(**{**fields, **changes})
 
 
+DRONE_CLOCK_S = 1000.0
+"""A drone's own clock in the exchange tests, frozen, far from the ground station's."""
+
+
 def wire(kind: str = "go", **fields: Any) -> bytes:
     """A payload written by hand, bypassing the messages' checks, as a faulty sender might."""
-    body = {"v": CONTROL_VERSION, "type": kind, **({"start_s": 10.0, "duration_s": 30.0} | fields)}
+    body = {"v": CONTROL_VERSION, "type": kind, **({"start_in_s": 1.0, "duration_s": 30.0} | fields)}
     return json.dumps({k: v for k, v in body.items() if v is not ...}).encode()
 
 
@@ -93,8 +98,9 @@ def wire(kind: str = "go", **fields: Any) -> bytes:
     [
         Ready(drone_id=0),
         Ready(drone_id=MAX_DRONE_ID),
-        Go(start_s=12345.678901234567, duration_s=34.0),
-        Go(start_s=-1.0e-300, duration_s=5e-324),
+        Go(start_in_s=0.678901234567, duration_s=34.0),
+        Go(start_in_s=0.0, duration_s=5e-324),
+        Go(start_in_s=MAX_START_IN_S, duration_s=1.0),
         Stop(reason="mission over"),
         Stop(reason="", emergency=True),
         Stop(reason='é ✈ " \\ \n' * (MAX_TEXT_CHARS // 9)),
@@ -124,8 +130,8 @@ def test_numbers_are_stored_as_python_types():
     message = progress(drone_id=np.int64(4), leader=np.int32(4), waypoints_total=np.int64(3), t_s=np.float32(0.5))
     assert type(message.drone_id) is int and type(message.leader) is int and type(message.t_s) is float
     assert decode(encode(message), Progress) == message
-    go = Go(start_s=12, duration_s=3)
-    assert type(go.start_s) is float and encode(go) == b'{"v":1,"type":"go","start_s":12.0,"duration_s":3.0}'
+    go = Go(start_in_s=1, duration_s=3)
+    assert type(go.start_in_s) is float and encode(go) == b'{"v":1,"type":"go","start_in_s":1.0,"duration_s":3.0}'
 
 
 @pytest.mark.parametrize(
@@ -135,10 +141,12 @@ def test_numbers_are_stored_as_python_types():
         (lambda: Ready(drone_id=1.0), "drone_id"),
         (lambda: Ready(drone_id=-1), "drone_id"),
         (lambda: Ready(drone_id=MAX_DRONE_ID + 1), "drone_id"),
-        (lambda: Go(start_s=math.nan, duration_s=1.0), "start_s"),
-        (lambda: Go(start_s=1.0, duration_s=0.0), "duration_s"),
-        (lambda: Go(start_s=1.0, duration_s=math.inf), "duration_s"),
-        (lambda: Go(start_s="1", duration_s=1.0), "start_s"),
+        (lambda: Go(start_in_s=math.nan, duration_s=1.0), "start_in_s"),
+        (lambda: Go(start_in_s=-0.1, duration_s=1.0), "start_in_s"),
+        (lambda: Go(start_in_s=MAX_START_IN_S + 1, duration_s=1.0), "start_in_s"),
+        (lambda: Go(start_in_s=1.0, duration_s=0.0), "duration_s"),
+        (lambda: Go(start_in_s=1.0, duration_s=math.inf), "duration_s"),
+        (lambda: Go(start_in_s="1", duration_s=1.0), "start_in_s"),
         (lambda: Stop(reason="x" * (MAX_TEXT_CHARS + 1)), "reason"),
         (lambda: Stop(reason=None), "reason"),
         (lambda: Stop(reason="r", emergency=1), "emergency"),
@@ -162,9 +170,9 @@ MALFORMED = [
     (b"\xff\xfe garbage", ControlDropReason.NOT_JSON),
     (b"start now", ControlDropReason.NOT_JSON),
     (wire()[:-5], ControlDropReason.NOT_JSON),
-    (b'{"v":1,"type":"go","start_s":NaN,"duration_s":1.0}', ControlDropReason.NOT_JSON),
-    (b'{"v":1,"type":"go","start_s":1.0,"duration_s":Infinity}', ControlDropReason.NOT_JSON),
-    (b'{"v":1,"type":"go","start_s":1.0,"start_s":2.0,"duration_s":1.0}', ControlDropReason.NOT_JSON),
+    (b'{"v":1,"type":"go","start_in_s":NaN,"duration_s":1.0}', ControlDropReason.NOT_JSON),
+    (b'{"v":1,"type":"go","start_in_s":1.0,"duration_s":Infinity}', ControlDropReason.NOT_JSON),
+    (b'{"v":1,"type":"go","start_in_s":1.0,"start_in_s":2.0,"duration_s":1.0}', ControlDropReason.NOT_JSON),
     (b"[" * 1000, ControlDropReason.NOT_JSON),
     (b'["go", 1.0, 30.0]', ControlDropReason.NOT_AN_OBJECT),
     (b"12.5", ControlDropReason.NOT_AN_OBJECT),
@@ -178,13 +186,13 @@ MALFORMED = [
     (wire("stop"), ControlDropReason.WRONG_TYPE),
     (wire("GO"), ControlDropReason.WRONG_TYPE),
     (wire(duration_s=...), ControlDropReason.MISSING_FIELD),
-    (wire(start_s=..., duration_s=...), ControlDropReason.MISSING_FIELD),
+    (wire(start_in_s=..., duration_s=...), ControlDropReason.MISSING_FIELD),
     (wire(priority=1), ControlDropReason.UNKNOWN_FIELD),
-    (wire(start_s="10.0"), ControlDropReason.BAD_FIELD),
-    (wire(start_s=None), ControlDropReason.BAD_FIELD),
-    (wire(start_s=True), ControlDropReason.BAD_FIELD),
-    (wire(start_s=[10.0]), ControlDropReason.BAD_FIELD),
-    (wire(start_s=10**400), ControlDropReason.BAD_FIELD),
+    (wire(start_in_s="10.0"), ControlDropReason.BAD_FIELD),
+    (wire(start_in_s=None), ControlDropReason.BAD_FIELD),
+    (wire(start_in_s=True), ControlDropReason.BAD_FIELD),
+    (wire(start_in_s=[10.0]), ControlDropReason.BAD_FIELD),
+    (wire(start_in_s=10**400), ControlDropReason.BAD_FIELD),
     (wire(duration_s=-30.0), ControlDropReason.BAD_FIELD),
 ]
 
@@ -277,7 +285,7 @@ def station(endpoint) -> Iterator[GroundStation]:
 
 @pytest.fixture
 def link(station, endpoint) -> Iterator[ControlLink]:
-    drone = ControlLink(SWARM, 1, endpoint)
+    drone = ControlLink(SWARM, 1, endpoint, clock=lambda: DRONE_CLOCK_S)  # a clock of its own, unlike the ground's
     yield drone
     drone.close()
 
@@ -290,8 +298,10 @@ def test_the_ground_station_and_a_drone_exchange_every_message(station, link):
     repeat_until(link.announce_ready, lambda: station.snapshot()[0] == {1})
     sent = progress(drone_id=1, phase="ready")
     repeat_until(lambda: link.publish_progress(sent), lambda: station.snapshot()[1].get(1) == sent)
-    repeat_until(lambda: station.go(500.25, 34.0), link.go.is_set)
-    assert link.start_s == 500.25
+    start_s = time.monotonic() + 2.0  # on the ground station's clock
+    repeat_until(lambda: station.go(start_s, 34.0), link.go.is_set)
+    # the drone's start is on its own clock: 2 s after its first go, less the time the go took to come
+    assert DRONE_CLOCK_S + 1.0 < link.start_s <= DRONE_CLOCK_S + 2.0
     repeat_until(lambda: station.stop("mission over", emergency=True), link.stop.is_set)
     assert link.stop_reason == "mission over" and link.emergency
     assert station.drops.total == 0 and link.drops.total == 0
@@ -327,7 +337,7 @@ def test_garbage_from_a_drone_is_counted_and_dropped_by_the_ground_station(stati
 
 def test_garbage_from_the_ground_is_counted_and_a_garbled_stop_still_stops(endpoint):
     faulty_ground = raw_session(listen=(endpoint,))
-    drone = ControlLink(SWARM, 1, endpoint)
+    drone = ControlLink(SWARM, 1, endpoint, clock=lambda: DRONE_CLOCK_S)
     try:
         bad_go = [b"go!", wire(v=2), wire(duration_s=0.0), wire("stop")]
 
@@ -337,15 +347,22 @@ def test_garbage_from_the_ground_is_counted_and_a_garbled_stop_still_stops(endpo
 
         repeat_until(send_bad_go, lambda: drone.drops.counts().keys() >= {"not_json", "wrong_version", "bad_field"})
         assert not drone.go.is_set() and math.isnan(drone.start_s) and not drone.stop.is_set()
-        repeat_until(lambda: faulty_ground.put(go_key(SWARM), encode(Go(start_s=7.0, duration_s=3.0))),
+        repeat_until(lambda: faulty_ground.put(go_key(SWARM), encode(Go(start_in_s=7.0, duration_s=3.0))),
                      drone.go.is_set)  # fmt: skip
-        assert drone.start_s == 7.0
-        faulty_ground.put(go_key(SWARM), encode(Go(start_s=99.0, duration_s=3.0)))  # a later go moves nothing
+        assert drone.start_s == DRONE_CLOCK_S + 7.0
+        faulty_ground.put(go_key(SWARM), encode(Go(start_in_s=1.0, duration_s=3.0)))  # a later go moves nothing
         faulty_ground.put(stop_key(SWARM), b"\x00 stop?")
         wait_for(drone.stop.is_set)
         assert drone.stop_reason == "stop (unreadable message: not_json)" and not drone.emergency
-        assert drone.start_s == 7.0
+        assert drone.start_s == DRONE_CLOCK_S + 7.0
         assert drone.drops.counts()["not_json"] >= 2
     finally:
         drone.close()
         faulty_ground.close()
+
+
+def test_a_go_whose_start_has_passed_starts_now_and_one_too_far_ahead_is_refused(station, link):
+    repeat_until(lambda: station.go(time.monotonic() - 5.0, 34.0), link.go.is_set)
+    assert link.start_s == DRONE_CLOCK_S  # the start is already due: now, on the drone's clock
+    with pytest.raises(ControlMessageError, match="start_in_s"):
+        station.go(time.monotonic() + MAX_START_IN_S + 10.0, 34.0)
