@@ -70,11 +70,12 @@ LAND_GRACE_S = 25.0  # after the stop: landing and the summaries
 RECORD_GRACE_S = 60.0  # the SITL writing its record (the GIF takes longest)
 PROGRESS_EVERY_S = 2.0
 SHORT_OVERRIDES: dict[str, Any] = {
-    # Three drones closer to the alley, a shorter route; the leader fails right after the alley.
+    # Three drones closer to the alley, a shorter route; the leader fails right after the alley. The last
+    # waypoint lies well beyond where it falls, so that nobody lands on the wreck at the end.
     "swarm.drones": 3,
     "swarm.spawn.center_m": [-2.6, 0.0],
     "swarm.spawn.size_m": [1.0, 1.4],
-    "mission.waypoints_m": [[-1.6, 0.0, 1.0], [1.6, 0.0, 1.0], [2.6, 0.0, 1.0]],
+    "mission.waypoints_m": [[-1.6, 0.0, 1.0], [1.6, 0.0, 1.0], [3.4, 0.0, 1.0]],
     "events.leader_failure_s": [18.0, 18.5],
     "episode_s": 34.0,
 }
