@@ -3,11 +3,12 @@ stable-baselines3), neither when its modules are imported nor when its commands 
 
 A drone (or a ground station) installs flightstack alone (`pip install .`); a module that pulled in
 sim_bullet would drag pybullet and torch onto it. Import time is checked for every module; run time for the
-two commands that matter, each recording `sys.modules` as its process exits: `flightstack onboard` flying a
-SITL vehicle (what a drone runs), and the ground-station process of `flightstack demo --short` (its SITL and
-onboard processes are children, started on purpose with the simulator). The ground station finds its
-simulator by entry point, which loads the registered backend object and nothing else of the simulator: that
-module (and its package) is the one allowed.
+two commands that matter, each recording `sys.modules` as its process exits (`RECORD_MODULES`):
+`flightstack onboard` flying a SITL vehicle (what a drone runs), here, and the ground-station process of
+`flightstack demo --short` (its SITL and onboard processes are children, started on purpose with the
+simulator), in the short demo's own test (tests/integration/test_demo.py), which flies it anyway. The ground
+station finds its simulator by entry point, which loads the registered backend object and nothing else of the
+simulator: that module (and its package) is the one allowed.
 """
 
 from __future__ import annotations
@@ -75,15 +76,3 @@ def backend_modules() -> frozenset[str]:
         parts = entry.module.split(".")
         allowed |= {".".join(parts[: i + 1]) for i in range(len(parts))}
     return frozenset(allowed)
-
-
-@pytest.mark.slow
-def test_the_demo_ground_station_loads_no_simulator_or_trainer(tmp_path: Path) -> None:
-    pytest.importorskip("mavsdk.asyncio")
-    record, out = tmp_path / "modules.json", tmp_path / "demo"
-    command = [sys.executable, "-c", RECORD_MODULES.format(path=str(record)), "demo", "--short", "--out", str(out)]
-    done = subprocess.run(command, capture_output=True, text=True, timeout=DEMO_TIMEOUT_S)
-    assert (out / "report.json").is_file(), done.stdout[-3000:] + done.stderr[-3000:]  # it ran to the report
-    modules = json.loads(record.read_text())
-    assert {"flightstack.ground.demo", "flightstack.ground.station", "zenoh"} <= set(modules)
-    assert forbidden_in(modules, allowed=backend_modules()) == []

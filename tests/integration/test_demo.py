@@ -19,6 +19,7 @@ pytest.importorskip("mavsdk.asyncio")
 
 from flightstack.ground.demo import DemoOptions, make_plan
 from flightstack.onboard import OnboardConfig
+from tests.flightstack.test_layering import RECORD_MODULES, backend_modules, forbidden_in
 
 SHORT_LIMIT_S = 90.0
 
@@ -54,12 +55,20 @@ def test_short_demo_flies_the_mission_with_a_takeover(tmp_path):
     started = time.monotonic()
     # The onboard loops at a real-time priority, as on companion computers (where the system refuses it,
     # they fly at normal priority and their summaries say so).
-    command = demo_command(out, "--realtime-priority", "20")
+    # Run through the layering test's recorder: the ground-station process's modules at exit (below).
+    record = tmp_path / "modules.json"
+    command = [sys.executable, "-c", RECORD_MODULES.format(path=str(record)), *demo_command(out)[3:]]
+    command += ["--realtime-priority", "20"]
     result = subprocess.run(command, capture_output=True, text=True, timeout=SHORT_LIMIT_S + 60)
     wall_s = time.monotonic() - started
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert wall_s < SHORT_LIMIT_S, f"the short demo took {wall_s:.0f} s"
     assert "report" in result.stdout and "SUCCESS" in result.stdout
+    # The ground station (its SITL and onboard processes are children, started with the simulator on
+    # purpose) loads no simulator or trainer module but the registered backend's own.
+    modules = json.loads(record.read_text())
+    assert {"flightstack.ground.demo", "flightstack.ground.station", "zenoh"} <= set(modules)
+    assert forbidden_in(modules, allowed=backend_modules()) == []
     assert "mission " in result.stdout and "leader" in result.stdout  # progress lines
     for name in ("report.md", "report.json", "timeline.png", "scenario.yaml", "sitl/flight.gif", "sitl/metrics.json",
                  "sitl/trajectories.png"):  # fmt: skip
