@@ -25,6 +25,44 @@ class GuidanceConfig:
     align_m: float = 0.15  # forward speed falls linearly to 10 % at this distance off the line
 
 
+def route_progress(waypoints_m: np.ndarray, pos_m: np.ndarray) -> np.ndarray:
+    """(G, N) how far along its route (G, W, 3) each drone (G, N, 3) is: the arc length, in metres along the
+    polyline through the waypoints and counted from the first one, of the route's point nearest to the
+    drone (horizontally). Before the first waypoint it is negative: the first segment's line extends
+    backwards (with a single waypoint, minus the distance to it). Drones queued along a segment are ordered
+    by it, the head of the queue first, wherever they stand across the line.
+    """
+    waypoints_m = np.asarray(waypoints_m, dtype=float)[..., :2]
+    pos = np.asarray(pos_m, dtype=float)[..., :2]
+    if waypoints_m.shape[1] == 1:
+        return -np.linalg.norm(pos - waypoints_m[:, :1], axis=-1)
+    start, end = waypoints_m[:, :-1], waypoints_m[:, 1:]  # (G, S, 2)
+    segment = end - start
+    length = np.linalg.norm(segment, axis=-1)  # (G, S)
+    arc_start = np.concatenate([np.zeros((len(length), 1)), np.cumsum(length, axis=1)[:, :-1]], axis=1)
+    rel = pos[:, :, None, :] - start[:, None, :, :]  # (G, N, S, 2)
+    t = np.einsum("gnsc,gsc->gns", rel, segment) / np.maximum(length**2, 1e-12)[:, None, :]
+    low = np.zeros(t.shape)
+    low[:, :, 0] = -np.inf  # the first segment's line reaches back before the route
+    t = np.clip(t, low, 1.0)
+    nearest = start[:, None] + t[..., None] * segment[:, None]
+    miss = np.linalg.norm(pos[:, :, None, :] - nearest, axis=-1)
+    best = miss.argmin(axis=2)[..., None]
+    arc = arc_start[:, None, :] + t * length[:, None, :]
+    return np.take_along_axis(arc, best, axis=2)[..., 0]
+
+
+def resume_index(waypoints_m: np.ndarray, progress_m: np.ndarray, accept_radius_m: float) -> np.ndarray:
+    """(G,) the next waypoint of a route (G, W, 3) for a drone `progress_m` (G,) along it (`route_progress`):
+    the first one more than `accept_radius_m` ahead. A drone that takes over the lead resumes the route from
+    where it stands, not from where the failed leader was, so it never cuts a corner the route goes round.
+    """
+    waypoints_m = np.asarray(waypoints_m, dtype=float)[..., :2]
+    legs = np.linalg.norm(np.diff(waypoints_m, axis=1), axis=-1)
+    at = np.concatenate([np.zeros((len(waypoints_m), 1)), np.cumsum(legs, axis=1)], axis=1)  # (G, W)
+    return (at <= np.asarray(progress_m, dtype=float)[:, None] + accept_radius_m).sum(axis=1)
+
+
 class WaypointGuidance:
     """Velocity commands that walk each drone through a list of waypoints (per drone: (D, W, 3))."""
 
@@ -55,6 +93,15 @@ class WaypointGuidance:
         `command`'s first step, alone for a drone that follows another's progress without flying it."""
         distance = np.linalg.norm(self.targets()[:, :2] - pos_m[:, :2], axis=1)
         self.index += (distance < self.config.accept_radius_m) & ~self.finished
+
+    def resume(self, pos_m: np.ndarray, rows: np.ndarray) -> None:
+        """Restart the route of the drones in the (D,) bool mask `rows` from their positions (D, 3): each one's
+        next waypoint is the first ahead of it along the route (`resume_index`)."""
+        rows = np.asarray(rows, dtype=bool)
+        if rows.any():
+            waypoints = self.waypoints_m[rows]
+            progress = route_progress(waypoints, np.asarray(pos_m, dtype=float)[rows][:, None])[:, 0]
+            self.index[rows] = resume_index(waypoints, progress, self.config.accept_radius_m)
 
     def command(
         self,

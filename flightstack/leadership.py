@@ -2,12 +2,16 @@
 
 The swarm has to recover from a failed leader without a coordinator (docs/reward-design.md, Leader takeover).
 The rule here needs no negotiation: each drone keeps the current leader while it is alive (heard within a
-staleness timeout) and otherwise names, from its own peer list, the lowest-index drone of the largest
-connected group of living drones. Lowest index because it is deterministic, costs no extra messages (no votes,
-no bids, no rounds that can be lost on a lossy link) and uses only what every peer already has, the peer list
-and who is in range of whom; drones with the same view therefore pick the same leader in the same tick, and a
-view that differs only in who is absent still agrees on everybody it shares. The largest group wins because
-the mission continues with as many drones as can still follow.
+staleness timeout) and otherwise names, from its own peer list, the drone of the largest connected group of
+living drones that is furthest along the mission's route (on a mission; the lowest index of those level with
+it), or the group's lowest-index drone when there is no route. Furthest along because the head of the column
+has nobody in front of it to wait for: a successor from the back of a queue in a narrow passage would have
+the drones ahead of it waiting for it, with no room to let it by. The rule is deterministic, costs no extra
+messages (no votes, no bids, no rounds that can be lost on a lossy link) and uses only what every peer
+already has, the peer list, the positions in it and who is in range of whom; drones with the same view
+therefore pick the same leader in the same tick. Views that differ (estimates a few centimetres apart, a
+message lost) can still name two leaders; the onboard loop reconciles them through the role each drone
+broadcasts. The largest group wins because the mission continues with as many drones as can still follow.
 
 Everything is batched over G groups (training areas in simulation, one swarm on a vehicle) of N drones.
 """
@@ -53,12 +57,28 @@ def connected_components(adjacency: np.ndarray, present: np.ndarray) -> np.ndarr
     return np.where(present, labels, NO_LEADER)
 
 
-def elect_leader(adjacency: np.ndarray, alive: np.ndarray, leader: np.ndarray) -> np.ndarray:
+PROGRESS_MARGIN_M = 0.1
+"""Successors whose progress along the route lies this close to the best count as level (a few times the
+spread of two drones' position estimates of the same drone), and the lowest index of them leads."""
+
+
+def elect_leader(
+    adjacency: np.ndarray,
+    alive: np.ndarray,
+    leader: np.ndarray,
+    progress: np.ndarray | None = None,
+    margin_m: float = PROGRESS_MARGIN_M,
+) -> np.ndarray:
     """(G,) the leader of each group after this tick.
 
-    A living leader stays. Otherwise the new leader is the lowest-index drone of the largest connected
-    component of living drones (between components of equal size, the one whose lowest index is lowest),
-    and NO_LEADER (-1) when no drone is alive.
+    A living leader stays. Otherwise the new leader comes from the largest connected component of living
+    drones (between components of equal size, the one whose lowest index is lowest): without `progress`
+    its lowest-index drone; with it, the drone furthest along the route (`guidance.route_progress`, (G, N)
+    metres; NaN counts as last), the lowest index of those within `margin_m` of the furthest. NO_LEADER (-1)
+    when no drone is alive.
+
+    The head of the column leads on: a successor from the back of a queue in a narrow passage would have
+    the drones in front of it waiting for it to come by, which it cannot.
 
     adjacency: (G, N, N) bool; alive: (G, N) bool; leader: (G,) int, -1 for none.
     """
@@ -75,7 +95,16 @@ def elect_leader(adjacency: np.ndarray, alive: np.ndarray, leader: np.ndarray) -
     # largest components, and a label is the lowest index of its component.
     flat = (rows[:, None] * count + labels)[alive]
     sizes = np.bincount(flat, minlength=groups * count).reshape(groups, count)
-    successor = np.where(alive.any(axis=1), sizes.argmax(axis=1), NO_LEADER)
+    successor = sizes.argmax(axis=1)
+    if progress is not None:
+        progress = np.asarray(progress, dtype=float)
+        if progress.shape != alive.shape:
+            raise ValueError(f"progress must have shape {alive.shape}, got {progress.shape}")
+        member = alive & (labels == successor[:, None])
+        ahead = np.where(member, np.nan_to_num(progress, nan=-np.inf), -np.inf)
+        level = member & (ahead >= ahead.max(axis=1, keepdims=True) - margin_m)
+        successor = level.argmax(axis=1)  # the first True: the lowest index among the level ones
+    successor = np.where(alive.any(axis=1), successor, NO_LEADER)
     return np.where(keep, leader, successor)
 
 

@@ -9,19 +9,21 @@ validation of the policy's output; the safety monitor; the setpoint to the vehic
 
 Leadership is decided on each drone from its own peer view with flightstack's rule (`leadership.py`): the
 current leader is kept while it is heard; after `leader_timeout_s` of silence (its messages stop or its
-liveliness token goes) the drone elects the lowest index of the largest connected group of the drones it
-knows, the silent leader excluded. Every drone also follows the leader's progress through the mission's
-waypoints (the same list is given to every drone) from the leader's broadcast position, with the leader's
-own acceptance rule, so that a new leader inherits the remaining waypoints and followers know the leader's
-next waypoint (an observation input). Claims in the peer messages reconcile views that differ: a drone
-whose leader reports itself a follower while another drone claims to lead adopts the claimant, and of two
-claimants the higher index steps down.
+liveliness token goes) the drone elects, from the largest connected group of the drones it knows (the
+silent leader excluded), the one furthest along the mission's route. Every drone also follows the leader's
+progress through the mission's waypoints (the same list is given to every drone) from the leader's broadcast
+position, with the leader's own acceptance rule, so that followers know the leader's next waypoint (an
+observation input); when the leader changes, every drone restarts that progress where the new leader stands
+(`WaypointGuidance.resume`), and the new leader flies on from there. Claims in the peer messages reconcile
+views that differ: a drone whose leader reports itself a follower while another drone claims to lead adopts
+the claimant, and of two claimants the higher index steps down.
 
 A NaN, out-of-range or failing policy output never reaches the vehicle: it sets `policy_ok` False for the
 safety monitor, which answers with a position hold. A vehicle that reports itself disarmed (landed,
 crashed, motors cut) ends the loop: it stops publishing and closes its links.
 
-Scheduling: tick k is due at start_s + k / rate_hz on the loop's clock (absolute deadlines, so no drift);
+Scheduling: tick k is due at start_s + k / rate_hz on the loop's clock (absolute deadlines, so no drift),
+shifted by the drone's tick phase (`LoopConfig.tick_phase_s`, for drones that share a computer);
 each tick records its lateness (wake-up time minus deadline) and its compute time (wall clock, without the
 waits inside the tick; the newest tick's split by stage is `last_tick`, a `TickStages`), and a tick that
 falls a whole period behind skips to the next deadline in the future, counting the missed ones. The peer
@@ -47,6 +49,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import gc
 import math
 import os
@@ -60,7 +63,7 @@ import numpy as np
 from .action import ActionSpec, action_to_velocity
 from .estimation import NeighbourTracks, OwnStateEstimator, PeerMessage
 from .flightlog import FlightLog
-from .guidance import GuidanceConfig, WaypointGuidance
+from .guidance import GuidanceConfig, WaypointGuidance, route_progress
 from .leadership import NO_LEADER, LeaderMonitor, elect_leader
 from .observation import ObservationInputs, ObservationSpec, build_own_observation
 from .peer import PeerLink, PeerMessageError, PeerState
@@ -130,6 +133,11 @@ class LoopConfig:
     """Aligned ticks (module docstring): deadlines at k / rate_hz of the clock's epoch, own state published
     at the start of the tick, neighbours read `read_offset_s` later. False: deadlines from the run's start,
     own state published at the end of the tick. Not with lockstep (peer_sync_timeout_s > 0)."""
+    tick_phase_s: float = 0.0
+    """Where in the period this drone's ticks lie: each deadline is shifted this much later. Drones that
+    share one computer (a SITL swarm on one host) spread their phases over the period, so that their ticks
+    take turns on its CPUs instead of all waking at the same instant and waiting for each other; drones with
+    a computer each leave it at 0. In [0, 1 / rate_hz)."""
     read_offset_s: float = 0.005
     """tick_grid only: how long after the deadline the neighbours are read at the latest (earlier once every
     live neighbour's state of the tick has arrived). Assumption: room for every drone's wake-up and
@@ -147,6 +155,8 @@ class LoopConfig:
             raise ValueError("a mission needs at least one waypoint")
         if not (math.isfinite(self.read_offset_s) and 0.0 <= self.read_offset_s < 1.0 / self.rate_hz):
             raise ValueError(f"read_offset_s must lie in [0, {1.0 / self.rate_hz}) s, got {self.read_offset_s!r}")
+        if not (math.isfinite(self.tick_phase_s) and 0.0 <= self.tick_phase_s < 1.0 / self.rate_hz):
+            raise ValueError(f"tick_phase_s must lie in [0, {1.0 / self.rate_hz}) s, got {self.tick_phase_s!r}")
         if self.tick_grid and self.peer_sync_timeout_s > 0:
             raise ValueError("tick_grid and lockstep (peer_sync_timeout_s > 0) exclude each other")
 
@@ -159,6 +169,9 @@ class LoopStats:
     drone_id: int
     lateness_s: list[float] = field(default_factory=list)
     compute_s: list[float] = field(default_factory=list)
+    cpu_s: list[float] = field(default_factory=list)
+    """Each tick's CPU time on the loop's thread (`time.thread_time`): with `compute_s` it tells a costly tick
+    from one that waited for a CPU or for the GIL."""
     deadline_s: list[float] = field(default_factory=list)
     ended_s: list[float] = field(default_factory=list)
     missed_ticks: int = 0
@@ -190,6 +203,7 @@ class LoopStats:
             "stop_reason": self.stop_reason,
             "lateness": percentiles(self.lateness_s),
             "compute": percentiles(self.compute_s),
+            "cpu": percentiles(self.cpu_s),
         }
 
     @classmethod
@@ -199,6 +213,7 @@ class LoopStats:
         for s in stats:
             out.lateness_s += s.lateness_s
             out.compute_s += s.compute_s
+            out.cpu_s += s.cpu_s
             out.deadline_s += s.deadline_s
             out.ended_s += s.ended_s
             out.missed_ticks += s.missed_ticks
@@ -396,7 +411,7 @@ class DroneLoop:
     async def run(self, *, start_s: float | None = None, duration_s: float | None = None) -> LoopStats:
         """Connect, (take off,) tick until `stop()`, the vehicle goes down or duration_s has passed since
         start_s (default: now); then close the vehicle and peer links. Returns the timing statistics."""
-        clock, period = self.clock, self.period_s
+        clock, period, phase = self.clock, self.period_s, self.config.tick_phase_s
         self.running = True
         try:
             await self.vehicle.connect()
@@ -410,12 +425,12 @@ class DroneLoop:
                 first = math.ceil(start * rate - 1e-6)
 
                 def deadline_of(k: int) -> float:
-                    return (first + k) / rate
+                    return (first + k) / rate + phase
 
             else:
 
                 def deadline_of(k: int) -> float:
-                    return start + k * period
+                    return start + phase + k * period
 
             k = 0
             while self._stop_reason is None:
@@ -459,16 +474,17 @@ class DroneLoop:
             return
         if cfg.peer_sync_timeout_s > 0:
             await self._sync_peers(deadline_s)
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), time.thread_time()
         now = self.clock.now()
         dt = self._estimate(telemetry, now)
         estimated = time.perf_counter()
-        waited_s = 0.0
+        waited_s = cpu_waited_s = 0.0
         if cfg.tick_grid:  # publish first, then give the other drones' states of this tick time to arrive
             self._publish(now, self.estimator.position, self.estimator.velocity, self.safety.state)
-            waiting = time.perf_counter()
+            waiting, cpu_waiting = time.perf_counter(), time.thread_time()
             await await_tick_states(self.peers, self.clock, deadline_s, self.period_s, cfg.read_offset_s)
             waited_s = time.perf_counter() - waiting
+            cpu_waited_s = time.thread_time() - cpu_waiting
         positions, velocities, present, heard, claims = self._neighbours(now)
         self._lead(now, dt, positions, present, heard, claims)
         known = time.perf_counter()
@@ -524,6 +540,7 @@ class DroneLoop:
             self._publish(now, position, velocity, decision.state)
         ended = time.perf_counter()
         compute_s = ended - started - waited_s
+        cpu_s = time.thread_time() - cpu_started - cpu_waited_s
         self.last_tick = TickStages(
             estimate_s=estimated - started,
             neighbours_s=known - estimated - waited_s,
@@ -533,6 +550,7 @@ class DroneLoop:
         )
         self.stats.lateness_s.append(lateness_s)
         self.stats.compute_s.append(compute_s)
+        self.stats.cpu_s.append(cpu_s)
         self.stats.deadline_s.append(deadline_s)
         self.stats.ended_s.append(self.clock.now())
         if self.log is not None:
@@ -543,6 +561,8 @@ class DroneLoop:
                     "deadline_s": deadline_s,
                     "lateness_s": lateness_s,
                     "compute_s": compute_s,
+                    "cpu_s": cpu_s,
+                    "stages_s": dataclasses.asdict(self.last_tick),
                     "position_m": position,
                     "velocity_m_s": velocity,
                     "yaw_rad": yaw,
@@ -649,10 +669,10 @@ class DroneLoop:
         me, leader = self.drone_id, self.leader_id
         if leader == me:
             if claims and claims[0] < me:
-                self._set_leader(claims[0], now, "a lower id claims to lead")
+                self._set_leader(claims[0], now, "a lower id claims to lead", positions)
             return
         if claims and leader not in claims and (leader < 0 or heard[leader]):
-            self._set_leader(claims[0], now, "claims to lead")
+            self._set_leader(claims[0], now, "claims to lead", positions)
             return
         lost = leader < 0 or bool(self._monitor.observe(np.array([heard[leader]]), dt)[0])
         if not lost:
@@ -662,12 +682,19 @@ class DroneLoop:
             voters[leader] = False
         distance = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=-1)
         adjacency = voters[:, None] & voters[None, :] & (distance <= self.config.obs_spec.sense_m)
-        new = int(elect_leader(adjacency[None], voters[None], np.array([NO_LEADER]))[0])
-        self._set_leader(new, now, f"leader {leader} silent for {self._monitor.timeout_s} s")
+        assert self._guidance is not None  # a monitor exists only on a mission
+        progress = route_progress(self._guidance.waypoints_m, positions[None])
+        new = int(elect_leader(adjacency[None], voters[None], np.array([NO_LEADER]), progress)[0])
+        self._set_leader(new, now, f"leader {leader} silent for {self._monitor.timeout_s} s", positions)
 
-    def _set_leader(self, new: int, now: float, why: str) -> None:
-        if new != self.leader_id and self.log is not None:
-            self.log.write({"event": "leader", "t_s": now, "leader": new, "previous": self.leader_id, "why": why})
+    def _set_leader(self, new: int, now: float, why: str, positions: np.ndarray) -> None:
+        """Name `new` the leader; a new one resumes the route from where it stands (`positions` (N, 3) as this
+        drone knows them), and every drone's view of the route's progress restarts there with it."""
+        if new != self.leader_id:
+            if self.log is not None:
+                self.log.write({"event": "leader", "t_s": now, "leader": new, "previous": self.leader_id, "why": why})
+            if self._guidance is not None and new >= 0:
+                self._guidance.resume(positions[new][None], np.ones(1, dtype=bool))
         self.leader_id = new
         assert self._monitor is not None  # leaders change only on a mission
         self._monitor.reset(np.ones(1, dtype=bool))

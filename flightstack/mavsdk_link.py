@@ -12,11 +12,11 @@ component) with one connection, found by its first autopilot. The order of a fli
     await link.land()                     # returns on the ground, disarmed
     await link.close()
 
-Telemetry runs in background tasks, one per MAVSDK stream (position and velocity, attitude, IMU, downward
-range, armed, in air, landed state, flight mode, battery, health, status text) plus the horizontal range rays,
-which MAVSDK has no plugin for: they come as OBSTACLE_DISTANCE through the mavlink_direct plugin. Each task only
-stores what arrives; `telemetry()` assembles the newest values, never blocking. Conversions NED/FRD -> ENU/FLU
-happen in `flightstack.frames` only.
+Telemetry arrives in callbacks, one per stream (position and velocity, attitude, IMU, downward range, armed,
+in air, landed state, flight mode, battery, health, status text) plus the horizontal range rays, which MAVSDK
+has no plugin for: they come as OBSTACLE_DISTANCE through the mavlink_direct plugin. Each handler runs on the
+event loop and only stores what arrives; `telemetry()` assembles the newest values, never blocking.
+Conversions NED/FRD -> ENU/FLU happen in `flightstack.frames` only.
 
 Errors: a command the vehicle refuses raises `CommandDenied` (MAVSDK's result name plus the vehicle's own
 reason when it sent one as STATUSTEXT), no answer or a condition not reached in time raises `VehicleTimeout`;
@@ -33,7 +33,7 @@ import contextlib
 import json
 import logging
 import math
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 import numpy as np
@@ -41,13 +41,15 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectio
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError, ActionResult
 from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync, MavlinkDirectError, MavlinkMessage
 from mavsdk.asyncio.plugins.offboard import (
-    OffboardAsync,
+    Offboard,
     OffboardError,
     OffboardResult,
     PositionNedYaw,
     VelocityNedYaw,
 )
 from mavsdk.asyncio.plugins.telemetry import FlightMode, Health, LandedState, TelemetryAsync, TelemetryError
+from mavsdk.plugins.mavlink_direct import MavlinkDirect
+from mavsdk.plugins.telemetry import Telemetry as TelemetryPlugin
 
 from . import frames
 from .profile import load_profile
@@ -108,6 +110,11 @@ def rays_from_obstacle_distance(fields: dict[str, Any]) -> np.ndarray | None:
     return frames.rays_cw_to_ccw(np.roll(metres, round(steps)))
 
 
+def _in_thread(call: Callable[[], Any]) -> Awaitable[Any]:
+    """A blocking MAVSDK call (one that waits for the vehicle's answer) in the event loop's executor."""
+    return asyncio.get_running_loop().run_in_executor(None, call)
+
+
 def _copy(array: np.ndarray | None) -> np.ndarray | None:
     return None if array is None else array.copy()
 
@@ -147,9 +154,9 @@ class MavsdkLink:
         self._sdk: Mavsdk | None = None
         self._telemetry: TelemetryAsync | None = None
         self._action: ActionAsync | None = None
-        self._offboard: OffboardAsync | None = None
+        self._offboard: Offboard | None = None
         self._direct: MavlinkDirectAsync | None = None
-        self._tasks: list[asyncio.Task] = []
+        self._streams: list[Any] = []  # the synchronous plugins whose callbacks store the telemetry
         self._connected = False
         self._closed = False
         # offboard state
@@ -200,9 +207,15 @@ class MavsdkLink:
             self.system_id = await system.get_system_id()
             self._telemetry = TelemetryAsync(system)
             self._action = ActionAsync(system)
-            self._offboard = OffboardAsync(system)
+            # Offboard through MAVSDK's synchronous plugin: setting a setpoint only stores it and queues one
+            # message (nothing is awaited), so `send` calls it directly, where the asynchronous wrapper would
+            # hand every setpoint to a thread pool and back, two thread switches inside each tick; start and
+            # stop, which wait for the vehicle's answer, run in the event loop's executor (`_in_thread`).
+            # One plugin instance for both: MAVSDK refuses to start offboard on an instance that has no
+            # setpoint of its own. `_system` is the binding's synchronous system (its version is pinned).
+            self._offboard = Offboard(system._system)
             self._direct = MavlinkDirectAsync(system)
-            self._start_telemetry()
+            self._start_telemetry(system)
             await self._set_rates(deadline)
             await self._wait(lambda: not self._missing(), deadline, lambda: "not ready: " + ", ".join(self._missing()))
         except BaseException:
@@ -210,27 +223,48 @@ class MavsdkLink:
             raise
         self._connected = True
 
-    def _start_telemetry(self) -> None:
-        t = self._telemetry
-        assert t is not None and self._direct is not None
-        streams: list[tuple[str, AsyncIterator, Callable[[Any], None]]] = [
-            ("position_velocity_ned", t.subscribe_position_velocity_ned(), self._on_position_velocity),
-            ("attitude_quaternion", t.subscribe_attitude_quaternion(), self._on_attitude),
-            ("imu", t.subscribe_imu(), self._on_imu),
-            ("distance_sensor", t.subscribe_distance_sensor(), self._on_distance),
-            ("armed", t.subscribe_armed(), self._on_armed),
-            ("in_air", t.subscribe_in_air(), self._on_in_air),
-            ("landed_state", t.subscribe_landed_state(), self._on_landed_state),
-            ("flight_mode", t.subscribe_flight_mode(), self._on_flight_mode),
-            ("battery", t.subscribe_battery(), self._on_battery),
-            ("health", t.subscribe_health(), self._on_health),
-            ("status_text", t.subscribe_status_text(), self._on_status_text),
-            ("obstacle_distance", self._direct.subscribe_message("OBSTACLE_DISTANCE"), self._on_obstacle_distance),
-        ]
-        self._tasks = [
-            asyncio.create_task(self._pump(name, stream, handle), name=f"mavsdk-{self.drone_id}-{name}")
-            for name, stream, handle in streams
-        ]
+    def _start_telemetry(self, system) -> None:
+        """Subscribe every stream through MAVSDK's synchronous plugins: their callbacks run on MAVSDK's own
+        thread and only hand the message to the event loop, where its handler stores it. The work done
+        under the GIL on that thread stays as short as it can be, so it seldom holds up the control loop's
+        tick, and the handler needs no queue and no task switch per message (the asynchronous binding
+        queues every message for an async generator: several task switches each, at hundreds a second)."""
+        telemetry = TelemetryPlugin(system._system)
+        direct = MavlinkDirect(system._system)
+        self._streams = [telemetry, direct]
+        for name, subscribe, handle in (
+            ("position_velocity_ned", telemetry.subscribe_position_velocity_ned, self._on_position_velocity),
+            ("attitude_quaternion", telemetry.subscribe_attitude_quaternion, self._on_attitude),
+            ("imu", telemetry.subscribe_imu, self._on_imu),
+            ("distance_sensor", telemetry.subscribe_distance_sensor, self._on_distance),
+            ("armed", telemetry.subscribe_armed, self._on_armed),
+            ("in_air", telemetry.subscribe_in_air, self._on_in_air),
+            ("landed_state", telemetry.subscribe_landed_state, self._on_landed_state),
+            ("flight_mode", telemetry.subscribe_flight_mode, self._on_flight_mode),
+            ("battery", telemetry.subscribe_battery, self._on_battery),
+            ("health", telemetry.subscribe_health, self._on_health),
+            ("status_text", telemetry.subscribe_status_text, self._on_status_text),
+        ):
+            subscribe(self._callback(name, handle))
+        direct.subscribe_message("OBSTACLE_DISTANCE", self._callback("obstacle_distance", self._on_obstacle_distance))
+
+    def _callback(self, name: str, handle: Callable[[Any], None]) -> Callable[[Any, Any], None]:
+        """A MAVSDK-thread callback that runs `handle` on the event loop."""
+        loop = asyncio.get_running_loop()
+
+        def on_loop(item: Any) -> None:
+            if self._closed:
+                return
+            try:
+                handle(item)
+            except Exception:  # one malformed message must not end the stream
+                _log.exception("%s: %s message not understood", self.name, name)
+
+        def callback(item: Any, _user_data: Any) -> None:
+            with contextlib.suppress(RuntimeError):  # the event loop is closed: the link is going away
+                loop.call_soon_threadsafe(on_loop, item)
+
+        return callback
 
     async def _set_rates(self, deadline: float) -> None:
         """Ask for the loop-rate streams; a vehicle that refuses keeps its default rates (logged)."""
@@ -264,17 +298,7 @@ class MavsdkLink:
         assert self._direct is not None  # set by connect before it asks for the rates
         await self._direct.send_command(command)
 
-    async def _pump(self, name: str, stream: AsyncIterator, handle: Callable[[Any], None]) -> None:
-        try:
-            async for item in stream:
-                try:
-                    handle(item)
-                except Exception:  # one malformed message must not end the stream
-                    _log.exception("%s: %s message not understood", self.name, name)
-        except Exception:
-            _log.exception("%s: %s stream ended", self.name, name)
-
-    # -- telemetry handlers (called on the event loop, never block) ------------------------------------
+    # -- telemetry handlers (called on the event loop, never block) ----------------------------------------
     def _touch(self) -> float:
         self._stamp_s = now = self.clock.now()
         return now
@@ -407,8 +431,8 @@ class MavsdkLink:
             return
         if self._landing:
             raise CommandDenied(f"{self.name}: {setpoint.kind.value} setpoint refused, landing was commanded")
-        offboard = self._offboard
-        assert offboard is not None
+        setpoints = self._offboard
+        assert setpoints is not None
         now = self.clock.now()
         entering = self._offboard_started_s is None or (
             self._flight_mode != FlightMode.OFFBOARD and now - self._offboard_started_s > OFFBOARD_ENTRY_GRACE_S
@@ -418,20 +442,28 @@ class MavsdkLink:
         yaw_deg = math.degrees(frames.yaw_enu_to_ned(self._yaw_target(setpoint, now)))
         if setpoint.kind is SetpointKind.VELOCITY:
             north, east, down = frames.enu_to_ned(np.asarray(setpoint.velocity_m_s)).tolist()
+            args: tuple[Any, ...]
             if setpoint.altitude_m is None:
-                call = offboard.set_velocity_ned(VelocityNedYaw(north, east, down, yaw_deg))
+                method, args = setpoints.set_velocity_ned, (VelocityNedYaw(north, east, down, yaw_deg),)
             else:  # NaN north/east: PX4 controls those axes by velocity only
                 position = PositionNedYaw(math.nan, math.nan, -setpoint.altitude_m, yaw_deg)
-                call = offboard.set_position_velocity_ned(position, VelocityNedYaw(north, east, 0.0, yaw_deg))
+                method = setpoints.set_position_velocity_ned
+                args = (position, VelocityNedYaw(north, east, 0.0, yaw_deg))
         elif setpoint.kind is SetpointKind.POSITION:
             assert setpoint.position_m is not None
             north, east, down = frames.enu_to_ned(np.asarray(setpoint.position_m)).tolist()
-            call = offboard.set_position_ned(PositionNedYaw(north, east, down, yaw_deg))
+            method, args = setpoints.set_position_ned, (PositionNedYaw(north, east, down, yaw_deg),)
         else:  # HOVER
-            call = offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, yaw_deg))
-        await self._offboard_call(f"{setpoint.kind.value} setpoint", call)
+            method, args = setpoints.set_velocity_ned, (VelocityNedYaw(0.0, 0.0, 0.0, yaw_deg),)
+        try:
+            method(*args)
+        except OffboardError as exc:
+            what = f"{self.name}: {setpoint.kind.value} setpoint"
+            if exc.result in _NO_ANSWER_OFFBOARD:
+                raise VehicleTimeout(f"{what} not sent: {exc.result.name}") from exc
+            raise CommandDenied(f"{what} refused: {exc.result.name}") from exc
         if entering:
-            await self._offboard_call("offboard start", offboard.start())
+            await self._offboard_call("offboard start", _in_thread(setpoints.start))
             self._offboard_started_s = self.clock.now()
 
     async def land(self, timeout_s: float = 30.0) -> None:
@@ -475,23 +507,24 @@ class MavsdkLink:
         self._closed = True
         if self._offboard is not None and self._offboard_started_s is not None and not self._landing:
             try:
-                await asyncio.wait_for(self._offboard.stop(), self.command_timeout_s)
+                await asyncio.wait_for(_in_thread(self._offboard.stop), self.command_timeout_s)
             except (OffboardError, TimeoutError) as exc:
                 _log.warning("%s: offboard stop failed on close: %s", self.name, exc)
             self._offboard_started_s = None
         await self._release()
 
     async def _release(self) -> None:
-        tasks, self._tasks = self._tasks, []
-        for task in tasks:
-            task.cancel()
-        if tasks:
-            await asyncio.wait(tasks, timeout=SHUTDOWN_TIMEOUT_S)
+        streams, self._streams = self._streams, []
+        loop = asyncio.get_running_loop()
+        for plugin in streams:  # unsubscribes; waits for a callback that is running
+            try:
+                await asyncio.wait_for(loop.run_in_executor(None, plugin.destroy), SHUTDOWN_TIMEOUT_S)
+            except TimeoutError:
+                _log.warning("%s: telemetry not unsubscribed within %s s", self.name, SHUTDOWN_TIMEOUT_S)
         self._telemetry = self._action = self._offboard = self._direct = None
         self._connected = False
         sdk, self._sdk = self._sdk, None
         if sdk is not None:
-            loop = asyncio.get_running_loop()
             try:
                 await asyncio.wait_for(loop.run_in_executor(None, sdk.destroy), SHUTDOWN_TIMEOUT_S)
             except TimeoutError:

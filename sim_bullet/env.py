@@ -21,7 +21,7 @@ import numpy as np
 
 from flightstack.action import action_to_velocity
 from flightstack.brief import action_spec, observation_spec, zone_radii
-from flightstack.guidance import GuidanceConfig, WaypointGuidance
+from flightstack.guidance import GuidanceConfig, WaypointGuidance, route_progress
 from flightstack.leadership import LeaderMonitor, elect_leader
 from flightstack.observation import ObservationInputs, build_observations
 from flightstack.scenario import Scenario
@@ -257,8 +257,14 @@ class SwarmEnvCore:
         if not lost.any():
             return
         voters = alive & self.sim.motors_on.reshape(G, N)
-        new = elect_leader(sensed, voters, np.where(lost, -1, self.leader))
-        for g in np.flatnonzero(lost & (new >= 0)).tolist():
+        # What the drones know: the route's progress from the estimates, as for the sensing.
+        estimate = self.sim.sensors_frame.pose.pos_m.reshape(G, N, 3)
+        progress = route_progress(self._waypoints, estimate)
+        new = elect_leader(sensed, voters, np.where(lost, -1, self.leader), progress)
+        took_over = lost & (new >= 0)
+        assert self.guidance is not None  # a leader exists only with the leader enabled
+        self.guidance.resume(estimate[rows, np.maximum(new, 0)], took_over & (new != self.leader))
+        for g in np.flatnonzero(took_over).tolist():
             self.leader[g] = new[g]
             area = self.tracker.areas[g]
             if area.leader_failed_s is not None and area.takeover_s is None:

@@ -42,7 +42,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -147,7 +147,10 @@ def make_plan(options: DemoOptions) -> DemoPlan:
     seed = scenario.seed if options.seed is None else options.seed
     brief = make_brief(scenario, seed)
     n = brief.drones
-    loops = [brief.loop_config(i) for i in range(n)]
+    # The drones share this computer: their ticks are spread evenly over the period (LoopConfig.tick_phase_s),
+    # so that each one computes in a slot of its own rather than all of them at the same instant.
+    period_s = 1.0 / scenario.physics.policy_rate_hz
+    loops = [replace(brief.loop_config(i), tick_phase_s=i * period_s / n) for i in range(n)]
     safety = brief.safety_config()
     zones = brief.zones
     load_policy(policy, loops[0].obs_spec, loops[0].action_spec, zones)  # refused here, not in n processes

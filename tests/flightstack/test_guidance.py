@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flightstack.guidance import GuidanceConfig, WaypointGuidance
+from flightstack.guidance import GuidanceConfig, WaypointGuidance, resume_index, route_progress
 
 CFG = GuidanceConfig()
 FAR = 1e3  # a neighbour this far away never matters
@@ -213,3 +213,32 @@ def test_a_drone_with_no_neighbour_slots_is_guided() -> None:
 def test_malformed_waypoint_shapes_are_rejected(shape: tuple[int, ...]) -> None:
     with pytest.raises(ValueError, match="waypoints must have shape"):
         WaypointGuidance(np.zeros(shape))
+
+
+# An alley route: to its mouth, through it along y = 0, out and round a corner (legs 3.2, 2.0 and 1.2 m).
+ALLEY_ROUTE = np.array([[[-1.6, 0.0, 1.0], [1.6, 0.0, 1.0], [3.6, 0.0, 1.0], [3.6, 1.2, 1.0]]])
+
+
+def test_route_progress_is_the_arc_length_of_the_nearest_point_of_the_route() -> None:
+    drones = np.array([[[-0.75, 0.1, 1.0], [2.6, -0.3, 1.0], [3.5, 0.6, 1.0], [-2.6, 0.4, 1.0], [0.0, 0.0, 1.0]]])
+    progress = route_progress(ALLEY_ROUTE, drones)
+    # 0.85 into the alley leg; 1.0 into the next; 0.6 up the corner's leg after 5.2 m; 1.0 before the start.
+    np.testing.assert_allclose(progress, [[0.85, 4.2, 5.8, -1.0, 1.6]], atol=1e-12)
+    # A queue across the line is ordered by how far along it each one stands, not by its offset.
+    queue = np.array([[[-1.4, 0.3, 1.0], [-1.2, -0.2, 1.0], [-1.0, 0.0, 1.0]]])
+    assert np.all(np.diff(route_progress(ALLEY_ROUTE, queue)[0]) > 0)
+    single = route_progress(ALLEY_ROUTE[:, :1], drones[:, :1])
+    np.testing.assert_allclose(single, [[-np.hypot(0.85, 0.1)]])
+
+
+def test_a_resumed_route_restarts_at_the_next_waypoint_ahead_of_the_drone() -> None:
+    progress = np.array([-1.0, -0.1, 0.85, 3.1, 4.2, 6.3, 6.5])
+    expected = [0, 1, 1, 2, 2, 4, 4]  # inside the accept radius (0.2 m) of a waypoint: on to the next
+    assert resume_index(np.repeat(ALLEY_ROUTE, 7, axis=0), progress, 0.2).tolist() == expected
+    guidance = WaypointGuidance(np.repeat(ALLEY_ROUTE, 2, axis=0))
+    guidance.index[:] = 3  # where the failed leader had got to
+    guidance.resume(np.array([[-0.75, 0.05, 1.0], [0.0, 0.0, 1.0]]), np.array([True, False]))
+    # The one that resumed flies out of the alley along it, not diagonally for the corner's waypoint.
+    assert guidance.index.tolist() == [1, 3]
+    command, _ = guidance.command(np.array([[-0.75, 0.0, 1.0], [0.0, 0.0, 1.0]]), lone(2))
+    np.testing.assert_allclose(command[0], [CFG.speed_m_s, 0.0, 0.0], atol=1e-9)

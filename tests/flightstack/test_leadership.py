@@ -1,5 +1,6 @@
 """Leader takeover: connected components of hand-built peer graphs, the election rule (a living leader stays,
-else the lowest index of the largest component), and the staleness monitor's timeout."""
+else the lowest index of the largest component, or on a route its drone furthest along), and the staleness
+monitor's timeout."""
 
 from __future__ import annotations
 
@@ -130,6 +131,27 @@ def test_identical_views_give_identical_leaders() -> None:
     alive = np.broadcast_to(rng.random((1, 10)) < 0.7, (5, 10))
     result = elect_leader(adjacency, alive, np.full(5, NO_LEADER))
     assert len(set(result.tolist())) == 1 and alive[0, result[0]]
+
+
+def test_on_a_route_the_head_of_the_largest_component_leads_not_its_lowest_index() -> None:
+    # Leader 0 dead; {1, 2, 3} queue along the route with 3 in front, 4 alone even further along.
+    adjacency = graph(5, (1, 2), (2, 3))
+    alive = np.array([[False, True, True, True, True]])
+    progress = np.array([[9.0, 0.5, 1.0, 2.0, 5.0]])
+    assert elect_leader(adjacency, alive, np.array([0]), progress).tolist() == [3]  # 4: a smaller component
+    assert elect_leader(adjacency, alive, np.array([0])).tolist() == [1]  # no route: the lowest index
+
+
+def test_successors_level_within_the_margin_go_to_the_lowest_index_and_nan_counts_as_last() -> None:
+    adjacency = graph(4, (0, 1), (1, 2), (2, 3))
+    alive = everyone(4)
+    progress = np.array([[np.nan, 1.95, 2.0, 1.0]])
+    assert elect_leader(adjacency, alive, np.array([NO_LEADER]), progress, margin_m=0.1).tolist() == [1]
+    assert elect_leader(adjacency, alive, np.array([NO_LEADER]), progress, margin_m=0.01).tolist() == [2]
+    # A living leader stays whatever the progress; a progress of the wrong shape is refused.
+    assert elect_leader(adjacency, alive, np.array([3]), progress).tolist() == [3]
+    with pytest.raises(ValueError, match="progress must have shape"):
+        elect_leader(adjacency, alive, np.array([NO_LEADER]), progress[:, :3])
 
 
 def test_the_monitor_fails_exactly_after_the_timeout_and_resets_when_heard() -> None:

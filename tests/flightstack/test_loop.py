@@ -342,6 +342,30 @@ def test_a_silent_leader_is_replaced_by_the_election_and_its_successor_inherits_
     assert peers.published[-1].role == "leader"
 
 
+def test_the_successor_is_the_drone_furthest_along_the_route_and_it_resumes_from_where_it_is():
+    # Drone 1 is the lowest id left, but 2 is further along the route's second leg: 2 leads on. The failed
+    # leader had reached the corner's waypoint; the drones left resume the leg they stand on.
+    mission = MissionConfig(
+        waypoints_m=((0.0, 0.0, ALTITUDE_M), (2.0, 0.0, ALTITUDE_M), (2.0, 2.0, ALTITUDE_M)),
+        guidance=GuidanceConfig(speed_m_s=0.3, accept_radius_m=0.3),
+        leader_timeout_s=0.5,
+    )
+    behind, ahead = (0.4, 0.05, ALTITUDE_M), (1.0, 0.0, ALTITUDE_M)
+    for me, position, other in ((1, behind, {2: ahead}), (2, ahead, {1: behind})):
+        loop, clock, vehicle, peers = make_loop(make_config(drone_id=me, mission=mission), position=position)
+        for leader_at in ((0.0, 0.0, ALTITUDE_M), (2.0, 0.0, ALTITUDE_M)):  # the leader passes both waypoints
+            asyncio.run(fly_ticks(loop, clock, 8, {0: leader_at, **other}))
+        assert loop.leader_id == 0 and loop.waypoints_reached == 2
+        peers.states[0] = (peers.states[0][0], clock.now())  # fresh for now, but no new message
+        asyncio.run(fly_ticks(loop, clock, round(mission.leader_timeout_s / PERIOD_S) + 1, other))
+        assert loop.leader_id == 2, f"drone {me}'s view"
+        assert loop.waypoints_reached == 1  # back on the leg to (2, 0), where the successor stands
+        if me == 2:
+            setpoint = vehicle.sent[-1]
+            assert setpoint.velocity_m_s[0] == pytest.approx(0.3, abs=0.05)  # along the leg, not for (2, 2)
+            assert peers.published[-1].role == "leader"
+
+
 def test_a_follower_adopts_a_claimant_when_its_leader_says_it_follows():
     loop, clock, _, peers = make_loop(make_config(drone_id=2, mission=MISSION))
     loop.leader_id = 1  # this drone's election went another way than the swarm's
@@ -475,6 +499,32 @@ def test_aligned_tick_options_are_checked():
         replace(make_config(), tick_grid=True, peer_sync_timeout_s=0.1)
     config = make_config()
     assert (config.tick_grid, config.read_offset_s) == (False, 0.005)  # today's behaviour by default
+
+
+def test_a_tick_phase_shifts_every_deadline_and_the_ticks_record_their_cpu_time():
+    phase = 0.4 * PERIOD_S
+    deadlines: dict[float, list[float]] = {}
+    for shift in (0.0, phase):
+        loop, _, _, peers = make_loop(replace(make_config(), tick_phase_s=shift))
+        for i, position in NEIGHBOURS.items():
+            peers.hear(i, position)
+        seen: list[float] = []
+        tick = loop.tick
+
+        async def record(deadline_s: float, lateness_s: float = 0.0, tick=tick, seen=seen) -> None:
+            seen.append(deadline_s)
+            await tick(deadline_s, lateness_s)
+
+        loop.tick = record
+        stats = asyncio.run(loop.run(start_s=0.0, duration_s=5 * PERIOD_S))
+        deadlines[shift] = seen
+        assert len(stats.cpu_s) == stats.ticks and all(0 < c for c in stats.cpu_s)
+        assert stats.summary()["cpu"]["p50_ms"] > 0
+    assert deadlines[0.0] == pytest.approx([k * PERIOD_S for k in range(5)])
+    assert deadlines[phase] == pytest.approx([phase + k * PERIOD_S for k in range(len(deadlines[phase]))])
+    for bad in (-0.001, PERIOD_S, float("nan")):
+        with pytest.raises(ValueError, match="tick_phase_s"):
+            replace(make_config(), tick_phase_s=bad)
 
 
 def test_a_vehicle_that_goes_down_ends_the_loop_and_closes_its_links():

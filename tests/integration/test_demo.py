@@ -105,6 +105,9 @@ def test_each_drone_config_reads_back_exactly(tmp_path):
             OnboardConfig.from_dict(data | {"realtime_priority": bad})
     assert [c.fail_at_s is not None for c in plan.configs] == [True, False, False]
     assert len({c.address for c in plan.configs} | {c.listen[0] for c in plan.configs}) == 6
+    # The drones share this computer: their ticks take turns, a third of a period apart.
+    period = 1.0 / plan.configs[0].loop.rate_hz
+    assert [c.loop.tick_phase_s for c in plan.configs] == pytest.approx([0.0, period / 3, 2 * period / 3])
 
 
 def test_the_full_demo_flies_the_shipped_policy_and_the_short_form_the_baseline(tmp_path):
