@@ -53,6 +53,9 @@ def _cmd_profile(args: argparse.Namespace) -> int:
     return 0
 
 
+# `flightstack demo` runs its loops at a real-time priority unless told not to: six loops, the SITL and the
+# ground station share one computer's CPUs, and at normal priority a loop waits its turn behind the others.
+DEMO_REALTIME_PRIORITY = 50
 REALTIME_HELP = (
     "run the control loops at this SCHED_FIFO priority (1-98; needs CAP_SYS_NICE or an rtprio limit, else "
     "they run at normal priority and say so)"
@@ -242,7 +245,21 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
     demo.add_argument("--limit-s", type=a.positive_seconds, default=170.0, help="wall-clock limit of the whole run")
     demo.add_argument("--json", action="store_true", help="print the report as JSON (progress goes to stderr)")
-    demo.add_argument("--realtime-priority", type=_realtime_priority, metavar="N", help=REALTIME_HELP)
+    priority = demo.add_mutually_exclusive_group()
+    priority.add_argument(
+        "--realtime-priority",
+        type=_realtime_priority,
+        metavar="N",
+        default=DEMO_REALTIME_PRIORITY,
+        help=f"{REALTIME_HELP}; default {DEMO_REALTIME_PRIORITY}: the drones share this computer's CPUs",
+    )
+    priority.add_argument(
+        "--normal-priority",
+        dest="realtime_priority",
+        action="store_const",
+        const=None,
+        help="run the control loops at normal priority",
+    )
     demo.set_defaults(func=_cmd_demo)
     onboard = sub.add_parser("onboard", help="one drone's onboard process (what `demo` starts per drone)")
     onboard.add_argument(

@@ -53,6 +53,7 @@ import dataclasses
 import gc
 import math
 import os
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -271,6 +272,22 @@ def check_realtime_priority(priority: int | None) -> None:
     low, high = REALTIME_PRIORITY_RANGE
     if isinstance(priority, bool) or not isinstance(priority, int) or not low <= priority <= high:
         raise ValueError(f"realtime_priority: must be an integer in [{low}, {high}] or null, got {priority!r}")
+
+
+def realtime_refusal(priority: int) -> str | None:
+    """Why this process may not run a thread at SCHED_FIFO `priority` (None: it may). Tried on a thread of its
+    own, which ends right after, so the caller's own scheduling never changes."""
+    check_realtime_priority(priority)
+    answer: list[str | None] = []
+
+    def attempt() -> None:
+        with realtime(priority) as scheduling:
+            answer.append(None if scheduling.startswith("SCHED_FIFO") else scheduling)
+
+    thread = threading.Thread(target=attempt, name="realtime-probe")
+    thread.start()
+    thread.join()
+    return answer[0] if answer else "the probe thread failed"
 
 
 @contextlib.contextmanager

@@ -67,6 +67,7 @@ from .observation import ObservationSpec
 from .peer import PeerLink, zenoh_config
 from .profile import load_profile
 from .safety import Geofence, SafetyConfig, SafetyMonitor
+from .usage import UsageMeter
 from .vehicle import VehicleError, WallClock
 from .zones import ZoneRadii
 
@@ -300,6 +301,8 @@ class Onboard:
         self.landed = False
         self.scheduling = "not flown"
         """What the control loop's thread ran at (`flightstack.loop.realtime`)."""
+        self.usage: dict[str, Any] = {}
+        """This process's CPU share and threads while the loop flew (`flightstack.usage.UsageMeter`)."""
         profile = load_profile(config.profile)
         self.vehicle = MavsdkLink(self.drone_id, config.address, clock=self.clock)
         self.peers = PeerLink(
@@ -369,6 +372,7 @@ class Onboard:
             "start_s": None if self.control is None or not self.control.go.is_set() else self.control.start_s,
             "landed": self.landed,
             "scheduling": self.scheduling,
+            "process": self.usage,
             "stats": self.loop.stats.summary(),
             "control_drops": {} if self.control is None else self.control.drops.counts(),
         }
@@ -424,9 +428,13 @@ class Onboard:
         if self.config.fail_at_s is not None:
             failure = asyncio.create_task(self._fail_at(start_s + self.config.fail_at_s))
         try:
+            meter = UsageMeter().start()
             with realtime(self.config.realtime_priority) as self.scheduling:
                 self.log.write({"event": "scheduling", "t_s": self.clock.now(), "scheduling": self.scheduling})
-                await self.loop.run(start_s=start_s, duration_s=self.config.duration_s)
+                try:
+                    await self.loop.run(start_s=start_s, duration_s=self.config.duration_s)
+                finally:
+                    self.usage = meter.result()
         finally:
             if failure is not None and self.killed_at_s is not None:
                 # The kill began: let it see the disarm through (bounded by the link's own timeout), so the

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -48,9 +49,11 @@ from typing import Any
 
 from ..config import ConfigError
 from ..control import Progress
+from ..loop import realtime_refusal
 from ..onboard import OnboardConfig
 from ..policy_runtime import SHIPPED_POLICY, load_policy, resolve_policy
 from ..ports import free_ports, free_udp_range
+from ..usage import UsageMeter
 from .backends import Backend, BackendError, load_backend
 from .processes import Child
 from .report import build_report
@@ -247,6 +250,9 @@ class Demo:
         self.plan: DemoPlan | None = None
         self.events: dict[str, float] = {}
         self.timed_out = False
+        self.scheduling_note = ""
+        self.usage: dict[str, dict] = {}
+        """CPU share and threads over the mission of the processes this one runs on this computer."""
 
     def elapsed(self) -> float:
         return time.monotonic() - self.started
@@ -284,6 +290,7 @@ class Demo:
             else f"flightstack demo: {plan.scenario_name}, {plan.drones} drones, no leader failure; {out}"
         )
         self._start_sitl(plan)  # first: its parent-death signal is set while this process has no threads yet
+        self._check_scheduling(plan)
         try:
             self.station = GroundStation(plan.control_endpoint, SWARM)
         except Exception as exc:
@@ -298,6 +305,25 @@ class Demo:
         self._land(plan)
         self._stop_sitl()
         return self._report(plan, outcome)
+
+    def _check_scheduling(self, plan: DemoPlan) -> None:
+        """Say up front when the loops cannot have the CPU when they need it: on one computer the drones'
+        loops, the SITL and this process take turns on its CPUs, and at normal priority a loop whose
+        deadline comes waits behind whatever runs. The report says afterwards whether they held the rate."""
+        cpus = os.cpu_count() or 1
+        priority = self.options.realtime_priority
+        refusal = "asked for" if priority is None else realtime_refusal(priority)
+        self.scheduling_note = (
+            f"loops at SCHED_FIFO {priority}" if refusal is None else f"loops at normal priority ({refusal})"
+        )
+        self.say(f"[{self.elapsed():6.1f} s] setup    {plan.drones} loops at {plan.configs[0].loop.rate_hz:g} Hz "
+                 f"on {cpus} CPUs, {self.scheduling_note}")  # fmt: skip
+        if refusal is not None and plan.drones + 1 > cpus:
+            self.say(
+                f"flightstack demo: warning: {plan.drones} control loops and the SITL share {cpus} CPUs at "
+                "normal priority: their ticks may run late. A real-time priority needs CAP_SYS_NICE or an "
+                "rtprio limit (`ulimit -r`); the report says whether the loops held their rate."
+            )
 
     @staticmethod
     def _clear(out: Path) -> None:
@@ -376,6 +402,8 @@ class Demo:
         assert self.station is not None
         end_s = start_s + plan.episode_s
         finished_at: float | None = None
+        assert self.sitl is not None
+        meters = {"sitl": UsageMeter(self.sitl.pid).start(), "ground station": UsageMeter().start()}
         next_line = time.monotonic()
         go_sends = 0
         reason = "episode over"
@@ -405,6 +433,7 @@ class Demo:
                 time.sleep(0.1)
         except TimeoutError as exc:
             reason = str(exc)
+        self.usage = {name: meter.result() for name, meter in meters.items()}
         self.events["stop_s"] = time.monotonic()
         self.say(f"[{self.elapsed():6.1f} s] landing  {reason}")
         return reason
@@ -450,11 +479,13 @@ class Demo:
                 pass
 
     def _report(self, plan: DemoPlan, outcome: str) -> int:
-        report = build_report(self.options.out, plan, self.events, outcome, self.timed_out, self.elapsed())
+        report = build_report(self.options.out, plan, self.events, outcome, self.timed_out, self.elapsed(), self.usage)
         report["wall_s"] = round(self.elapsed(), 1)
         if self.station is not None:
             report["control_drops"] = self.station.drops.counts()
         (self.options.out / "report.json").write_text(json.dumps(report, indent=2))
+        if not report["loops"]["held"]:
+            self.say(f"flightstack demo: warning: {report['loops']['verdict']}")
         self.say(
             f"[{self.elapsed():6.1f} s] report   {self.options.out / 'report.md'}: "
             f"{'SUCCESS' if report['success'] else 'FAILED'}"

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -67,6 +68,48 @@ def _ground_truth(out: Path, drones: int, exit_x_m: float | None) -> dict[str, A
     return {"drones": per_drone}
 
 
+def _processes(rows: list[dict[str, Any]], usage: dict[str, dict]) -> dict[str, Any]:
+    """Every process's CPU share (1.0: one CPU busy all the time) and threads over the mission: the drones'
+    as they report them, the others' as the ground station measured them; with the machine's CPU count."""
+    table = [
+        {"process": f"drone {r['drone']}", "scheduling": r.get("scheduling"), **r.get("process", {})} for r in rows
+    ]
+    table += [{"process": name, "scheduling": "normal", **figures} for name, figures in usage.items()]
+    shares = [p["cpu_share"] for p in table if p.get("cpu_share") is not None]
+    return {"rows": table, "cpu_share_total": round(sum(shares), 3) if shares else None, "cpus": os.cpu_count()}
+
+
+def _process_table(report: dict[str, Any]) -> list[str]:
+    processes = report["processes"]
+    ticks = {f"drone {r['drone']}": r for r in report["per_drone"]}
+    lines = [
+        "| process | scheduling | CPU share | threads | ticks (missed) | tick compute p50 / p99 (ms) | "
+        "tick CPU p50 / p99 (ms) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for p in processes["rows"]:
+        r = ticks.get(p["process"], {})
+        share = "-" if p.get("cpu_share") is None else f"{p['cpu_share']:.2f}"
+        timing = (
+            f"{r['ticks']} ({r['missed_ticks']}) | {_percentile_text(r.get('compute_ms'))} | "
+            f"{_percentile_text(r.get('cpu_ms'))}"
+            if r
+            else "- | - | -"
+        )
+        lines.append(
+            f"| {p['process']} | {p.get('scheduling') or '-'} | {share} | {p.get('threads') or '-'} | {timing} |"
+        )
+    total = processes["cpu_share_total"]
+    lines += [
+        "",
+        f"CPU share: CPU seconds over the mission's wall seconds (1.00 is one CPU busy all the time); all together "
+        f"{'-' if total is None else f'{total:.2f}'} of the {processes['cpus']} CPUs of this computer. Tick "
+        "compute is wall time from the tick's start to its setpoint, waits for a CPU included; tick CPU is the "
+        "loop thread's own CPU time in it.",
+    ]
+    return lines
+
+
 def _percentile_text(block: dict | None) -> str:
     if not block or block.get("p50_ms") is None:
         return "-"
@@ -109,10 +152,51 @@ def _timeline_png(out: Path, logs: dict[int, dict], events: dict[str, float], ki
     return True
 
 
+LOOP_MISSED_MAX = 0.01
+"""The loops held their rate when every drone missed fewer than this share of its ticks ..."""
+LOOP_COMPUTE_P99_PERIODS = 0.25
+"""... and its tick's compute p99 (wall time, waits for the CPU included) stayed within this share of a period."""
+
+
+def loop_verdict(rate_hz: float, rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Whether the drones' loops (per-drone report rows) held their rate (LOOP_MISSED_MAX,
+    LOOP_COMPUTE_P99_PERIODS), in words: when not, the machine could not give them the CPU when their
+    deadlines came."""
+    limit_ms = LOOP_COMPUTE_P99_PERIODS * 1e3 / rate_hz if rate_hz else math.inf
+    late = []
+    for r in rows:
+        ticks, missed = r.get("ticks") or 0, r.get("missed_ticks") or 0
+        share = missed / (ticks + missed) if ticks + missed else 0.0
+        p99 = (r.get("compute_ms") or {}).get("p99_ms")
+        if share >= LOOP_MISSED_MAX or (p99 is not None and p99 > limit_ms):
+            text = f"drone {r['drone']} missed {100 * share:.1f} % of its ticks"
+            late.append(text if p99 is None else f"{text}, compute p99 {p99:.1f} ms")
+    held = not late
+    if held:
+        verdict = (
+            f"the loops held {rate_hz:g} Hz: every drone missed under {100 * LOOP_MISSED_MAX:g} % of its ticks "
+            f"and its tick compute p99 stayed under {limit_ms:.1f} ms"
+        )
+    else:
+        verdict = (
+            f"this machine did not hold the loops' {rate_hz:g} Hz ({'; '.join(late)}; limits: under "
+            f"{100 * LOOP_MISSED_MAX:g} % missed, compute p99 under {limit_ms:.1f} ms): fewer drones, more CPUs or "
+            "a real-time priority for the loops (--realtime-priority) would let them keep it"
+        )
+    return {"held": held, "verdict": verdict, "rate_hz": rate_hz, "compute_p99_limit_ms": limit_ms}
+
+
 def build_report(
-    out: Path, plan: DemoPlan, events: dict[str, float], outcome: str, timed_out: bool, wall_s: float
+    out: Path,
+    plan: DemoPlan,
+    events: dict[str, float],
+    outcome: str,
+    timed_out: bool,
+    wall_s: float,
+    usage: dict[str, dict] | None = None,
 ) -> dict[str, Any]:
-    """report.md and the report's data (returned; the caller writes report.json)."""
+    """report.md and the report's data (returned; the caller writes report.json). `usage`: CPU share and
+    threads over the mission of the processes the ground station runs besides the drones (by name)."""
     n = plan.drones
     summaries: dict[int, Any] = {i: _read_json(out / f"drone_{i}.summary.json") for i in range(n)}
     logs = {i: _drone_log(out / f"drone_{i}.jsonl") for i in range(n)}
@@ -168,6 +252,9 @@ def build_report(
                 "missed_ticks": stats.get("missed_ticks"),
                 "lateness_ms": stats.get("lateness"),
                 "compute_ms": stats.get("compute"),
+                "cpu_ms": stats.get("cpu"),
+                "scheduling": s.get("scheduling"),
+                "process": s.get("process") or {},
                 "safety_states": dict(states),
                 "error": s.get("error", "no summary written"),
             }
@@ -217,6 +304,8 @@ def build_report(
         "collisions": collisions,
         "min_inter_drone_m": (sitl or {}).get("min_inter_drone_m"),
         "per_drone": rows,
+        "processes": _processes(rows, usage or {}),
+        "loops": loop_verdict(plan.configs[0].loop.rate_hz if plan.configs else 0.0, rows),
     }
     (out / "report.md").write_text(_markdown(report, plan, timeline))
     return report
@@ -269,6 +358,14 @@ def _markdown(report: dict[str, Any], plan: DemoPlan, timeline: bool) -> str:
             f"{_percentile_text(r['lateness_ms'])} | {_percentile_text(r['compute_ms'])} | "
             f"{r['ticks']} ({r['missed_ticks']}) | {states} | {r['stop_reason']} |"
         )
+    lines += [
+        "",
+        "## Loop timing and CPU",
+        "",
+        f"{report['loops']['verdict'][0].upper()}{report['loops']['verdict'][1:]}.",
+        "",
+    ]
+    lines += _process_table(report)
     lines += ["", "![trajectories (SITL ground truth)](sitl/trajectories.png)", ""]
     if timeline:
         lines += ["![x along the mission, from the drones' own estimates](timeline.png)", ""]
@@ -284,4 +381,4 @@ def _markdown(report: dict[str, Any], plan: DemoPlan, timeline: bool) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["SUCCESS_RULE", "build_report"]
+__all__ = ["LOOP_COMPUTE_P99_PERIODS", "LOOP_MISSED_MAX", "SUCCESS_RULE", "build_report", "loop_verdict"]

@@ -5,7 +5,7 @@ a real flight is checked by tests/integration/test_demo.py.)"""
 from __future__ import annotations
 
 from flightstack.ground.demo import DemoPlan
-from flightstack.ground.report import SUCCESS_RULE, build_report
+from flightstack.ground.report import SUCCESS_RULE, build_report, loop_verdict
 
 
 def empty_plan(tmp_path, drones: int = 3) -> DemoPlan:
@@ -42,3 +42,18 @@ def test_a_run_that_wrote_nothing_fails_with_every_reason_named(tmp_path):
     assert "**FAILED**: wall-clock limit reached;" in markdown and f"Success means: {SUCCESS_RULE}." in markdown
     assert "| 2 | follower |" in markdown
     assert "timeline.png" not in markdown and not (tmp_path / "timeline.png").exists()  # no tick to draw
+
+
+def test_the_loops_held_their_rate_only_when_every_drone_kept_its_ticks_and_its_compute_p99():
+    def row(drone: int, ticks: int, missed: int, p99_ms: float | None) -> dict:
+        return {"drone": drone, "ticks": ticks, "missed_ticks": missed, "compute_ms": {"p99_ms": p99_ms}}
+
+    held = loop_verdict(48.0, [row(0, 1000, 9, 4.9), row(1, 2000, 0, None)])  # 0.9 % missed, 4.9 ms < 5.2 ms
+    assert held["held"] and "held 48 Hz" in held["verdict"]
+    assert held["compute_p99_limit_ms"] == 1e3 / 48.0 / 4
+    missed = loop_verdict(48.0, [row(0, 990, 10, 2.0), row(1, 1000, 0, 2.0)])  # 1.0 % missed
+    assert not missed["held"] and "drone 0 missed 1.0 % of its ticks" in missed["verdict"]
+    assert "drone 1" not in missed["verdict"]
+    slow = loop_verdict(48.0, [row(3, 1000, 0, 5.3)])
+    assert not slow["held"] and "drone 3 missed 0.0 % of its ticks, compute p99 5.3 ms" in slow["verdict"]
+    assert loop_verdict(48.0, [])["held"]  # nothing flew: the failures say so, not the timing
