@@ -4,8 +4,8 @@ One tick, in this order: read the vehicle's telemetry; own-state estimator (pred
 fuse the pose fix and the downward range); neighbour tracks from the peer link's newest messages; the
 leader's pilot (`WaypointGuidance`) when this drone leads, else the observation (this drone's own row of the
 swarm as it knows it, `build_own_observation`, in the spec the policy was trained on) and the policy;
-validation of the policy's output; the safety monitor; the setpoint to the vehicle link; this drone's own
-`PeerState` to the swarm; one record to the flight log.
+validation of the policy's output and the wall shield on its velocity (`shield.py`); the safety monitor; the
+setpoint to the vehicle link; this drone's own `PeerState` to the swarm; one record to the flight log.
 
 Leadership is decided on each drone from its own peer view with flightstack's rule (`leadership.py`): the
 current leader is kept while it is heard; after `leader_timeout_s` of silence (its messages stop or its
@@ -69,6 +69,7 @@ from .leadership import NO_LEADER, LeaderMonitor, elect_leader
 from .observation import ObservationInputs, ObservationSpec, build_own_observation
 from .peer import PeerLink, PeerMessageError, PeerState
 from .safety import Command, SafetyDecision, SafetyMonitor, SafetyState
+from .shield import shield_velocity
 from .vehicle import HOVER, LAND, Clock, Setpoint, VehicleError, VehicleLink, WallClock
 
 HEALTH_OF_STATE = {
@@ -528,12 +529,13 @@ class DroneLoop:
             policy_ok = action is not None and self._action_ok(action)
             if policy_ok and action is not None:
                 velocity_sp = action_to_velocity(cfg.action_spec, action[0], yaw)
+                velocity_sp = shield_velocity(velocity_sp[None], rays[None], self._ray_directions(yaw)[None])[0]
                 candidate = Setpoint.velocity(velocity_sp, altitude_m=cfg.altitude_hold_m)
         elif finite:  # the leader flies its waypoints
             assert self._guidance is not None  # a drone leads only on a mission
             neighbours = np.where(present[:, None], positions, np.nan)
             neighbours = np.delete(neighbours, self.drone_id, axis=0)
-            dirs = np.stack([np.cos(self._ray_angles + yaw), np.sin(self._ray_angles + yaw), 0 * self._ray_angles], 1)
+            dirs = self._ray_directions(yaw)
             command, altitude = self._guidance.command(position[None], neighbours[None], rays[None], dirs[None])
             candidate = Setpoint.velocity(command[0], altitude_m=float(altitude[0]))
         decided = time.perf_counter()
@@ -721,6 +723,11 @@ class DroneLoop:
         leader = self.leader_id
         if self._guidance is not None and leader >= 0 and present[leader]:
             self._guidance.advance(positions[leader][None])
+
+    def _ray_directions(self, yaw: float) -> np.ndarray:
+        """(R, 3) the world directions of the horizontal rays at this heading."""
+        angles = self._ray_angles + yaw
+        return np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1)
 
     def _rays(self, telemetry) -> np.ndarray:
         rays = self.config.obs_spec.rays

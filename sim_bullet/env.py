@@ -25,6 +25,7 @@ from flightstack.guidance import GuidanceConfig, WaypointGuidance, route_progres
 from flightstack.leadership import LeaderMonitor, elect_leader
 from flightstack.observation import ObservationInputs, build_observations
 from flightstack.scenario import Scenario
+from flightstack.shield import shield_velocity
 from flightstack.swarm import SwarmMembership
 
 from .metrics import EpisodeTracker
@@ -51,9 +52,17 @@ class SwarmEnvCore:
     render_mode = None  # no interactive rendering: flights are rendered from records (render.py)
 
     def __init__(
-        self, scenario: Scenario | str | Path, seed: int | None = None, auto_reset: bool = True, **overrides
+        self,
+        scenario: Scenario | str | Path,
+        seed: int | None = None,
+        auto_reset: bool = True,
+        wall_shield: bool = True,
+        **overrides,
     ) -> None:
+        """wall_shield: the followers' velocities pass the wall shield (`flightstack.shield`), as on the
+        vehicle; False only to fly a drone into a wall on purpose (tests, ablations)."""
         self.sim = SwarmSim(scenario, seed=seed, **overrides)
+        self.wall_shield = wall_shield
         sc = self.scenario = self.sim.scenario
         self.groups, self.n = self.sim.areas, self.sim.drones_per_area
         self.count = self.sim.count
@@ -143,6 +152,8 @@ class SwarmEnvCore:
         frame = sim.sensors_frame
         alive_before = sim.active.copy()
         velocity = action_to_velocity(self.action_spec, np.nan_to_num(actions), frame.pose.yaw_rad)
+        if self.wall_shield:  # as the onboard loop does
+            velocity = shield_velocity(velocity, frame.rays_m, frame.ray_dirs_world)
         # Planar actions fly at the spawn altitude (altitude hold); 3-D actions command the climb rate.
         hold = sc.swarm.spawn.altitude_m if self.action_spec.dims == 2 else np.nan
         altitude = np.full(self.count, hold)

@@ -34,6 +34,7 @@ from flightstack.loop import (
 )
 from flightstack.peer import PeerState, awaited_peers
 from flightstack.safety import Geofence, SafetyConfig, SafetyMonitor
+from flightstack.shield import GAIN_PER_S, STOP_M
 from flightstack.vehicle import (
     HOVER,
     LAND,
@@ -70,6 +71,7 @@ class ManualClock:
 
 class FakeVehicle:
     def __init__(self, clock: ManualClock, position=(0.0, 0.0, ALTITUDE_M)) -> None:
+        self.rays_m = np.full(RAYS, 2.0)  # the horizontal rays, counter-clockwise from the heading
         self.drone_id = 0
         self.clock = clock
         self.position = np.array(position, dtype=float)
@@ -99,7 +101,7 @@ class FakeVehicle:
             position_stamp_s=stamp if self.has_fix else -np.inf,
             accel_world_m_s2=np.zeros(3),
             range_down_m=float(self.position[2]),
-            rays_m=np.full(RAYS, 2.0),
+            rays_m=self.rays_m.copy(),
             armed=self.armed,
             in_air=self.armed,
         )
@@ -312,6 +314,17 @@ MISSION = MissionConfig(
     guidance=GuidanceConfig(speed_m_s=0.3, accept_radius_m=0.3),
     leader_timeout_s=0.5,
 )
+
+
+def test_the_policys_velocity_towards_a_close_wall_is_held_by_the_wall_shield():
+    loop, clock, vehicle, _ = make_loop(action=(1.0, 0.0))  # the policy asks for full speed ahead (east)
+    vehicle.rays_m[0] = 0.2  # a wall 0.2 m ahead
+    asyncio.run(fly_ticks(loop, clock, 3, NEIGHBOURS))
+    assert vehicle.sent[-1].velocity_m_s[0] == pytest.approx(GAIN_PER_S * (0.2 - STOP_M))
+    vehicle.rays_m[0] = 2.0  # nothing close: the policy's velocity as it is
+    asyncio.run(fly_ticks(loop, clock, 1, NEIGHBOURS))
+    expected = action_to_velocity(loop.config.action_spec, np.array([1.0, 0.0]), 0.0)
+    np.testing.assert_allclose(vehicle.sent[-1].velocity_m_s, expected)
 
 
 def test_the_leader_flies_its_waypoints_instead_of_the_policy():

@@ -88,7 +88,7 @@ def test_make_env_observations_lie_in_the_declared_spaces() -> None:
 
 
 def test_a_crashed_agent_is_terminated_once_and_never_comes_back(tmp_path: Path) -> None:
-    env = sim_bullet.make_env(str(small_arena(tmp_path)), seed=0)
+    env = sim_bullet.make_env(str(small_arena(tmp_path)), seed=0, wall_shield=False)  # drone 0 flies into the wall
     env.reset(seed=0)
     crashed_at = None
     for step in range(150):
@@ -129,7 +129,7 @@ def test_reset_without_a_seed_starts_a_new_episode() -> None:
 
 # -- core: crashes, observations, actions, rewards ----------------------------------------------------------
 def test_a_crashed_drone_gets_zero_observation_and_zero_reward_until_reset(tmp_path: Path) -> None:
-    core = SwarmEnvCore(str(small_arena(tmp_path)), seed=0, auto_reset=False)
+    core = SwarmEnvCore(str(small_arena(tmp_path)), seed=0, auto_reset=False, wall_shield=False)
     crashed_at = None
     for step in range(150):
         obs, reward, terminated, truncated, info = core.step(
@@ -370,8 +370,9 @@ def test_the_new_leader_flies_the_remaining_waypoints() -> None:
 # -- episodes across areas, determinism ---------------------------------------------------------------------
 def test_auto_reset_restarts_only_the_area_that_ended(tmp_path: Path) -> None:
     path = str(small_arena(tmp_path, episode_s=4.0))
-    driven = SwarmEnvCore(path, seed=0, areas=2, auto_reset=True)
-    hovering = SwarmEnvCore(path, seed=0, areas=2, auto_reset=True)
+    # Area 0's drones fly east into the arena's wall: no wall shield, which would stop them short of it.
+    driven = SwarmEnvCore(path, seed=0, areas=2, auto_reset=True, wall_shield=False)
+    hovering = SwarmEnvCore(path, seed=0, areas=2, auto_reset=True, wall_shield=False)
     restarted = None
     for step in range(1, 150):
         _, _, _, _, info = driven.step(east_actions(driven, [0, 1, 2]) if restarted is None else np.zeros((6, 2)))
@@ -388,6 +389,19 @@ def test_auto_reset_restarts_only_the_area_that_ended(tmp_path: Path) -> None:
     assert driven.tick[0] == 149 - restarted and driven.tick[1] == 149
     driven.close()
     hovering.close()
+
+
+def test_the_wall_shield_stops_a_drone_flown_at_a_wall_short_of_it(tmp_path: Path) -> None:
+    # Each drone flown east at full speed on its own, as above but with the shield the vehicle has: it stops
+    # in front of the arena's wall instead of crashing into it.
+    for drone in range(3):
+        core = SwarmEnvCore(str(small_arena(tmp_path, episode_s=4.0)), seed=0, auto_reset=False)
+        for _ in range(3 * 48):
+            _, _, _, _, info = core.step(east_actions(core, [drone]))
+            assert not info.crashed.any()
+        gap = core.geofence[0, 1] - core.sim.state.pos[drone, 0]
+        assert 0.065 < gap < 0.3  # got there (the drone's radius is 0.065 m), and stopped in front of it
+        core.close()
 
 
 def _rollout(seed: int, steps: int = 50) -> tuple[np.ndarray, np.ndarray]:
