@@ -180,8 +180,13 @@ def loop_verdict(rate_hz: float, rows: list[dict[str, Any]]) -> dict[str, Any]:
     else:
         verdict = (
             f"this machine did not hold the loops' {rate_hz:g} Hz ({'; '.join(late)}; limits: under "
-            f"{100 * LOOP_MISSED_MAX:g} % missed, compute p99 under {limit_ms:.1f} ms): fewer drones, more CPUs or "
-            "a real-time priority for the loops (--realtime-priority) would let them keep it"
+            f"{100 * LOOP_MISSED_MAX:g} % missed, compute p99 under {limit_ms:.1f} ms): "
+            + (
+                "fewer drones or more CPUs would let them keep it"
+                if all(str(r.get("scheduling") or "").startswith("SCHED_FIFO") for r in rows)
+                else "a real-time priority for the loops (--realtime-priority), fewer drones or more CPUs would "
+                "let them keep it"
+            )
         )
     return {"held": held, "verdict": verdict, "rate_hz": rate_hz, "compute_p99_limit_ms": limit_ms}
 

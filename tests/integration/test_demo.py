@@ -94,6 +94,31 @@ def test_short_demo_flies_the_mission_with_a_takeover(tmp_path):
     assert_nothing_left(out)
 
 
+SECOND_SEED = "3"
+
+
+def test_short_demo_succeeds_on_a_second_seed_at_normal_priority(tmp_path):
+    # Another draw of the spawn points and the failure time, the loops at normal priority: the mission must not
+    # hang on one lucky seed, and the report states every process's CPU share and threads either way.
+    out = tmp_path / "demo"
+    command = [*demo_command(out), "--seed", SECOND_SEED, "--normal-priority"]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=SHORT_LIMIT_S + 60)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert "loops at normal priority (asked for)" in result.stdout
+    report = json.loads((out / "report.json").read_text())
+    assert report["success"] and report["seed"] == int(SECOND_SEED)
+    assert report["waypoints_reached"] == report["waypoints_total"] and report["collisions"]["drone"] == 0
+    processes = {row["process"]: row for row in report["processes"]["rows"]}
+    assert set(processes) == {"drone 0", "drone 1", "drone 2", "sitl", "ground station"}
+    for name in ("drone 1", "drone 2", "sitl"):
+        assert 0.0 < processes[name]["cpu_share"] < 2.0 and processes[name]["threads"] >= 1, processes[name]
+    assert processes["drone 1"]["scheduling"] == "normal" and processes["drone 1"]["threads"] > 2  # Zenoh, MAVSDK
+    assert isinstance(report["loops"]["held"], bool) and "48 Hz" in report["loops"]["verdict"]
+    markdown = (out / "report.md").read_text()
+    assert "## Loop timing and CPU" in markdown and "| sitl | normal |" in markdown
+    assert_nothing_left(out)
+
+
 def test_each_drone_config_reads_back_exactly(tmp_path):
     plan = make_plan(DemoOptions(out=tmp_path, short=True, realtime_priority=30))
     assert plan.drones == 3 and plan.fail_at_s is not None and 18.0 <= plan.fail_at_s <= 18.5

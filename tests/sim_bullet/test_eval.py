@@ -169,3 +169,27 @@ def test_the_imitation_teacher_flies_by_name_and_differs_from_the_baseline() -> 
         obs, *_ = core.step(baseline(obs))
     core.close()
     assert not np.allclose(teacher(obs), baseline(obs))
+
+
+# -- the main job's mission: a floor that catches a regression of the policy, the takeover or the shield -----
+DEMO_FLOOR_EPISODES = 8
+"""One batch of 8 demo episodes from the evaluation seed (`sim-bullet eval --scenario demo --episodes 100`
+flies all 100 to the end with swarm-v3, without a collision)."""
+
+
+@pytest.mark.slow
+def test_the_shipped_policy_flies_the_demo_mission_to_its_end_without_a_collision() -> None:
+    from flightstack.policy_runtime import SHIPPED_POLICY
+    from sim_bullet.eval import policy_factory
+
+    episodes = run_episodes(
+        load_scenario("demo"), policy_factory(str(SHIPPED_POLICY)), DEMO_FLOOR_EPISODES, progress=io.StringIO()
+    )
+    completed = sum(bool(e["mission_completed"]) for e in episodes)
+    # Each episode's leader fails after the alley and a follower takes over; before the takeover rule chose
+    # the head of the column, 3 of these 8 ran out of time with followers queued in the alley.
+    assert completed >= DEMO_FLOOR_EPISODES - 1, [e["waypoints_reached"] for e in episodes]
+    assert sum(e["intra_swarm_collisions"] for e in episodes) == 0
+    assert sum(e["collisions"]["obstacle"] for e in episodes) == 0
+    assert all(e["leader_takeover_s"] is not None for e in episodes)
+    assert np.mean([e["alley_passage_fraction"] for e in episodes]) >= 0.9

@@ -20,6 +20,8 @@ pytestmark = pytest.mark.slow  # each run imports the simulator (and torch) in a
         ("experiments.py", ["encoders", "--epochs", "0"], "--epochs"),
         ("experiments.py", ["encoders", "--decisions", "-5"], "--decisions"),
         ("experiments.py", ["rebound", "--minutes", "0"], "--minutes"),
+        ("robustness.py", ["--seeds", "0"], "--seeds"),
+        ("robustness.py", ["--episodes", "-3"], "--episodes"),
     ],
 )
 def test_a_bad_number_exits_2_naming_the_argument(tool: str, argv: list[str], argument: str) -> None:

@@ -56,4 +56,7 @@ def test_the_loops_held_their_rate_only_when_every_drone_kept_its_ticks_and_its_
     assert "drone 1" not in missed["verdict"]
     slow = loop_verdict(48.0, [row(3, 1000, 0, 5.3)])
     assert not slow["held"] and "drone 3 missed 0.0 % of its ticks, compute p99 5.3 ms" in slow["verdict"]
+    assert "--realtime-priority" in slow["verdict"]  # it ran at normal priority: the first thing to try
+    realtime = loop_verdict(48.0, [row(3, 1000, 0, 5.3) | {"scheduling": "SCHED_FIFO 50"}])
+    assert "--realtime-priority" not in realtime["verdict"] and "more CPUs" in realtime["verdict"]
     assert loop_verdict(48.0, [])["held"]  # nothing flew: the failures say so, not the timing
