@@ -487,19 +487,25 @@ def test_aligned_ticks_wait_for_a_late_neighbour_up_to_the_offset_and_not_for_a_
         deadline += 1.0
 
 
+def record_deadlines(loop: DroneLoop) -> list[float]:
+    """The deadline of every tick the loop runs from now on, in order (the tick itself runs unchanged)."""
+    seen: list[float] = []
+    tick = loop.tick
+
+    async def record(deadline_s: float, lateness_s: float = 0.0) -> None:
+        seen.append(deadline_s)
+        await tick(deadline_s, lateness_s)
+
+    loop.tick = record
+    return seen
+
+
 def test_aligned_ticks_of_separate_loops_agree_without_a_message():
     deadlines = []
     for start in (0.0137, 0.0312):
         loop, clock, _, _ = make_loop(replace(make_config(), tick_grid=True))
         clock.t_s = start
-        seen: list[float] = []
-        tick = loop.tick
-
-        async def record(deadline_s: float, lateness_s: float = 0.0, tick=tick, seen=seen) -> None:
-            seen.append(deadline_s)
-            await tick(deadline_s, lateness_s)
-
-        loop.tick = record
+        seen = record_deadlines(loop)
         asyncio.run(loop.run(start_s=start, duration_s=5 * PERIOD_S))
         deadlines.append(seen)
     assert deadlines[0][1:] == deadlines[1][: len(deadlines[0]) - 1]  # the same floats, one tick apart
@@ -521,14 +527,7 @@ def test_a_tick_phase_shifts_every_deadline_and_the_ticks_record_their_cpu_time(
         loop, _, _, peers = make_loop(replace(make_config(), tick_phase_s=shift))
         for i, position in NEIGHBOURS.items():
             peers.hear(i, position)
-        seen: list[float] = []
-        tick = loop.tick
-
-        async def record(deadline_s: float, lateness_s: float = 0.0, tick=tick, seen=seen) -> None:
-            seen.append(deadline_s)
-            await tick(deadline_s, lateness_s)
-
-        loop.tick = record
+        seen = record_deadlines(loop)
         stats = asyncio.run(loop.run(start_s=0.0, duration_s=5 * PERIOD_S))
         deadlines[shift] = seen
         assert len(stats.cpu_s) == stats.ticks and all(0 < c for c in stats.cpu_s)
