@@ -40,15 +40,10 @@ import numpy as np
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError, ActionResult
 from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync, MavlinkDirectError, MavlinkMessage
-from mavsdk.asyncio.plugins.offboard import (
-    Offboard,
-    OffboardError,
-    OffboardResult,
-    PositionNedYaw,
-    VelocityNedYaw,
-)
+from mavsdk.asyncio.plugins.offboard import OffboardError, OffboardResult, PositionNedYaw, VelocityNedYaw
 from mavsdk.asyncio.plugins.telemetry import FlightMode, Health, LandedState, TelemetryAsync, TelemetryError
 from mavsdk.plugins.mavlink_direct import MavlinkDirect
+from mavsdk.plugins.offboard import Offboard
 from mavsdk.plugins.telemetry import Telemetry as TelemetryPlugin
 
 from . import frames

@@ -107,7 +107,8 @@ class DemoOptions:
     limit_s: float = DEFAULT_LIMIT_S
     """Wall-clock limit of the whole run."""
     realtime_priority: int | None = None
-    """SCHED_FIFO priority of every onboard process's control loop (`OnboardConfig.realtime_priority`)."""
+    """SCHED_FIFO priority of every onboard process's control loop (`OnboardConfig.realtime_priority`); the
+    `flightstack demo` command asks for 50 unless told `--normal-priority`."""
 
 
 # -- the plan: every drone's config, from the scenario -------------------------------------------------------
@@ -250,7 +251,6 @@ class Demo:
         self.plan: DemoPlan | None = None
         self.events: dict[str, float] = {}
         self.timed_out = False
-        self.scheduling_note = ""
         self.usage: dict[str, dict] = {}
         """CPU share and threads over the mission of the processes this one runs on this computer."""
 
@@ -313,11 +313,9 @@ class Demo:
         cpus = os.cpu_count() or 1
         priority = self.options.realtime_priority
         refusal = "asked for" if priority is None else realtime_refusal(priority)
-        self.scheduling_note = (
-            f"loops at SCHED_FIFO {priority}" if refusal is None else f"loops at normal priority ({refusal})"
-        )
+        scheduling = f"SCHED_FIFO {priority}" if refusal is None else f"normal priority ({refusal})"
         self.say(f"[{self.elapsed():6.1f} s] setup    {plan.drones} loops at {plan.configs[0].loop.rate_hz:g} Hz "
-                 f"on {cpus} CPUs, {self.scheduling_note}")  # fmt: skip
+                 f"on {cpus} CPUs, loops at {scheduling}")  # fmt: skip
         if refusal is not None and plan.drones + 1 > cpus:
             self.say(
                 f"flightstack demo: warning: {plan.drones} control loops and the SITL share {cpus} CPUs at "
