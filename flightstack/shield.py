@@ -13,7 +13,9 @@ demo's alley (0.25 m to either wall) may drift sideways at up to 0.13 m/s before
 off, so the policy flies as it was trained wherever a collision is not close. The drone's radius is
 0.065 m.
 
-The leader's waypoint guidance has its own wall push and is not shielded.
+The rays see whatever is there, neighbouring drones included (as a real range sensor does), so the shield
+also slows a drone closing in fast on a neighbour; the swarm closes up a little more slowly for it. The
+leader's waypoint guidance has its own wall push and is not shielded.
 """
 
 from __future__ import annotations
