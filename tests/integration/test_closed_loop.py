@@ -64,8 +64,9 @@ def test_six_loops_over_zenoh_reach_the_environments_metrics(scenario, tmp_path)
         assert logs[0].records[-1] == {"event": "stop", "t_s": pytest.approx(loop["leader_failed_s"], abs=0.1),
                                        "reason": "vehicle down: disarmed"}  # fmt: skip
         successors = {[r for r in log.records if r.get("event") == "leader"][-1]["leader"] for log in logs[1:]}
-        assert successors == {1}  # every follower reached the same answer
-        assert [r["role"] for r in logs[1].ticks()][-1] == "leader"
+        assert len(successors) == 1  # every follower reached the same answer (the drone furthest along)
+        (successor,) = successors
+        assert successor != 0 and [r["role"] for r in logs[successor].ticks()][-1] == "leader"
     else:
         assert len(logs[0].ticks()) == round(overrides["episode_s"] / TICK_S)
 

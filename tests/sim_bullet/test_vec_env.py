@@ -96,7 +96,8 @@ def test_a_time_limit_ends_every_slot_with_episode_info_and_terminal_observation
 
 @pytest.mark.slow
 def test_a_crashed_slot_is_done_once_then_waits_with_zeros_until_its_area_restarts(tmp_path: Path) -> None:
-    env = SwarmVecEnv(small_arena(tmp_path, episode_s=2.0), seed=0)  # 96 ticks
+    # 96 ticks; drone 0 is flown into the arena's wall, so no wall shield (it would stop the drone short of it)
+    env = SwarmVecEnv(small_arena(tmp_path, episode_s=2.0), seed=0, wall_shield=False)
     env.reset()
     returns, crashed_at = 0.0, None
     for step in range(1, 97):
