@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
 import logging
 import math
@@ -39,9 +40,9 @@ from typing import Any
 import numpy as np
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError, ActionResult
-from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync, MavlinkDirectError, MavlinkMessage
+from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectError, MavlinkMessage
 from mavsdk.asyncio.plugins.offboard import OffboardError, OffboardResult, PositionNedYaw, VelocityNedYaw
-from mavsdk.asyncio.plugins.telemetry import FlightMode, Health, LandedState, TelemetryAsync, TelemetryError
+from mavsdk.asyncio.plugins.telemetry import FlightMode, Health, LandedState, TelemetryError
 from mavsdk.plugins.mavlink_direct import MavlinkDirect
 from mavsdk.plugins.offboard import Offboard
 from mavsdk.plugins.telemetry import Telemetry as TelemetryPlugin
@@ -147,11 +148,10 @@ class MavsdkLink:
         self.gravity_m_s2 = gravity_m_s2
         self.system_id: int | None = None
         self._sdk: Mavsdk | None = None
-        self._telemetry: TelemetryAsync | None = None
+        self._telemetry: TelemetryPlugin | None = None
         self._action: ActionAsync | None = None
         self._offboard: Offboard | None = None
-        self._direct: MavlinkDirectAsync | None = None
-        self._streams: list[Any] = []  # the synchronous plugins whose callbacks store the telemetry
+        self._direct: MavlinkDirect | None = None
         self._connected = False
         self._closed = False
         # offboard state
@@ -200,7 +200,6 @@ class MavsdkLink:
             if system is None:
                 raise VehicleTimeout(f"{self.name}: no autopilot heartbeat within {timeout_s:g} s")
             self.system_id = await system.get_system_id()
-            self._telemetry = TelemetryAsync(system)
             self._action = ActionAsync(system)
             # Offboard through MAVSDK's synchronous plugin: setting a setpoint only stores it and queues one
             # message (nothing is awaited), so `send` calls it directly, where the asynchronous wrapper would
@@ -209,8 +208,9 @@ class MavsdkLink:
             # One plugin instance for both: MAVSDK refuses to start offboard on an instance that has no
             # setpoint of its own. `_system` is the binding's synchronous system (its version is pinned).
             self._offboard = Offboard(system._system)
-            self._direct = MavlinkDirectAsync(system)
-            self._start_telemetry(system)
+            self._telemetry = TelemetryPlugin(system._system)
+            self._direct = MavlinkDirect(system._system)
+            self._start_telemetry()
             await self._set_rates(deadline)
             await self._wait(lambda: not self._missing(), deadline, lambda: "not ready: " + ", ".join(self._missing()))
         except BaseException:
@@ -218,15 +218,14 @@ class MavsdkLink:
             raise
         self._connected = True
 
-    def _start_telemetry(self, system) -> None:
+    def _start_telemetry(self) -> None:
         """Subscribe every stream through MAVSDK's synchronous plugins: their callbacks run on MAVSDK's own
         thread and only hand the message to the event loop, where its handler stores it. The work done
         under the GIL on that thread stays as short as it can be, so it seldom holds up the control loop's
         tick, and the handler needs no queue and no task switch per message (the asynchronous binding
         queues every message for an async generator: several task switches each, at hundreds a second)."""
-        telemetry = TelemetryPlugin(system._system)
-        direct = MavlinkDirect(system._system)
-        self._streams = [telemetry, direct]
+        telemetry, direct = self._telemetry, self._direct
+        assert telemetry is not None and direct is not None  # set by connect
         for name, subscribe, handle in (
             ("position_velocity_ned", telemetry.subscribe_position_velocity_ned, self._on_position_velocity),
             ("attitude_quaternion", telemetry.subscribe_attitude_quaternion, self._on_attitude),
@@ -272,7 +271,7 @@ class MavsdkLink:
         ):
             try:
                 timeout_s = max(min(self.command_timeout_s, self._left(deadline)), POLL_S)
-                await asyncio.wait_for(setter(self.telemetry_rate_hz), timeout_s)
+                await asyncio.wait_for(_in_thread(functools.partial(setter, self.telemetry_rate_hz)), timeout_s)
             except (TelemetryError, TimeoutError) as exc:
                 _log.warning("%s: %s rate not set (%s), the default rate applies", self.name, name, exc)
         # The range sensors have no telemetry setter: at a vehicle's default rates (PX4: 10 Hz) the rays a
@@ -290,8 +289,9 @@ class MavsdkLink:
                   "confirmation": 0, "param1": message_id, "param2": 1e6 / rate_hz, "param3": 0, "param4": 0,
                   "param5": 0, "param6": 0, "param7": 0}  # fmt: skip
         command = MavlinkMessage("COMMAND_LONG", 0, 0, self.system_id, 1, json.dumps(fields))
-        assert self._direct is not None  # set by connect before it asks for the rates
-        await self._direct.send_command(command)
+        direct = self._direct
+        assert direct is not None  # set by connect before it asks for the rates
+        await _in_thread(functools.partial(direct.send_command, command))
 
     # -- telemetry handlers (called on the event loop, never block) ----------------------------------------
     def _touch(self) -> float:
@@ -509,9 +509,10 @@ class MavsdkLink:
         await self._release()
 
     async def _release(self) -> None:
-        streams, self._streams = self._streams, []
         loop = asyncio.get_running_loop()
-        for plugin in streams:  # unsubscribes; waits for a callback that is running
+        for plugin in (self._telemetry, self._direct):  # unsubscribes; waits for a callback that is running
+            if plugin is None:
+                continue
             try:
                 await asyncio.wait_for(loop.run_in_executor(None, plugin.destroy), SHUTDOWN_TIMEOUT_S)
             except TimeoutError:
