@@ -2,7 +2,10 @@
 
 `SitlServer` owns a `SwarmSim` (one area, N drones resting on the floor at the scenario's spawn points,
 ground contact never a crash) and N `SitlVehicle`s. One loop does everything, so nothing is shared between
-threads: it reads every waiting datagram, steps the world, and sends the telemetry that is due.
+threads: it reads every waiting datagram, steps the world, and sends the telemetry that is due. Nothing one
+vehicle does can stop that loop: an exception in a vehicle's datagrams, streams or commander is caught and
+counted there (`SitlServer.vehicle_errors`), and a commander that fails or answers a velocity that is not
+finite holds its vehicle still for that tick.
 
 Clocks. Telemetry streams and heartbeats always run on the wall clock (MAVSDK drops a vehicle after 3 s of
 silence). The vehicles' own timers (offboard loss, land detection, auto-disarm, battery, time_boot_ms) run
@@ -37,7 +40,7 @@ from ..sim import FlightRecorder, SwarmSim, yaw_of
 from .battery import BatteryModel
 from .frames import GeoOrigin
 from .params import ParamStore, default_params
-from .px4_modes import Commander, VehicleState
+from .px4_modes import Commander, Guidance, VehicleState
 from .vehicle import Link, SitlVehicle
 
 
@@ -97,6 +100,7 @@ class SitlServer:
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
         self.vehicles: list[SitlVehicle] = []
+        self.vehicle_errors = [0] * config.vehicles  # exceptions caught in each vehicle's part of the loop
         try:
             for i in range(config.vehicles):
                 self.vehicles.append(self._make_vehicle(i))
@@ -150,7 +154,13 @@ class SitlServer:
         for i, vehicle in enumerate(self.vehicles):
             commander = vehicle.commander
             before = (commander.mode, commander.armed)
-            guidance = commander.update(now, self._vehicle_state(i))
+            try:
+                guidance = commander.update(now, self._vehicle_state(i))
+                if not (np.isfinite(guidance.velocity_m_s).all() and math.isfinite(guidance.yaw_rate_rad_s)):
+                    raise ValueError(f"commander answered {guidance}")
+            except Exception:  # one vehicle's fault never stops the world: it holds still this tick
+                self.vehicle_errors[i] += 1
+                guidance = Guidance(np.zeros(3), 0.0, bool(sim.motors_on[i]))
             if (commander.mode, commander.armed) != before:  # failsafe, takeoff done, auto-disarm
                 vehicle.announce_state()
             velocity[i] = guidance.velocity_m_s
@@ -224,8 +234,8 @@ class SitlServer:
             now = time.monotonic()
             if duration_s is not None and now - start >= duration_s:
                 break
-            for vehicle in self.vehicles:
-                vehicle.poll()
+            for i, vehicle in enumerate(self.vehicles):
+                self._guarded(i, vehicle.poll)
             if self.config.lockstep:
                 self._run_pending_ticks()
             else:
@@ -235,8 +245,8 @@ class SitlServer:
                     self.tick()
                     next_tick += self.tick_s
             now = time.monotonic()
-            for vehicle in self.vehicles:
-                vehicle.send_due(now)
+            for i, vehicle in enumerate(self.vehicles):
+                self._guarded(i, lambda v=vehicle, t=now: v.send_due(t))
             wait = 0.01 if self.config.lockstep else max(0.0, min(0.01, next_tick - time.monotonic()))
             readable, _, _ = select.select(sockets, [], [], wait)
             if self._wake_r in readable:
@@ -245,6 +255,13 @@ class SitlServer:
                         pass
                 except BlockingIOError:
                     pass
+
+    def _guarded(self, i: int, step) -> None:
+        """One vehicle's part of the loop; an exception there is counted, never raised into the loop."""
+        try:
+            step()
+        except Exception:
+            self.vehicle_errors[i] += 1
 
     def _run_pending_ticks(self) -> None:
         with self._lock:
@@ -351,6 +368,7 @@ class SitlServer:
                     "failsafe": v.commander.failsafe,
                     "setpoints_received": v.setpoints_received,
                     "commands": {str(k): n for k, n in sorted(v.commands_seen.items())},
+                    "errors": self.vehicle_errors[v.index],
                     "links": {
                         link.name: {"port": link.port, "remote": list(link.remote), **vars(link.stats)}
                         for link in v.links

@@ -1,11 +1,22 @@
 """One SITL vehicle's MAVLink 2 edge: its UDP links, message handlers and telemetry streams.
 
 A vehicle speaks as PX4's autopilot component (sysid i + 1, component 1) on two links, as PX4 SITL does:
-the offboard/API link sends to UDP 14540 + i and the GCS link to 14550 (both configurable); each link
-answers whoever last sent to it and keeps its own message intervals (SET_MESSAGE_INTERVAL applies to the
-link it came on). Every datagram is parsed on its own and every exception is caught and counted, so garbage
-never reaches the commander. Frames are converted with `frames` only; `Commander` (px4_modes) holds the
-flight logic. The vehicle reads the simulator through `VehicleView`, which the server fills each tick.
+the offboard/API link sends to UDP 14540 + i and the GCS link to 14550 (both configurable); each link keeps
+its own message intervals (SET_MESSAGE_INTERVAL applies to the link it came on).
+
+Link hygiene, for a network shared with strangers:
+- A link belongs to its peer, the address it sends to: datagrams from any other address are counted
+  (`LinkStats.foreign`) and ignored, so nobody can re-point a vehicle's telemetry at themselves or spoof
+  its client from another port.
+- Messages are handled only from the system ids allowed to command a vehicle (`COMMAND_SYSIDS`: MAVSDK's
+  and QGroundControl's ground-station ids); any other sender's, the vehicle's own id included, are counted
+  (`LinkStats.refused`) and ignored.
+- HEARTBEAT cannot be switched off or slowed below 1 Hz; every command's fields are checked and a value out
+  of range is answered DENIED or FAILED; positions and altitudes stay within `GEO_LIMIT_M` of the origin.
+- Every datagram is parsed on its own and every exception, in a handler or in a stream's encoder, is caught
+  and counted, so garbage never reaches the commander and never stops the server.
+Frames are converted with `frames` only; `Commander` (px4_modes) holds the flight logic. The vehicle reads
+the simulator through `VehicleView`, which the server fills each tick.
 """
 
 from __future__ import annotations
@@ -37,6 +48,10 @@ from .px4_modes import (
 
 UINT16_MAX = 65535
 AUTOPILOT_COMPONENT = mavlink2.MAV_COMP_ID_AUTOPILOT1
+# The senders a vehicle obeys: MAVSDK's ground-station system id (the onboard link's) and QGroundControl's.
+COMMAND_SYSIDS = frozenset({245, 255})
+GEO_LIMIT_M = 100_000.0  # a home, reposition or takeoff target further than this from the origin is refused
+HEARTBEAT_MAX_INTERVAL_S = 1.0  # the slowest heartbeat a link may ask for (it cannot switch it off)
 
 # Default stream rates (Hz) of every link; SET_MESSAGE_INTERVAL changes them per link.
 DEFAULT_RATES_HZ = {
@@ -121,19 +136,23 @@ class LinkStats:
     messages: int = 0
     dropped: int = 0  # datagrams or messages that failed to parse or to be handled
     sent: int = 0
+    foreign: int = 0  # datagrams from an address other than the link's peer: ignored
+    refused: int = 0  # messages from a system id not allowed to command the vehicle: ignored
+    send_errors: int = 0  # stream messages that could not be built or encoded: skipped
 
 
 class Link:
-    """One UDP link: a socket, the address it talks to, and its stream schedule."""
+    """One UDP link: a socket, its peer (the address it sends to and the only one it listens to), and its
+    stream schedule."""
 
     def __init__(self, name: str, sysid: int, bind: tuple[str, int], remote: tuple[str, int]) -> None:
         self.name = name
         self.sysid = sysid
+        self.remote = socket.getaddrinfo(remote[0], remote[1], socket.AF_INET, socket.SOCK_DGRAM)[0][4][:2]
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
         self.sock.bind(bind)
         self.port = self.sock.getsockname()[1]
-        self.remote = remote
         self.encoder = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=AUTOPILOT_COMPONENT)
         self.interval_s = {msg: (1.0 / hz if hz > 0 else 0.0) for msg, hz in DEFAULT_RATES_HZ.items()}
         self.next_due = dict.fromkeys(self.interval_s, 0.0)
@@ -141,7 +160,12 @@ class Link:
 
     def send(self, message) -> None:
         try:
-            self.sock.sendto(message.pack(self.encoder), self.remote)
+            data = message.pack(self.encoder)
+        except Exception:  # a field the message cannot carry (struct.error): never fatal
+            self.stats.send_errors += 1
+            return
+        try:
+            self.sock.sendto(data, self.remote)
             self.stats.sent += 1
         except OSError:  # nobody listening (ICMP port unreachable), buffer full: UDP drops, as PX4's does
             pass
@@ -214,8 +238,10 @@ class SitlVehicle:
         """Read and handle every datagram waiting on this vehicle's links."""
         for link in self.links:
             for data, sender in link.receive():
+                if sender != link.remote:
+                    link.stats.foreign += 1
+                    continue
                 link.stats.datagrams += 1
-                link.remote = sender
                 self._handle_datagram(link, data)
         self._flush_statustext()
 
@@ -234,6 +260,9 @@ class SitlVehicle:
                     link.stats.dropped += 1
                     continue
                 link.stats.messages += 1
+                if message.get_srcSystem() not in COMMAND_SYSIDS:
+                    link.stats.refused += 1
+                    continue
                 handler = self.handlers.get(kind)
                 if handler is not None:
                     handler(link, message)
@@ -287,6 +316,8 @@ class SitlVehicle:
             force = p[1] == FORCE_MAGIC
             return c.arm(force) if p[0] > 0.5 else c.disarm(force)
         if command == mavlink2.MAV_CMD_NAV_TAKEOFF:
+            if math.isfinite(p[6]) and not abs(p[6] - self.origin.altitude_m) <= GEO_LIMIT_M:
+                return DENIED, f"takeoff altitude {p[6]:g} m is out of range"
             return c.takeoff(p[6])
         if command == mavlink2.MAV_CMD_NAV_LAND:
             return c.land()
@@ -301,7 +332,9 @@ class SitlVehicle:
         if command == mavlink2.MAV_CMD_DO_REPOSITION:
             if not (math.isfinite(p[4]) and math.isfinite(p[5])):
                 return DENIED, "reposition needs latitude and longitude"
-            target = self.origin.to_enu(p[4], p[5], p[6] if math.isfinite(p[6]) else self.view.position_m[2])
+            target = self._geo_target("reposition", p[4], p[5], p[6], self.origin.altitude_m)
+            if isinstance(target, str):
+                return DENIED, target
             if not math.isfinite(p[6]):
                 target[2] = self.view.position_m[2]
             return c.hold(target)
@@ -313,7 +346,10 @@ class SitlVehicle:
             if p[0] > 0.5:
                 c.home_m = self.view.position_m.copy()
             elif math.isfinite(p[4]) and math.isfinite(p[5]):
-                c.home_m = self.origin.to_enu(p[4], p[5], p[6] if math.isfinite(p[6]) else self.origin.altitude_m)
+                home = self._geo_target("home", p[4], p[5], p[6], self.origin.altitude_m)
+                if isinstance(home, str):
+                    return DENIED, home
+                c.home_m = home
             else:
                 return DENIED, "DO_SET_HOME needs a position"
             return ACCEPTED, ""
@@ -344,9 +380,23 @@ class SitlVehicle:
             return ACCEPTED, ""
         return UNSUPPORTED, ""
 
+    def _geo_target(self, what: str, lat: float, lon: float, alt: float, default_alt: float) -> np.ndarray | str:
+        """World ENU of a global position, or why it is refused (off the globe, or beyond GEO_LIMIT_M)."""
+        if not (abs(lat) <= 90.0 and abs(lon) <= 180.0):
+            return f"{what}: lat/lon not on Earth ({lat:.4g}, {lon:.4g})"  # fits a STATUSTEXT
+        target = self.origin.to_enu(lat, lon, alt if math.isfinite(alt) else default_alt)
+        if not float(np.abs(target).max()) <= GEO_LIMIT_M:
+            distance_km = float(np.linalg.norm(target)) / 1000
+            return f"{what}: {distance_km:.0f} km from origin, limit {GEO_LIMIT_M / 1000:g}"
+        return target
+
     def _set_interval(self, link: Link, msg_id: int, interval_us: float) -> tuple[int, str]:
         if msg_id not in link.interval_s:
             return UNSUPPORTED, ""
+        if not math.isfinite(interval_us):
+            return DENIED, f"message interval {interval_us} us is not a number"
+        if msg_id == mavlink2.MAVLINK_MSG_ID_HEARTBEAT and not 0 <= interval_us <= HEARTBEAT_MAX_INTERVAL_S * 1e6:
+            return DENIED, "HEARTBEAT cannot be switched off or slowed below 1 Hz"
         if interval_us < 0:
             link.interval_s[msg_id] = 0.0
         elif interval_us == 0:
@@ -432,7 +482,12 @@ class SitlVehicle:
                     continue
                 due = link.next_due[msg_id] + interval
                 link.next_due[msg_id] = due if due > now_wall_s else now_wall_s + interval  # late: no burst
-                link.send(self.builders[msg_id](link))
+                try:
+                    message = self.builders[msg_id](link)
+                except Exception:  # a value the message cannot carry: skip this one, keep every stream going
+                    link.stats.send_errors += 1
+                    continue
+                link.send(message)
         self._flush_statustext()
 
     def _flush_statustext(self) -> None:
