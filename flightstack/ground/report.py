@@ -379,7 +379,8 @@ def _markdown(report: dict[str, Any], plan: DemoPlan, timeline: bool) -> str:
         "",
         "- `drone_<i>.json`: each drone's full onboard config; `drone_<i>.log`: its process output;",
         "  `drone_<i>.jsonl`: its flight log (every tick); `drone_<i>.summary.json`: its summary",
-        "- `sitl/`: the SITL's ground truth (flight.npz, metrics.json, trajectories.png, flight.gif); `sitl.log`",
+        "- `sitl/`: the SITL's ground truth (flight.jsonl as it flew, flight.npz, metrics.json, trajectories.png,",
+        "  flight.gif); `sitl.log`",
         "- `scenario.yaml`: the resolved scenario; `report.json`: this report's data",
         "",
     ]

@@ -16,6 +16,11 @@ on the simulated clock, as PX4's do in lockstep.
   wall clock. While the world waits, the vehicles keep talking, and no simulated time passes, so no
   offboard-loss failsafe fires while a paused driver thinks.
 
+Ground truth as it flies: with `SitlConfig.journal` every tick appends one line to a JSON Lines file (a
+header line, then the simulated time, each drone's position, velocity and alive flag, and the tick's
+collisions), written through to the operating system at once. A SITL killed with SIGKILL leaves a record
+up to its last tick; `read_journal` reads it, skipping a last line cut off mid-write.
+
 Frames: the local NED frame of every vehicle is the shared world frame (the arena's, as with motion capture
 or Lighthouse), not a per-vehicle EKF origin; GLOBAL_POSITION_INT places that frame at `GeoOrigin`.
 """
@@ -31,17 +36,21 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
 from flightstack.scenario import Scenario, load_scenario, with_overrides
 
 from ..sim import FlightRecorder, SwarmSim, yaw_of
+from ..world import KIND_NAMES, NONE
 from .battery import BatteryModel
 from .frames import GeoOrigin
 from .params import ParamStore, default_params
 from .px4_modes import Commander, Guidance, VehicleState
 from .vehicle import Link, SitlVehicle
+
+JOURNAL_SCHEMA = "sitl.flight.v1"
 
 
 @dataclass
@@ -62,6 +71,7 @@ class SitlConfig:
     seed: int | None = None
     scenario_overrides: dict = field(default_factory=dict)
     record: bool = False  # keep the ground-truth flight for `write_record` (plots, GIF, metrics)
+    journal: str | Path | None = None  # append the ground truth to this JSON Lines file every tick
 
 
 class SitlServer:
@@ -100,6 +110,7 @@ class SitlServer:
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
         self.vehicles: list[SitlVehicle] = []
+        self._journal: TextIO | None = None
         self.vehicle_errors = [0] * config.vehicles  # exceptions caught in each vehicle's part of the loop
         try:
             for i in range(config.vehicles):
@@ -111,6 +122,15 @@ class SitlServer:
         self.recorder = FlightRecorder(self.sim) if config.record else None
         if self.recorder is not None:
             self.recorder.sample()
+        if config.journal is not None:
+            try:
+                self._journal = open(config.journal, "w", buffering=1, encoding="utf-8")
+            except OSError:
+                self.close()
+                raise
+            header = {"schema": JOURNAL_SCHEMA, "drones": self.sim.count, "tick_s": self.tick_s}
+            self._journal.write(json.dumps(header) + "\n")
+            self._write_journal(None)
 
     # -- construction ------------------------------------------------------------------------------
     def _place_on_ground(self) -> None:
@@ -176,10 +196,27 @@ class SitlServer:
         result = sim.step(velocity, yaw_rate)
         if self.recorder is not None:
             self.recorder.sample(result)
+        if self._journal is not None:
+            self._write_journal(result)
         self.battery.step(self.tick_s, sim.dynamics.thrust_n, sim.motors_on & sim.active)
         self.sim_time_s += self.tick_s
         self.ticks += 1
         self._refresh_views()
+
+    def _write_journal(self, result) -> None:
+        """One line of ground truth (millimetres), as the tick that made it ends."""
+        assert self._journal is not None
+        s = self.sim.state
+        line = {
+            "t_s": round(self.sim.step_count * self.tick_s, 6),
+            "pos_m": np.round(s.pos, 4).tolist(),
+            "vel_m_s": np.round(s.vel, 4).tolist(),
+            "alive": self.sim.active.tolist(),
+        }
+        hits = [] if result is None else np.flatnonzero(result.collision != NONE).tolist()
+        if hits:
+            line["collisions"] = [[d, KIND_NAMES[result.collision[d]]] for d in hits]
+        self._journal.write(json.dumps(line) + "\n")
 
     def _vehicle_state(self, i: int) -> VehicleState:
         s = self.sim.state
@@ -326,6 +363,8 @@ class SitlServer:
             self._wake_r.close()
             self._wake_w.close()
             self.sim.close()
+            if self._journal is not None:
+                self._journal.close()
 
     def __enter__(self) -> SitlServer:
         return self
@@ -388,8 +427,9 @@ def run_sitl(config: SitlConfig, duration_s: float | None = None, out_dir: str |
     In lockstep, a driver thread advances the world at `config.speed` simulated seconds per wall second."""
     import signal
 
-    if out_dir is not None and not config.record:
-        config = dataclasses.replace(config, record=True)
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        config = dataclasses.replace(config, record=True, journal=config.journal or Path(out_dir) / "flight.jsonl")
     if threading.current_thread() is threading.main_thread():
         # A launcher's terminate() and Ctrl-C end it cleanly; SIGINT explicitly, since a background job inherits
         # it ignored.
@@ -427,4 +467,40 @@ def run_sitl(config: SitlConfig, duration_s: float | None = None, out_dir: str |
         return summary
 
 
-__all__ = ["SitlConfig", "SitlServer", "run_sitl"]
+def read_journal(path: str | Path) -> dict:
+    """A ground-truth journal (`SitlConfig.journal`) as arrays: t_s (T,), pos_m and vel_m_s (T, N, 3), alive
+    (T, N), collisions [(t_s, drone, kind)], and `complete` False when its last line was cut off (a SITL
+    killed mid-write). ValueError names a file that is not a journal."""
+    lines = Path(path).read_text(encoding="utf-8").split("\n")
+    try:
+        header = json.loads(lines[0])
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not a SITL journal (its first line is not JSON: {exc})") from None
+    if not isinstance(header, dict) or header.get("schema") != JOURNAL_SCHEMA:
+        schema = header.get("schema") if isinstance(header, dict) else None
+        raise ValueError(f"{path}: not a SITL journal (schema {schema!r}, expected {JOURNAL_SCHEMA!r})")
+    rows, complete = [], True
+    body = lines[1:]
+    for k, text in enumerate(body):
+        if not text:
+            continue
+        try:
+            rows.append(json.loads(text))
+        except json.JSONDecodeError:
+            if any(body[k + 1 :]):
+                raise ValueError(f"{path}: line {k + 2} is not JSON") from None
+            complete = False  # the last line, cut off by a kill
+    collisions = [(row["t_s"], d, kind) for row in rows for d, kind in row.get("collisions", [])]
+    return {
+        "drones": header["drones"],
+        "tick_s": header["tick_s"],
+        "t_s": np.array([row["t_s"] for row in rows]),
+        "pos_m": np.array([row["pos_m"] for row in rows]).reshape(len(rows), header["drones"], 3),
+        "vel_m_s": np.array([row["vel_m_s"] for row in rows]).reshape(len(rows), header["drones"], 3),
+        "alive": np.array([row["alive"] for row in rows], dtype=bool).reshape(len(rows), header["drones"]),
+        "collisions": collisions,
+        "complete": complete,
+    }
+
+
+__all__ = ["JOURNAL_SCHEMA", "SitlConfig", "SitlServer", "read_journal", "run_sitl"]

@@ -8,6 +8,8 @@ import json
 import math
 import socket
 import struct
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -19,7 +21,9 @@ from sim_bullet.cli import main
 from sim_bullet.sitl import SitlConfig, SitlServer
 from sim_bullet.sitl.params import encode_value
 from sim_bullet.sitl.px4_modes import Mode
+from sim_bullet.sitl.server import JOURNAL_SCHEMA, read_journal
 from tests.mavlink_client import RawClient, running_vehicle
+from tests.support import REPO
 
 NO_OBSTACLES = {"arena.obstacles": None}
 
@@ -212,3 +216,47 @@ def test_prearm_checks_deny_arming_on_a_critical_battery(vehicle):
     assert battery.charge_state == mavlink2.MAV_BATTERY_CHARGE_STATE_CRITICAL and battery.battery_remaining == 5
     forced = client.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196)
     assert forced.result == mavlink2.MAV_RESULT_ACCEPTED  # force skips the checks, as PX4's does
+
+
+@pytest.mark.slow
+def test_a_sitl_killed_with_sigkill_leaves_its_ground_truth_up_to_the_kill(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "sitl"
+    argv = ["sitl", "--vehicles", "2", "--gcs-port", "0", "--offboard-port", str(port), "--out", str(out)]
+    process = subprocess.Popen([sys.executable, "-m", "sim_bullet.cli", *argv], cwd=REPO, stderr=subprocess.PIPE)
+    journal = out / "flight.jsonl"
+    try:
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and (not journal.exists() or journal.read_text().count("\n") < 60):
+            assert process.poll() is None, process.stderr.read().decode() if process.stderr else ""
+            time.sleep(0.1)
+        killed_at = journal.read_text().count("\n")
+    finally:
+        process.kill()
+        process.wait(timeout=10)
+    record = read_journal(journal)
+    assert record["drones"] == 2 and len(record["t_s"]) >= min(killed_at - 1, 60)
+    assert np.all(np.diff(record["t_s"]) > 0) and record["t_s"][-1] >= 1.0  # a second of flight, in order
+    assert record["pos_m"].shape == (len(record["t_s"]), 2, 3) and np.isfinite(record["pos_m"]).all()
+    assert record["alive"].all()
+    assert not (out / "flight.npz").exists()  # the clean exit's record was never written: the journal is it
+
+
+def test_a_journal_cut_off_mid_line_reads_up_to_its_last_whole_line(tmp_path):
+    path = tmp_path / "flight.jsonl"
+    header = {"schema": JOURNAL_SCHEMA, "drones": 1, "tick_s": 0.02}
+    rows = [{"t_s": 0.02 * k, "pos_m": [[0, 0, k]], "vel_m_s": [[0, 0, 1]], "alive": [True]} for k in range(3)]
+    text = "\n".join(json.dumps(x) for x in [header, *rows]) + "\n"
+    path.write_text(text + '{"t_s": 0.06, "pos_m": [[0, ')
+    record = read_journal(path)
+    assert not record["complete"] and record["pos_m"][:, 0, 2].tolist() == [0, 1, 2]
+    path.write_text(text)
+    assert read_journal(path)["complete"]
+    path.write_text('{"schema": "swarm.state.v1"}\n')
+    with pytest.raises(ValueError, match="not a SITL journal"):
+        read_journal(path)
+    path.write_text(text.replace('"t_s": 0.02,', "garbage", 1))
+    with pytest.raises(ValueError, match="line 3 is not JSON"):
+        read_journal(path)
