@@ -7,7 +7,7 @@ also asks the drone to relay the swarm's emergency stop to its peers). Drone to 
 meshed, waiting for the go) and `Progress` (where its flight stands, twice a second).
 
 Wire format: one JSON object in UTF-8, the schema version first, then the message's type and its fields,
-e.g. `{"v":1,"type":"go","start_in_s":0.8,"duration_s":34.0}`. Why JSON here when the peer state is packed
+e.g. `{"v":2,"type":"go","start_in_s":0.8,"duration_s":34.0}`. Why JSON here when the peer state is packed
 binary (`flightstack.peer`): these messages are few (a handful a second per drone), their fields grow with
 the mission, and an operator reads them with any Zenoh tool. What the binary codec gets from its fixed size,
 this one gets from strict decoding: a payload over `MAX_MESSAGE_BYTES`, text that is not JSON, NaN or
@@ -43,7 +43,7 @@ from .leadership import NO_LEADER
 from .peer import KEY_PREFIX, MAX_DRONE_ID, _id_chunk, _swarm_chunk, drone_id_of_key
 from .safety import SafetyState
 
-CONTROL_VERSION = 1
+CONTROL_VERSION = 2
 """The schema version every message carries as "v"."""
 MAX_MESSAGE_BYTES = 1024
 """Larger payloads are refused before parsing; every valid message is well under it."""
@@ -196,9 +196,12 @@ class Progress:
     mission_finished: bool
     safety: str
     """The safety monitor's state (SAFETY_STATES)."""
+    refused: int = 0
+    """Messages this drone has refused so far (peer states and control messages, every reason together)."""
 
     def __post_init__(self) -> None:
         _check_int(self, "drone_id", 0, MAX_DRONE_ID)
+        _check_int(self, "refused", 0, 2**63 - 1)
         _check_text(self, "phase", PHASES)
         _check_float(self, "t_s")
         _check_bool(self, "airborne")

@@ -73,6 +73,9 @@ from .zones import ZoneRadii
 
 CONFIG_FORMAT = "flightstack-onboard-v1"
 PROGRESS_PERIOD_S = 0.5
+DROP_BURST = 10
+"""Refused messages within one progress period that make the drone warn on stderr: garbage or forgeries, or
+a peer publishing another version."""
 CONNECT_TIMEOUT_S = 30.0
 TAKEOFF_TIMEOUT_S = 30.0
 MESH_TIMEOUT_S = 20.0
@@ -361,7 +364,16 @@ class Onboard:
             waypoints_total=len(waypoints),
             mission_finished=loop.mission_finished,
             safety=loop.safety.state.value,
+            refused=sum(self.refused().values()),
         )
+
+    def refused(self) -> dict[str, int]:
+        """Messages refused so far by reason: the peer link's ("peer.<reason>") and the control link's
+        ("control.<reason>")."""
+        counts = {f"peer.{reason}": n for reason, n in self.peers.drops().items()}
+        if self.control is not None:
+            counts |= {f"control.{reason}": n for reason, n in self.control.drops.counts().items()}
+        return counts
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -375,6 +387,8 @@ class Onboard:
             "process": self.usage,
             "stats": self.loop.stats.summary(),
             "control_drops": {} if self.control is None else self.control.drops.counts(),
+            "peer_drops": self.peers.drops(),
+            "peer_drop_details": self.peers.drop_details(),
         }
 
     async def fly(self) -> int:
@@ -509,9 +523,30 @@ class Onboard:
             self.error += f"; landing failed: {exc}"
 
     async def _report_progress(self) -> None:
+        before: dict[str, int] = {}
         while True:
             self._publish_progress()
+            before = self._note_refusals(before)
             await asyncio.sleep(PROGRESS_PERIOD_S)
+
+    def _note_refusals(self, before: dict[str, int]) -> dict[str, int]:
+        """Log the refusal counts when they changed since `before`, warn on a burst; returns the counts."""
+        counts = self.refused()
+        if counts != before:
+            new = sum(counts.values()) - sum(before.values())
+            self.log.write({"event": "refused", "t_s": self.clock.now(), "counts": counts, "new": new})
+            if new >= DROP_BURST:
+                grown = {k: n - before.get(k, 0) for k, n in counts.items() if n != before.get(k, 0)}
+                details = self.peers.drop_details()
+                last = "; ".join(f"{k}: {details[k[5:]]}" for k in grown if k.startswith("peer.") and k[5:] in details)
+                print(
+                    f"flightstack onboard: drone {self.drone_id} warning: {new} messages refused in "
+                    f"{PROGRESS_PERIOD_S:g} s ({', '.join(f'{k} {n}' for k, n in grown.items())})"
+                    + (f"; last: {last}" if last else ""),
+                    file=sys.stderr,
+                    flush=True,
+                )
+        return counts
 
     def _publish_progress(self) -> None:
         if self.control is not None:

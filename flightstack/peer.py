@@ -50,6 +50,12 @@ MAX_DRONE_ID = 2**31 - 1
 MAX_SEQ = 2**63 - 1
 # Plausibility bounds: far beyond any arena or Crazyflie-class speed, tight enough to catch garbage.
 POSITION_LIMIT_M = 1.0e4
+# Sequence numbers: a state may run ahead of the last one stored by at most SEQ_SLACK plus SEQ_RATE_MAX_HZ
+# per second since it arrived (no loop publishes faster), so that one forged huge seq cannot silence a
+# drone; and a peer heard only out of order for SEQ_RESYNC_S is taken up again at its newest seq.
+SEQ_SLACK = 100
+SEQ_RATE_MAX_HZ = 1000.0
+SEQ_RESYNC_S = 1.0
 VELOCITY_LIMIT_M_S = 100.0
 
 HEADER = bytes([len(PEER_SCHEMA)]) + PEER_SCHEMA.encode("ascii")
@@ -74,6 +80,7 @@ class DropReason(StrEnum):
     KEY_MISMATCH = "key_mismatch"
     SELF_ID = "self_id"
     OUT_OF_ORDER = "out_of_order"
+    SEQ_JUMP = "seq_jump"
     INTERNAL = "internal"
 
 
@@ -317,8 +324,11 @@ class PeerLink:
     closes the session, each step bounded by `timeout_s`.
 
     Stored per peer: the last valid state and when it arrived (`clock()`, default time.monotonic). A message
-    whose seq is not above the last stored one from that peer is dropped as out of order; the peer's seq
-    history is forgotten when its liveliness token goes, so a restarted peer counting from 0 is heard.
+    whose seq is not above the last stored one from that peer is dropped as out of order, and one whose seq
+    runs further ahead than the time since the last allows (`SEQ_SLACK`, `SEQ_RATE_MAX_HZ`) as a seq jump;
+    the peer's seq history is forgotten when its liveliness token goes, so a restarted peer counting from 0
+    is heard, and a peer heard for `SEQ_RESYNC_S` only out of order (its history was poisoned by a state
+    that got through, or it restarted within its old token's lease) is taken up at its newest seq.
     Any sample on the estop key latches `estop_requested` until `clear_estop()`, malformed or not: an
     emergency stop that can be lost to a parse error is no emergency stop.
     """
@@ -457,6 +467,11 @@ class PeerLink:
         with self._lock:
             return {str(reason): count for reason, count in self._drops.items()}
 
+    def drop_details(self) -> dict[str, str]:
+        """The last dropped message's detail, by DropReason."""
+        with self._lock:
+            return {str(reason): detail for reason, detail in self._last_drop_detail.items()}
+
     def last_drop_detail(self, reason: DropReason) -> str | None:
         with self._lock:
             return self._last_drop_detail.get(reason)
@@ -528,9 +543,17 @@ class PeerLink:
                 return
             with self._lock:
                 last = self._last_seq.get(state.drone_id)
-                if last is not None and state.seq <= last:
-                    self._count_drop(DropReason.OUT_OF_ORDER, f"drone {state.drone_id} seq {state.seq} after {last}")
-                    return
+                if last is not None:
+                    stored_s = self._latest[state.drone_id][1] if state.drone_id in self._latest else received_s
+                    since_s = max(received_s - stored_s, 0.0)
+                    if state.seq <= last and since_s < SEQ_RESYNC_S:
+                        detail = f"drone {state.drone_id} seq {state.seq} after {last}"
+                        self._count_drop(DropReason.OUT_OF_ORDER, detail)
+                        return
+                    if state.seq > last + SEQ_SLACK + SEQ_RATE_MAX_HZ * since_s:
+                        detail = f"drone {state.drone_id} seq {state.seq} after {last}, {since_s:.2f} s later"
+                        self._count_drop(DropReason.SEQ_JUMP, detail)
+                        return
                 self._last_seq[state.drone_id] = state.seq
                 self._latest[state.drone_id] = (state, received_s)
                 self._received += 1

@@ -50,7 +50,7 @@ from typing import Any
 from ..config import ConfigError
 from ..control import Progress
 from ..loop import realtime_refusal
-from ..onboard import OnboardConfig
+from ..onboard import DROP_BURST, OnboardConfig
 from ..policy_runtime import SHIPPED_POLICY, load_policy, resolve_policy
 from ..ports import free_ports, free_udp_range
 from ..usage import UsageMeter
@@ -225,10 +225,21 @@ def _status_line(elapsed_s: float, phase: str, progress: dict[int, Progress], dr
     reached = reporter.waypoints_reached if reporter else max((p.waypoints_reached for p in flying), default=0)
     safety = Counter(p.safety for p in flying)
     safety_text = ", ".join(f"{k} {v}" for k, v in sorted(safety.items())) or "-"
+    refused = sum(p.refused for p in progress.values())
     return (
         f"[{elapsed_s:6.1f} s] {phase:<8} airborne {airborne}/{drones}  leader {leader}  "
-        f"waypoints {reached}/{waypoints}  safety {safety_text}"
+        f"waypoints {reached}/{waypoints}  safety {safety_text}" + (f"  refused {refused} msgs" if refused else "")
     )
+
+
+def _refusal_bursts(progress: dict[int, Progress], before: dict[int, int], burst: int) -> list[str]:
+    """Drones whose refused-message count grew by `burst` or more since `before` (updated in place)."""
+    warnings = []
+    for i, p in sorted(progress.items()):
+        if p.refused - before.get(i, 0) >= burst:
+            warnings.append(f"drone {i} refused {p.refused - before.get(i, 0)} messages (see drone_{i}.log)")
+        before[i] = p.refused
+    return warnings
 
 
 def _acting_leader_finished(progress: dict[int, Progress]) -> bool:
@@ -403,6 +414,7 @@ class Demo:
         assert self.sitl is not None
         meters = {"sitl": UsageMeter(self.sitl.pid).start(), "ground station": UsageMeter().start()}
         next_line = time.monotonic()
+        refused: dict[int, int] = {}
         go_sends = 0
         reason = "episode over"
         try:
@@ -426,6 +438,8 @@ class Demo:
                     break
                 if now >= next_line:
                     self.say(_status_line(self.elapsed(), "mission", progress, plan.drones, plan.waypoints_total))
+                    for warning in _refusal_bursts(progress, refused, DROP_BURST):
+                        self.say(f"[{self.elapsed():6.1f} s] warning  {warning}")
                     next_line += PROGRESS_EVERY_S
                 self._check_deadline()
                 time.sleep(0.1)

@@ -261,6 +261,10 @@ def build_report(
                 "scheduling": s.get("scheduling"),
                 "process": s.get("process") or {},
                 "safety_states": dict(states),
+                "refused": {
+                    **{f"peer.{k}": n for k, n in (s.get("peer_drops") or {}).items()},
+                    **{f"control.{k}": n for k, n in (s.get("control_drops") or {}).items()},
+                },
                 "error": s.get("error", "no summary written"),
             }
         )
@@ -308,6 +312,7 @@ def build_report(
         "drones_lost": len(lost),
         "collisions": collisions,
         "min_inter_drone_m": (sitl or {}).get("min_inter_drone_m"),
+        "refused_messages": sum(sum(r["refused"].values()) for r in rows),
         "per_drone": rows,
         "processes": _processes(rows, usage or {}),
         "loops": loop_verdict(plan.configs[0].loop.rate_hz if plan.configs else 0.0, rows),
@@ -348,20 +353,22 @@ def _markdown(report: dict[str, Any], plan: DemoPlan, timeline: bool) -> str:
         f"{number(report['swarm_agreed_s'], ' s', 3)} |",
         f"| waypoints reached / total | {report['waypoints_reached']} / {report['waypoints_total']} |",
         f"| closest approach of two drones | {number(report['min_inter_drone_m'], ' m')} |",
+        f"| messages refused by the drones (garbage, forgeries, other versions) | {report['refused_messages']} |",
         "",
         "## Per drone",
         "",
         "| drone | role | through alley | collisions | landed | loop lateness p50 / p99 (ms) | "
-        "compute p50 / p99 (ms) | ticks (missed) | safety states seen | loop ended |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "compute p50 / p99 (ms) | ticks (missed) | safety states seen | refused messages | loop ended |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in report["per_drone"]:
         kinds = ", ".join(f"{k} {v}" for k, v in sorted(r["collisions"].items())) or "none"
         states = ", ".join(f"{k} {v}" for k, v in sorted(r["safety_states"].items())) or "-"
+        refused = ", ".join(f"{k} {v}" for k, v in sorted(r["refused"].items())) or "none"
         lines.append(
             f"| {r['drone']} | {r['role']} | {r['through_alley']} | {kinds} | {r['landed']} | "
             f"{_percentile_text(r['lateness_ms'])} | {_percentile_text(r['compute_ms'])} | "
-            f"{r['ticks']} ({r['missed_ticks']}) | {states} | {r['stop_reason']} |"
+            f"{r['ticks']} ({r['missed_ticks']}) | {states} | {refused} | {r['stop_reason']} |"
         )
     lines += [
         "",

@@ -113,7 +113,7 @@ def wire(kind: str = "go", **fields: Any) -> bytes:
 def test_every_message_round_trips_exactly(message):
     payload = encode(message)
     assert len(payload) <= MAX_MESSAGE_BYTES
-    assert payload.startswith(b'{"v":1,"type":"' + type(message).TYPE.encode() + b'"')
+    assert payload.startswith(b'{"v":2,"type":"' + type(message).TYPE.encode() + b'"')
     back = decode(payload, type(message))
     assert back == message and type(back) is type(message)
     assert encode(back) == payload
@@ -131,7 +131,7 @@ def test_numbers_are_stored_as_python_types():
     assert type(message.drone_id) is int and type(message.leader) is int and type(message.t_s) is float
     assert decode(encode(message), Progress) == message
     go = Go(start_in_s=1, duration_s=3)
-    assert type(go.start_in_s) is float and encode(go) == b'{"v":1,"type":"go","start_in_s":1.0,"duration_s":3.0}'
+    assert type(go.start_in_s) is float and encode(go) == b'{"v":2,"type":"go","start_in_s":1.0,"duration_s":3.0}'
 
 
 @pytest.mark.parametrize(
@@ -170,17 +170,17 @@ MALFORMED = [
     (b"\xff\xfe garbage", ControlDropReason.NOT_JSON),
     (b"start now", ControlDropReason.NOT_JSON),
     (wire()[:-5], ControlDropReason.NOT_JSON),
-    (b'{"v":1,"type":"go","start_in_s":NaN,"duration_s":1.0}', ControlDropReason.NOT_JSON),
-    (b'{"v":1,"type":"go","start_in_s":1.0,"duration_s":Infinity}', ControlDropReason.NOT_JSON),
-    (b'{"v":1,"type":"go","start_in_s":1.0,"start_in_s":2.0,"duration_s":1.0}', ControlDropReason.NOT_JSON),
+    (b'{"v":2,"type":"go","start_in_s":NaN,"duration_s":1.0}', ControlDropReason.NOT_JSON),
+    (b'{"v":2,"type":"go","start_in_s":1.0,"duration_s":Infinity}', ControlDropReason.NOT_JSON),
+    (b'{"v":2,"type":"go","start_in_s":1.0,"start_in_s":2.0,"duration_s":1.0}', ControlDropReason.NOT_JSON),
     (b"[" * 1000, ControlDropReason.NOT_JSON),
     (b'["go", 1.0, 30.0]', ControlDropReason.NOT_AN_OBJECT),
     (b"12.5", ControlDropReason.NOT_AN_OBJECT),
     (wire(v=...), ControlDropReason.WRONG_VERSION),
-    (wire(v=2), ControlDropReason.WRONG_VERSION),
+    (wire(v=CONTROL_VERSION + 1), ControlDropReason.WRONG_VERSION),
     (wire(v=0), ControlDropReason.WRONG_VERSION),
-    (wire(v=1.0), ControlDropReason.WRONG_VERSION),
-    (wire(v="1"), ControlDropReason.WRONG_VERSION),
+    (wire(v=float(CONTROL_VERSION)), ControlDropReason.WRONG_VERSION),
+    (wire(v=str(CONTROL_VERSION)), ControlDropReason.WRONG_VERSION),
     (wire(v=True), ControlDropReason.WRONG_VERSION),
     (wire(type=...), ControlDropReason.WRONG_TYPE),
     (wire("stop"), ControlDropReason.WRONG_TYPE),
@@ -208,12 +208,12 @@ def test_every_malformed_go_is_refused_with_its_reason(payload, reason):
 @pytest.mark.parametrize(
     ("payload", "kind"),
     [
-        (b'{"v":1,"type":"ready","drone_id":1.5}', Ready),
-        (b'{"v":1,"type":"ready","drone_id":"1"}', Ready),
-        (b'{"v":1,"type":"ready","drone_id":false}', Ready),
-        (b'{"v":1,"type":"ready","drone_id":2147483648}', Ready),
-        (b'{"v":1,"type":"stop","reason":7,"emergency":false}', Stop),
-        (b'{"v":1,"type":"stop","reason":"over","emergency":"yes"}', Stop),
+        (b'{"v":2,"type":"ready","drone_id":1.5}', Ready),
+        (b'{"v":2,"type":"ready","drone_id":"1"}', Ready),
+        (b'{"v":2,"type":"ready","drone_id":false}', Ready),
+        (b'{"v":2,"type":"ready","drone_id":2147483648}', Ready),
+        (b'{"v":2,"type":"stop","reason":7,"emergency":false}', Stop),
+        (b'{"v":2,"type":"stop","reason":"over","emergency":"yes"}', Stop),
         (encode(progress()).replace(b'"airborne":true', b'"airborne":1'), Progress),
         (encode(progress()).replace(b'"phase":"flying"', b'"phase":"Flying"'), Progress),
         (encode(progress()).replace(b'"leader":0', b'"leader":null'), Progress),
@@ -227,8 +227,8 @@ def test_wrong_typed_fields_are_refused(payload, kind):
 
 
 def test_another_schema_version_is_refused_naming_both():
-    future = encode(Ready(drone_id=1)).replace(b'"v":1', b'"v":2')
-    with pytest.raises(ControlMessageError, match=r"schema version 2, this receiver reads 1"):
+    future = encode(Ready(drone_id=1)).replace(b'"v":2', b'"v":3')
+    with pytest.raises(ControlMessageError, match=r"schema version 3, this receiver reads 2"):
         decode(future, Ready)
 
 
@@ -313,7 +313,7 @@ def test_garbage_from_a_drone_is_counted_and_dropped_by_the_ground_station(stati
         garbage = [
             (ready_key(SWARM, 5), b"\xff\xfe not json"),
             (ready_key(SWARM, 5), encode(Ready(drone_id=6))),  # speaks for another drone
-            (progress_key(SWARM, 5), encode(progress(drone_id=5)).replace(b'"v":1', b'"v":9')),
+            (progress_key(SWARM, 5), encode(progress(drone_id=5)).replace(b'"v":2', b'"v":9')),
             (progress_key(SWARM, 5), b"[" * 5000),
             (progress_key(SWARM, 5), encode(progress(drone_id=5)).replace(b"true", b"1")),
         ]
@@ -339,7 +339,7 @@ def test_garbage_from_the_ground_is_counted_and_a_garbled_stop_still_stops(endpo
     faulty_ground = raw_session(listen=(endpoint,))
     drone = ControlLink(SWARM, 1, endpoint, clock=lambda: DRONE_CLOCK_S)
     try:
-        bad_go = [b"go!", wire(v=2), wire(duration_s=0.0), wire("stop")]
+        bad_go = [b"go!", wire(v=CONTROL_VERSION + 1), wire(duration_s=0.0), wire("stop")]
 
         def send_bad_go() -> None:
             for payload in bad_go:

@@ -30,6 +30,8 @@ from flightstack.peer import (
     MESSAGE_SIZE,
     PEER_SCHEMA,
     POSITION_LIMIT_M,
+    SEQ_RESYNC_S,
+    SEQ_SLACK,
     VELOCITY_LIMIT_M_S,
     DropReason,
     PeerLink,
@@ -370,6 +372,42 @@ def test_latest_state_wins_and_old_sequence_numbers_are_dropped(pair):
     second.publish(sample_state(seq=latest - 1))
     wait_for(lambda: first.drops().get("out_of_order") == 1)
     assert first.peers()[2][0].seq == latest
+
+
+def test_a_forged_huge_seq_is_refused_and_the_real_drone_stays_visible(pair, raw_session):
+    first, second = pair
+    seq = 0
+    while not wait_for_short(lambda: first.received >= 1):
+        seq += 1
+        second.publish(sample_state(seq=seq, stamp_s=float(seq)))
+    poison = encode(sample_state(seq=MAX_SEQ, stamp_s=1e6, position_m=(9.0, 9.0, 9.0)))  # a stranger's, as drone 2
+    put_until(raw_session, state_key(SWARM, 2), poison, lambda: first.drops().get("seq_jump", 0) >= 1)
+    assert "seq 9223372036854775807" in first.last_drop_detail(DropReason.SEQ_JUMP)
+    for k in range(1, 6):  # the real drone goes on counting, and is heard at every step
+        second.publish(sample_state(seq=seq + k, stamp_s=float(seq + k)))
+        wait_for(lambda k=k: first.peers()[2][0].seq == seq + k)
+    assert first.peers()[2][0].position_m != (9.0, 9.0, 9.0)
+    assert first.drops().get("out_of_order", 0) == 0
+
+
+def test_a_peer_heard_only_out_of_order_is_taken_up_again_after_the_resync_time(pair, raw_session):
+    first, second = pair
+    seq = 0
+    while not wait_for_short(lambda: first.received >= 1):
+        seq += 1
+        second.publish(sample_state(seq=seq))
+    ahead = seq + SEQ_SLACK  # a forged seq within the jump bound gets through
+    put_until(
+        raw_session, state_key(SWARM, 2), encode(sample_state(seq=ahead)), lambda: first.peers()[2][0].seq == ahead
+    )
+    started = time.monotonic()
+    while first.peers()[2][0].seq == ahead:  # the real drone's next states, at 10 Hz, are out of order ...
+        seq += 1
+        second.publish(sample_state(seq=seq))
+        time.sleep(0.1)
+        assert time.monotonic() - started < SEQ_RESYNC_S + 2.0  # its seq alone would catch up after 10 s
+    assert time.monotonic() - started >= SEQ_RESYNC_S * 0.9  # ... until the resync time has passed
+    assert first.peers()[2][0].seq <= seq < ahead and first.drops()["out_of_order"] >= 5
 
 
 def test_publish_refuses_another_drones_state(pair):

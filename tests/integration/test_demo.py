@@ -1,7 +1,8 @@
 """`flightstack demo --short` for real: the SITL and three onboard processes (real MAVSDK, real Zenoh) fly the
 short demo mission with its leader failure; the exit code, the report files, the takeover and that nothing is
-left running. Also: each drone's config file reads back to the configs the plan derived, setup errors exit 2,
-and both Ctrl-C in the middle of a flight and the wall-clock limit end every process."""
+left running; the second seed flies with a stranger on its mesh, whose garbage and forged states are refused,
+counted and reported. Also: each drone's config file reads back to the configs the plan derived, setup
+errors exit 2, and both Ctrl-C in the middle of a flight and the wall-clock limit end every process."""
 
 from __future__ import annotations
 
@@ -10,15 +11,18 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
+import zenoh
 
 pytest.importorskip("mavsdk.asyncio")
 
 from flightstack.ground.demo import DemoOptions, make_plan
 from flightstack.onboard import OnboardConfig
+from flightstack.peer import MAX_SEQ, PeerState, encode, state_key, zenoh_config
 from tests.flightstack.test_layering import RECORD_MODULES, backend_modules, forbidden_in
 
 SHORT_LIMIT_S = 90.0
@@ -97,12 +101,52 @@ def test_short_demo_flies_the_mission_with_a_takeover(tmp_path):
 SECOND_SEED = "3"
 
 
-def test_short_demo_succeeds_on_a_second_seed_at_normal_priority(tmp_path):
+class Intruder(threading.Thread):
+    """A stranger's Zenoh session on the demo's mesh (no credentials are needed on a plain mesh): once drone
+    0's config names its endpoint, it joins there and sends, 20 times a second, garbage on a state key and
+    drone 1's state with a forged huge sequence number (which would silence drone 1 if it were stored)."""
+
+    def __init__(self, out: Path) -> None:
+        super().__init__(name="intruder", daemon=True)
+        self.out, self.stop, self.sent, self.error = out, threading.Event(), 0, ""
+
+    def run(self) -> None:
+        try:
+            path = self.out / "drone_0.json"
+            while not self.stop.is_set() and not path.exists():
+                self.stop.wait(0.1)
+            if self.stop.is_set():
+                return
+            self.stop.wait(0.5)  # written whole by then
+            config = json.loads(path.read_text())
+            session = zenoh.open(zenoh_config((), tuple(config["listen"]), lease_ms=500))
+            forged = encode(PeerState(1, 0.0, MAX_SEQ, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0), "leader"))
+            try:
+                while not self.stop.wait(0.05):
+                    session.put(state_key(config["swarm"], 1), forged)
+                    session.put(state_key(config["swarm"], 7), b"\x00not a state\xff")
+                    self.sent += 2
+            finally:
+                session.close()
+        except Exception as exc:  # reported by the test
+            self.error = repr(exc)
+
+
+def test_short_demo_succeeds_on_a_second_seed_at_normal_priority_with_an_intruder(tmp_path):
     # Another draw of the spawn points and the failure time, the loops at normal priority: the mission must not
-    # hang on one lucky seed, and the report states every process's CPU share and threads either way.
+    # hang on one lucky seed, and the report states every process's CPU share and threads either way. A stranger
+    # on the mesh sends garbage and a seq-poisoning forgery throughout: both are refused, and counted where the
+    # operator looks (the drones' summaries, the report, the progress lines).
     out = tmp_path / "demo"
     command = [*demo_command(out), "--seed", SECOND_SEED, "--normal-priority"]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=SHORT_LIMIT_S + 60)
+    intruder = Intruder(out)
+    intruder.start()
+    try:
+        result = subprocess.run(command, capture_output=True, text=True, timeout=SHORT_LIMIT_S + 60)
+    finally:
+        intruder.stop.set()
+        intruder.join(timeout=10)
+    assert intruder.error == "" and intruder.sent > 100, (intruder.error, intruder.sent)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert "loops at normal priority (asked for)" in result.stdout
     report = json.loads((out / "report.json").read_text())
@@ -116,6 +160,16 @@ def test_short_demo_succeeds_on_a_second_seed_at_normal_priority(tmp_path):
     assert isinstance(report["loops"]["held"], bool) and "48 Hz" in report["loops"]["verdict"]
     markdown = (out / "report.md").read_text()
     assert "## Loop timing and CPU" in markdown and "| sitl | normal |" in markdown
+    # the intrusion: refused, counted, reported; drone 1 was never silenced (it flew and landed, above)
+    for row in report["per_drone"]:
+        refused = row["refused"]
+        assert refused.get("peer.malformed", 0) > 20, (row["drone"], refused)
+        if row["drone"] != 1:
+            assert refused.get("peer.seq_jump", 0) > 20, (row["drone"], refused)
+    assert report["refused_messages"] >= sum(sum(r["refused"].values()) for r in report["per_drone"]) > 100
+    assert "refused" in result.stdout  # the progress lines
+    assert "messages refused" in (out / "drone_0.log").read_text()  # the burst warning
+    assert "peer.malformed" in markdown
     assert_nothing_left(out)
 
 
