@@ -639,7 +639,10 @@ def _fly_processes(
     """Spawn one `_swarm_process` per group, start them together, and return each group's result."""
     import multiprocessing
 
-    ctx = multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    # Every worker forks from one server that has imported this module (numpy, onnxruntime, Zenoh) once,
+    # instead of importing it again: a 16-process row then starts in a fraction of the time.
+    ctx.set_forkserver_preload([__name__])
     endpoints = [f"tcp/127.0.0.1:{port}" for port in free_ports(drones)]
     turns = [ctx.Event() for _ in groups]
     go, start_value, messages = ctx.Event(), ctx.Value("d", 0.0), ctx.Queue()
