@@ -66,7 +66,9 @@ def drone_venv(tmp_path_factory: pytest.TempPathFactory) -> DroneVenv:
     venv = DroneVenv(root)
     venv.work.mkdir()
     subprocess.run([sys.executable, "-m", "venv", str(root / "venv")], check=True, timeout=120)
-    install = venv.run(str(venv.bin / "pip"), "install", "-q", "--disable-pip-version-check",
+    # --no-compile: no bytecode for the whole of every dependency (half the install's time here); what the
+    # tests import is compiled when first imported, as on a drone whose installer skips it
+    install = venv.run(str(venv.bin / "pip"), "install", "-q", "--disable-pip-version-check", "--no-compile",
                        "-c", str(REPO / "requirements.lock"), str(source), timeout_s=INSTALL_TIMEOUT_S)  # fmt: skip
     assert install.returncode == 0, install.stdout[-3000:] + install.stderr[-3000:]
     return venv
