@@ -1,7 +1,7 @@
 """`flightstack`: the drone-side command line: inspect and validate vehicle profiles (`profile`), fly a
 scenario through the onboard loops (`fly`), the main job on SITL vehicles with one onboard process per drone
 (`demo`) and one such process (`onboard`), measure the loop's compute, neighbour-state age and jitter
-(`bench`)."""
+(`bench`), make a swarm's credentials (`keys`)."""
 
 from __future__ import annotations
 
@@ -155,6 +155,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         overrides=parse_overrides(args.set),
         limit_s=args.limit_s,
         realtime_priority=args.realtime_priority,
+        secure=args.secure,
     )
     # With --json the progress lines go to stderr and stdout carries only the report.
     stream = sys.stderr if args.json else sys.stdout
@@ -163,6 +164,34 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if args.json and report.is_file():
         print(report.read_text())
     return code
+
+
+def _cmd_keys(args: argparse.Namespace) -> int:
+    from .ground.keys import KeysError, add_drone, init_swarm, read_manifest, revoke_drone
+
+    try:
+        if args.action == "init":
+            manifest = init_swarm(args.out, args.swarm, args.drones)
+            folder = args.out
+        elif args.action == "add":
+            manifest, folder = add_drone(args.dir, args.drone), args.dir
+        elif args.action == "revoke":
+            manifest, folder = revoke_drone(args.dir, args.drone), args.dir
+        else:
+            manifest, folder = read_manifest(args.dir), args.dir
+    except (KeysError, ValueError) as exc:  # ValueError: a swarm name that cannot be a Zenoh key chunk
+        print(f"flightstack keys {args.action}: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(manifest, indent=2))
+        return 0
+    print(f"swarm {manifest['swarm']} in {folder}: drones {manifest['drones']}, revoked {manifest['revoked']}")
+    print(f"  CA SHA-256 {manifest['ca_sha256']}")
+    if args.action in ("init", "add"):
+        print("  copy drone_<k>/ onto drone k (and nothing else), ground/ onto the ground station; keep ca/ offline")
+    if args.action in ("add", "revoke"):
+        print("  the access rules changed: copy access.json to every node and restart their sessions")
+    return 0
 
 
 def _cmd_onboard(args: argparse.Namespace) -> int:
@@ -245,6 +274,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
     demo.add_argument("--limit-s", type=a.positive_seconds, default=170.0, help="wall-clock limit of the whole run")
     demo.add_argument("--json", action="store_true", help="print the report as JSON (progress goes to stderr)")
+    demo.add_argument(
+        "--secure",
+        action="store_true",
+        help="generate swarm credentials into the run directory (keys/) and fly over mutual TLS with access control",
+    )
     priority = demo.add_mutually_exclusive_group()
     priority.add_argument(
         "--realtime-priority",
@@ -261,6 +295,24 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the control loops at normal priority",
     )
     demo.set_defaults(func=_cmd_demo)
+    keys = sub.add_parser(
+        "keys", help="swarm credentials: a CA, certificates for the drones and the ground station, access rules"
+    )
+    actions = keys.add_subparsers(dest="action", required=True, metavar="ACTION")
+    init = actions.add_parser("init", help="make a new swarm folder (docs/security.md says where each file goes)")
+    init.add_argument("--swarm", required=True, help="swarm name, as in the Zenoh keys (letters, digits, - and _)")
+    init.add_argument("--drones", type=a.integer(1, 254), required=True, help="drones 0 .. N-1 get credentials")
+    init.add_argument("--out", type=a.output_dir, required=True, help="the new swarm folder (must be empty)")
+    add = actions.add_parser("add", help="credentials for one more drone, signed by the swarm's CA")
+    revoke = actions.add_parser("revoke", help="take a drone out of the access rules")
+    show = actions.add_parser("show", help="the swarm folder's manifest")
+    for action in (add, revoke, show):
+        action.add_argument("--dir", type=a.existing_dir, required=True, help="the swarm folder")
+    for action in (add, revoke):
+        action.add_argument("--drone", type=a.integer(0, 2**31 - 1), required=True, help="the drone's id")
+    for action in (init, add, revoke, show):
+        action.add_argument("--json", action="store_true", help="print the manifest as JSON")
+    keys.set_defaults(func=_cmd_keys)
     onboard = sub.add_parser("onboard", help="one drone's onboard process (what `demo` starts per drone)")
     onboard.add_argument(
         "--config", type=a.existing_file, required=True, help="the drone's onboard config (drone_<i>.json)"

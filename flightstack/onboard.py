@@ -64,7 +64,7 @@ from .flightlog import FlightLog
 from .guidance import GuidanceConfig
 from .loop import DroneLoop, LoopConfig, MissionConfig, Policy, check_realtime_priority, realtime, settle_heap
 from .observation import ObservationSpec
-from .peer import PeerLink, zenoh_config
+from .peer import PeerLink, security_line, zenoh_config
 from .profile import load_profile
 from .safety import Geofence, SafetyConfig, SafetyMonitor
 from .usage import UsageMeter
@@ -162,6 +162,10 @@ class OnboardConfig:
     """SCHED_FIFO priority of the control loop's thread while it flies (`flightstack.loop.realtime`; needs
     CAP_SYS_NICE or an rtprio limit, else the loop flies at normal priority and the summary says so);
     None: normal priority."""
+    credentials: str | None = None
+    """This drone's credentials folder (`flightstack keys init` makes drone_<k>/): the mesh and the control
+    session are then mutual TLS with access control (`flightstack.peer.zenoh_config`), their endpoints
+    tls/...; None: plain TCP, for loopback and tests."""
 
     def __post_init__(self) -> None:
         check_realtime_priority(self.realtime_priority)
@@ -229,10 +233,17 @@ class ControlLink:
     """
 
     def __init__(
-        self, swarm: str, drone_id: int, endpoint: str, lease_ms: int = 500, clock: Callable[[], float] = time.monotonic
+        self,
+        swarm: str,
+        drone_id: int,
+        endpoint: str,
+        lease_ms: int = 500,
+        clock: Callable[[], float] = time.monotonic,
+        credentials: str | None = None,
     ) -> None:
         """endpoint: the ground station's control endpoint (`OnboardConfig.control`); clock: the drone's own
-        clock, which the go's delay is turned into a start time on (`start_s`)."""
+        clock, which the go's delay is turned into a start time on (`start_s`); credentials: as
+        `OnboardConfig.credentials`."""
         import zenoh
 
         self.swarm, self.drone_id = swarm, drone_id
@@ -245,7 +256,7 @@ class ControlLink:
         """The stop asked for the swarm's emergency stop (`flightstack.control.Stop.emergency`)."""
         self.drops = DropCounts()
         """Refused go and stop messages, by reason."""
-        self._session = zenoh.open(zenoh_config((), (endpoint,), lease_ms=lease_ms))
+        self._session = zenoh.open(zenoh_config((), (endpoint,), lease_ms=lease_ms, credentials=credentials))
         self._declared = [
             self._session.declare_subscriber(go_key(self.swarm), self._on_go),
             self._session.declare_subscriber(stop_key(self.swarm), self._on_stop),
@@ -311,7 +322,7 @@ class Onboard:
         self.peers = PeerLink(
             config.swarm,
             self.drone_id,
-            zenoh_config(config.listen, config.connect, lease_ms=config.lease_ms),
+            zenoh_config(config.listen, config.connect, lease_ms=config.lease_ms, credentials=config.credentials),
             clock=self.clock.now,
         )
         self.control: ControlLink | None = None
@@ -389,14 +400,21 @@ class Onboard:
             "control_drops": {} if self.control is None else self.control.drops.counts(),
             "peer_drops": self.peers.drops(),
             "peer_drop_details": self.peers.drop_details(),
+            "security": security_line(self.config.credentials),
         }
 
     async def fly(self) -> int:
         """The whole flight (module docstring); returns the exit code."""
         reporter = None
         try:
+            print(f"flightstack onboard: drone {self.drone_id}: {security_line(self.config.credentials)}", flush=True)
             self.control = ControlLink(
-                self.config.swarm, self.drone_id, self.config.control, self.config.lease_ms, clock=self.clock.now
+                self.config.swarm,
+                self.drone_id,
+                self.config.control,
+                self.config.lease_ms,
+                clock=self.clock.now,
+                credentials=self.config.credentials,
             )
             reporter = asyncio.create_task(self._report_progress())
             self.peers.start()

@@ -37,6 +37,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
+from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
@@ -242,8 +243,17 @@ def drone_id_of_key(key: str) -> int | None:
     return int(last)
 
 
+CREDENTIAL_FILES = ("ca.pem", "cert.pem", "key.pem", "access.json")
+"""What a node's credentials folder holds (`flightstack keys init` makes one per drone and one for the ground
+station): the swarm's CA certificate, the node's certificate and private key, the access-control rules."""
+
+
 def zenoh_config(
-    listen: Sequence[str] = (), connect: Sequence[str] = (), mode: str = "peer", lease_ms: int = 1000
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    mode: str = "peer",
+    lease_ms: int = 1000,
+    credentials: str | Path | None = None,
 ) -> zenoh.Config:
     """A Zenoh config with explicit endpoints and no multicast scouting (loopback, and many radio links, carry
     no multicast: peers find each other only through the endpoints they are given).
@@ -253,6 +263,11 @@ def zenoh_config(
     lease_ms: how long a silent link (a crashed peer) lives on, and with it its liveliness token; Zenoh's
     default is 10 s, too long to notice a lost neighbour. Keep-alives go out four times per lease.
     Opening does not wait for scouted peers: with multicast off there are none to wait for.
+    credentials: a node's credentials folder (`CREDENTIAL_FILES`): every link is then TLS with mutual
+    authentication against the swarm's CA (only "tls/" endpoints, no other protocol accepted), and the
+    folder's access rules apply, deny by default (`flightstack.ground.keys`). Without it the session is plain
+    TCP that anyone who reaches the endpoints may join: for loopback and tests. ValueError names a missing
+    file, a private key that others can read, or access rules that are not JSON.
     """
     if mode not in ("peer", "client"):
         raise ValueError(f"mode must be 'peer' or 'client', got {mode!r}")
@@ -271,7 +286,70 @@ def zenoh_config(
         config.insert_json5("open/return_conditions/connect_scouted", "false")
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("transport/link/tx/lease", str(lease_ms))
+    if credentials is not None:
+        _secure(config, Path(credentials), endpoints)
     return config
+
+
+def _secure(config: zenoh.Config, folder: Path, endpoints: Sequence[str]) -> None:
+    """Mutual TLS and access control from a credentials folder (`zenoh_config`)."""
+    missing = [name for name in CREDENTIAL_FILES if not (folder / name).is_file()]
+    if missing:
+        raise ValueError(f"{folder}: the credentials lack {missing} (`flightstack keys init` makes them)")
+    if plain := [e for e in endpoints if not e.startswith("tls/")]:
+        raise ValueError(f"with credentials every endpoint is TLS (tls/HOST:PORT), got {plain}")
+    mode = (folder / "key.pem").stat().st_mode
+    if mode & 0o077:
+        raise ValueError(f"{folder / 'key.pem'} is readable by others (mode {mode & 0o777:o}): chmod 600 it")
+    try:
+        access = json.loads((folder / "access.json").read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{folder / 'access.json'}: not JSON ({exc})") from None
+    if not isinstance(access, dict) or access.get("default_permission") != "deny":
+        raise ValueError(f"{folder / 'access.json'}: access rules must deny by default")
+    tls = "transport/link/tls/"
+    for key, name in (("root_ca_certificate", "ca.pem"), ("listen_certificate", "cert.pem"),
+                      ("listen_private_key", "key.pem"), ("connect_certificate", "cert.pem"),
+                      ("connect_private_key", "key.pem")):  # fmt: skip
+        config.insert_json5(tls + key, json.dumps(str((folder / name).resolve())))
+    config.insert_json5(tls + "enable_mtls", "true")
+    # Drones reach each other by address; the CA's signature and the common name (matched by the access
+    # rules) are the identity, not a host name.
+    config.insert_json5(tls + "verify_name_on_connect", "false")
+    config.insert_json5("transport/link/protocols", '["tls"]')
+    config.insert_json5("access_control", json.dumps(access))
+
+
+def security_line(credentials: str | Path | None) -> str:
+    """What protects a session made with these credentials, for a log line."""
+    if credentials is None:
+        return "Zenoh: plain TCP, no authentication or access control (no credentials given: loopback and tests only)"
+    folder = Path(credentials)
+    name = "?"
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        text = (folder / "cert.pem").read_text()
+        name = _common_name(text)
+    access = json.loads((folder / "access.json").read_text())
+    return (
+        f"Zenoh: mutual TLS as {name} (CA {folder / 'ca.pem'}), access control deny-by-default "
+        f"({len(access.get('subjects', []))} subjects)"
+    )
+
+
+def _common_name(pem: str) -> str:
+    """The subject common name of a PEM certificate, read without a crypto library (DER walk for CN, 2.5.4.3)."""
+    import base64
+
+    der = base64.b64decode("".join(line for line in pem.splitlines() if line and not line.startswith("-----")))
+    marker = bytes([0x06, 0x03, 0x55, 0x04, 0x03])  # OID 2.5.4.3
+    names = []
+    at = der.find(marker)
+    while at >= 0:
+        length = der[at + len(marker) + 1]
+        start = at + len(marker) + 2
+        names.append(der[start : start + length].decode("utf-8", "replace"))
+        at = der.find(marker, start)
+    return names[-1]  # the issuer's comes first, the subject's last
 
 
 _T = TypeVar("_T")

@@ -51,6 +51,7 @@ from ..config import ConfigError
 from ..control import Progress
 from ..loop import realtime_refusal
 from ..onboard import DROP_BURST, OnboardConfig
+from ..peer import security_line
 from ..policy_runtime import SHIPPED_POLICY, load_policy, resolve_policy
 from ..ports import free_ports, free_udp_range
 from ..usage import UsageMeter
@@ -109,6 +110,9 @@ class DemoOptions:
     realtime_priority: int | None = None
     """SCHED_FIFO priority of every onboard process's control loop (`OnboardConfig.realtime_priority`); the
     `flightstack demo` command asks for 50 unless told `--normal-priority`."""
+    secure: bool = False
+    """Swarm credentials generated into the run directory (keys/, `flightstack.ground.keys`): the mesh and the
+    control sessions are mutual TLS with access control. False: plain TCP on loopback."""
 
 
 # -- the plan: every drone's config, from the scenario -------------------------------------------------------
@@ -126,6 +130,7 @@ class DemoPlan:
     control_endpoint: str
     configs: list[OnboardConfig]
     config_paths: list[Path]
+    ground_credentials: str | None = None
 
 
 def demo_policy(options: DemoOptions) -> str:
@@ -169,8 +174,17 @@ def make_plan(options: DemoOptions) -> DemoPlan:
     except OSError as exc:
         raise SetupError(str(exc)) from exc
     *mesh_ports, control_port = free_ports(n + 1)
-    mesh = [f"tcp/127.0.0.1:{port}" for port in mesh_ports]
-    control = f"tcp/127.0.0.1:{control_port}"
+    protocol = "tls" if options.secure else "tcp"
+    mesh = [f"{protocol}/127.0.0.1:{port}" for port in mesh_ports]
+    control = f"{protocol}/127.0.0.1:{control_port}"
+    keys = out / "keys"
+    if options.secure:
+        import shutil
+
+        from .keys import init_swarm
+
+        shutil.rmtree(keys, ignore_errors=True)  # an earlier run's: every run has credentials of its own
+        init_swarm(keys, SWARM, n)
     configs, paths = [], []
     for i in range(n):
         config = OnboardConfig(
@@ -191,6 +205,7 @@ def make_plan(options: DemoOptions) -> DemoPlan:
             fail_at_s=fail_at_s if i == brief.initial_leader else None,
             header={"scenario": scenario.name, "seed": seed},
             realtime_priority=options.realtime_priority,
+            credentials=str(keys / f"drone_{i}") if options.secure else None,
         )
         path = out / f"drone_{i}.json"
         config.write(path)
@@ -209,6 +224,7 @@ def make_plan(options: DemoOptions) -> DemoPlan:
         control_endpoint=control,
         configs=configs,
         config_paths=paths,
+        ground_credentials=str(keys / "ground") if options.secure else None,
     )
 
 
@@ -303,7 +319,8 @@ class Demo:
         self._start_sitl(plan)  # first: its parent-death signal is set while this process has no threads yet
         self._check_scheduling(plan)
         try:
-            self.station = GroundStation(plan.control_endpoint, SWARM)
+            self.station = GroundStation(plan.control_endpoint, SWARM, credentials=plan.ground_credentials)
+            self.say(f"[{self.elapsed():6.1f} s] setup    {security_line(plan.ground_credentials)}")
         except Exception as exc:
             raise SetupError(
                 f"cannot open the ground station's Zenoh session on {plan.control_endpoint}: {exc}"

@@ -33,14 +33,16 @@ from ..peer import zenoh_config
 class GroundStation:
     """Readiness and progress in, go and stop out, for one swarm over one control endpoint."""
 
-    def __init__(self, endpoint: str, swarm: str, lease_ms: int = 500) -> None:
+    def __init__(self, endpoint: str, swarm: str, lease_ms: int = 500, credentials: str | None = None) -> None:
+        """credentials: the ground station's credentials folder (`flightstack keys init` makes ground/), for
+        mutual TLS and access control (`flightstack.peer.zenoh_config`); None: plain TCP."""
         self.swarm = swarm
         self.drops = DropCounts()
         """Refused ready and progress messages, by reason."""
         self._lock = threading.Lock()
         self._ready: set[int] = set()
         self._progress: dict[int, Progress] = {}
-        self._session = zenoh.open(zenoh_config((endpoint,), (), lease_ms=lease_ms))
+        self._session = zenoh.open(zenoh_config((endpoint,), (), lease_ms=lease_ms, credentials=credentials))
         self._declared: list = []
         try:
             self._declared.append(self._session.declare_subscriber(ready_selector(swarm), self._on_ready))

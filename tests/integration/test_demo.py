@@ -54,15 +54,16 @@ def assert_nothing_left(out: Path) -> None:
     assert not left, f"processes left behind: {left}"
 
 
-def test_short_demo_flies_the_mission_with_a_takeover(tmp_path):
+def test_short_demo_flies_the_mission_with_a_takeover_on_a_secured_mesh(tmp_path):
     out = tmp_path / "demo"
     started = time.monotonic()
     # The onboard loops at a real-time priority, as on companion computers (where the system refuses it,
-    # they fly at normal priority and their summaries say so).
+    # they fly at normal priority and their summaries say so). --secure: credentials made into the run
+    # directory, every Zenoh session mutual TLS with access control.
     # Run through the layering test's recorder: the ground-station process's modules at exit (below).
     record = tmp_path / "modules.json"
     command = [sys.executable, "-c", RECORD_MODULES.format(path=str(record)), *demo_command(out)[3:]]
-    command += ["--realtime-priority", "20"]
+    command += ["--realtime-priority", "20", "--secure"]
     result = subprocess.run(command, capture_output=True, text=True, timeout=SHORT_LIMIT_S + 60)
     wall_s = time.monotonic() - started
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
@@ -95,6 +96,10 @@ def test_short_demo_flies_the_mission_with_a_takeover(tmp_path):
         scheduling = summary["scheduling"]
         assert scheduling == "SCHED_FIFO 20" or scheduling.startswith("normal (SCHED_FIFO 20 refused"), scheduling
         assert summary["control_drops"] == {}  # nor any drone a go or a stop
+        assert summary["security"].startswith(f"Zenoh: mutual TLS as drone-{i}.demo"), summary["security"]
+        assert "access control deny-by-default" in summary["security"]
+        assert (out / "keys" / f"drone_{i}" / "key.pem").stat().st_mode & 0o077 == 0
+    assert "setup    Zenoh: mutual TLS as ground.demo" in result.stdout
     assert_nothing_left(out)
 
 
