@@ -33,6 +33,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import sys
 import threading
@@ -67,6 +68,7 @@ from .observation import ObservationSpec
 from .peer import PeerLink, security_line, zenoh_config
 from .profile import load_profile
 from .safety import Geofence, SafetyConfig, SafetyMonitor
+from .signing import SigningRelay, read_key
 from .usage import UsageMeter
 from .vehicle import VehicleError, WallClock
 from .zones import ZoneRadii
@@ -162,6 +164,10 @@ class OnboardConfig:
     """SCHED_FIFO priority of the control loop's thread while it flies (`flightstack.loop.realtime`; needs
     CAP_SYS_NICE or an rtprio limit, else the loop flies at normal priority and the summary says so);
     None: normal priority."""
+    mavlink_key: str | None = None
+    """The vehicle's MAVLink 2 signing key (drone_<k>/mavlink.key of `flightstack keys init`): MAVSDK then
+    talks to the vehicle through a signing relay (`flightstack.signing`), which listens where `address`
+    says; None: unsigned MAVLink."""
     credentials: str | None = None
     """This drone's credentials folder (`flightstack keys init` makes drone_<k>/): the mesh and the control
     session are then mutual TLS with access control (`flightstack.peer.zenoh_config`), their endpoints
@@ -326,6 +332,7 @@ class Onboard:
             clock=self.clock.now,
         )
         self.control: ControlLink | None = None
+        self.relay: SigningRelay | None = None
         loop_config = dataclasses.replace(config.loop, takeoff_altitude_m=None)
         header = {
             **config.header,
@@ -401,6 +408,7 @@ class Onboard:
             "peer_drops": self.peers.drops(),
             "peer_drop_details": self.peers.drop_details(),
             "security": security_line(self.config.credentials),
+            "mavlink_signing": None if self.relay is None else dataclasses.asdict(self.relay.stats),
         }
 
     async def fly(self) -> int:
@@ -419,6 +427,8 @@ class Onboard:
             reporter = asyncio.create_task(self._report_progress())
             self.peers.start()
             self.phase = "connecting"
+            if self.config.mavlink_key is not None:
+                await self._start_relay()
             await self.vehicle.connect(timeout_s=CONNECT_TIMEOUT_S)
             await self.vehicle.arm()
             self.phase = "taking_off"
@@ -451,6 +461,8 @@ class Onboard:
             self.log.close()
             self.peers.close()
             await self.vehicle.close()
+            if self.relay is not None:  # after the link: its last messages still go out signed
+                self.relay.close()
             if self.control is not None:
                 self.control.close()
 
@@ -539,6 +551,22 @@ class Onboard:
             self.landed = True
         except VehicleError as exc:
             self.error += f"; landing failed: {exc}"
+
+    async def _start_relay(self) -> None:
+        """MAVSDK through the signing relay (`OnboardConfig.mavlink_key`)."""
+        assert self.config.mavlink_key is not None
+        match = re.fullmatch(r"udpin://([^:/]+):(\d+)", self.config.address)
+        if match is None:
+            raise VehicleError(f"signing needs a udpin://HOST:PORT vehicle address, got {self.config.address!r}")
+        try:
+            key = read_key(self.config.mavlink_key)
+        except (OSError, ValueError) as exc:
+            raise VehicleError(f"MAVLink signing key: {exc}") from exc
+        self.relay = SigningRelay(key, (match.group(1), int(match.group(2))))
+        port = await self.relay.start()
+        self.vehicle.address = f"udpin://127.0.0.1:{port}"
+        print(f"flightstack onboard: drone {self.drone_id}: MAVLink 2 signing relay on {self.config.address} for "
+              f"MAVSDK at {self.vehicle.address}", flush=True)  # fmt: skip
 
     async def _report_progress(self) -> None:
         before: dict[str, int] = {}

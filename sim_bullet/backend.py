@@ -43,9 +43,19 @@ async def fly(
     )
 
 
-def sitl_command(*, vehicles: int, scenario_path: Path, seed: int, offboard_port: int, out_dir: Path) -> list[str]:
+def sitl_command(
+    *,
+    vehicles: int,
+    scenario_path: Path,
+    seed: int,
+    offboard_port: int,
+    out_dir: Path,
+    signing_keys: Path | None = None,
+) -> list[str]:
     """`sim-bullet sitl` serving the scenario's vehicles on the wall clock, with no GCS link (the demo's
-    drones are the only ones talking to them); on SIGTERM it writes its ground truth into out_dir."""
+    drones are the only ones talking to them); on SIGTERM it writes its ground truth into out_dir.
+    signing_keys: a swarm's credentials folder: MAVLink 2 signing on, vehicle i with drone_<i>/mavlink.key."""
+    signing = [] if signing_keys is None else ["--signing-keys", str(signing_keys)]
     return [
         sys.executable, "-m", "sim_bullet.cli", "sitl",
         "--vehicles", str(vehicles),
@@ -54,6 +64,7 @@ def sitl_command(*, vehicles: int, scenario_path: Path, seed: int, offboard_port
         "--offboard-port", str(offboard_port),
         "--gcs-port", "0",
         "--out", str(out_dir),
+        *signing,
     ]  # fmt: skip
 
 

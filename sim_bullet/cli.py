@@ -195,6 +195,7 @@ def _cmd_px4_sim(args: argparse.Namespace) -> int:
         (args.param, "--param", "PX4 itself holds its parameters"),
         (args.out, "--out", "the external-simulator interface records no flight"),
         (args.lockstep, "--lockstep", "lockstep is the default there; --realtime runs it free"),
+        (args.signing_keys, "--signing-keys", "PX4 itself signs its MAVLink (MAV_SIGN_CFG, SETUP_SIGNING)"),
     ):
         if given:
             raise UsageError(flag, f"not with --px4-sim: {why}")
@@ -221,6 +222,20 @@ def _cmd_px4_sim(args: argparse.Namespace) -> int:
     )
     print(json.dumps(summary, indent=2) if args.json else f"served {summary}")
     return 0
+
+
+def _signing_keys(folder: Path, vehicles: int) -> dict[int, bytes]:
+    """Vehicle i's MAVLink signing key from a swarm's credentials folder (drone_<i>/mavlink.key)."""
+    from flightstack.ground.keys import KeysError, read_mavlink_key
+
+    keys = {}
+    for i in range(vehicles):
+        path = folder / f"drone_{i}" / "mavlink.key"
+        try:
+            keys[i] = read_mavlink_key(path)
+        except (OSError, KeysError) as exc:
+            raise UsageError("--signing-keys", f"no usable key for vehicle {i}: {exc}") from None
+    return keys
 
 
 def _cmd_sitl(args: argparse.Namespace) -> int:
@@ -257,6 +272,7 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
         origin=GeoOrigin(args.home[0], args.home[1], args.home[2]),
         params=params,
         seed=args.seed,
+        signing_keys=_signing_keys(args.signing_keys, args.vehicles) if args.signing_keys else None,
     )
     if not args.json:
         gcs = f", GCS link to {config.gcs_port}" if config.gcs_port else ""
@@ -266,6 +282,8 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
             f"{'lockstep x' + format(config.speed, 'g') if config.lockstep else 'realtime'}; Ctrl-C stops",
             flush=True,
         )
+        signing = "on (MAVLink 2, keys from " + str(args.signing_keys) + ")" if args.signing_keys else "off"
+        print(f"sitl: protections: link peer only, ground-station sysids only, heartbeat locked; signing {signing}")
     summary = run_sitl(config, duration_s=args.duration, out_dir=args.out)
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -370,6 +388,12 @@ def build_parser() -> argparse.ArgumentParser:
     sitl.add_argument("--host", type=a.host, default="127.0.0.1", help="address the vehicles send to")
     sitl.add_argument("--offboard-port", type=a.port, default=14540, help="vehicle i sends its offboard link here + i")
     sitl.add_argument("--gcs-port", type=a.port_or_zero, default=14550, help="every vehicle's GCS link (0: none)")
+    sitl.add_argument(
+        "--signing-keys",
+        type=a.existing_dir,
+        help="a swarm's credentials folder (flightstack keys init): MAVLink 2 signing on, vehicle i with "
+        "drone_<i>/mavlink.key; unsigned, wrongly signed and replayed frames are refused",
+    )
     sitl.add_argument(
         "--home",
         type=a.number(),

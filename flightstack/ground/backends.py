@@ -37,7 +37,9 @@ class Backend:
     """The SITL that `flightstack demo` starts: `sitl_command(vehicles=, scenario_path=, seed=,
     offboard_port=, out_dir=)` is the command line of a process that serves that many MAVLink vehicles of the
     scenario (vehicle i sends its offboard link to UDP offboard_port + i), ends cleanly on SIGTERM and then
-    writes its ground truth into out_dir (flight.npz, metrics.json, trajectories.png, flight.gif)."""
+    writes its ground truth into out_dir (flight.npz, metrics.json, trajectories.png, flight.gif). With
+    `signing_keys=` (a swarm's credentials folder, `flightstack demo --secure`) its vehicles sign MAVLink 2
+    with drone_<i>/mavlink.key and refuse unsigned frames."""
 
 
 class BackendError(RuntimeError):

@@ -206,6 +206,7 @@ def make_plan(options: DemoOptions) -> DemoPlan:
             header={"scenario": scenario.name, "seed": seed},
             realtime_priority=options.realtime_priority,
             credentials=str(keys / f"drone_{i}") if options.secure else None,
+            mavlink_key=str(keys / f"drone_{i}" / "mavlink.key") if options.secure else None,
         )
         path = out / f"drone_{i}.json"
         config.write(path)
@@ -366,12 +367,14 @@ class Demo:
     def _start_sitl(self, plan: DemoPlan) -> None:
         out = self.options.out
         assert self.backend is not None
+        signing = {"signing_keys": out / "keys"} if self.options.secure else {}
         sitl_command = self.backend.sitl_command(
             vehicles=plan.drones,
             scenario_path=plan.scenario_path,
             seed=plan.seed,
             offboard_port=plan.offboard_base,
             out_dir=out / "sitl",
+            **signing,
         )
         self.sitl = Child("sitl", sitl_command, out / "sitl.log", parent_death_signal=signal.SIGTERM)
         self.children.append(self.sitl)

@@ -72,6 +72,7 @@ class SitlConfig:
     scenario_overrides: dict = field(default_factory=dict)
     record: bool = False  # keep the ground-truth flight for `write_record` (plots, GIF, metrics)
     journal: str | Path | None = None  # append the ground truth to this JSON Lines file every tick
+    signing_keys: dict[int, bytes] | None = None  # vehicle index -> its MAVLink 2 signing key: signing on
 
 
 class SitlServer:
@@ -153,6 +154,12 @@ class SitlServer:
         links = [Link("offboard", sysid, (c.bind_host, 0), (c.host, offboard_port))]
         if c.gcs_port is not None:
             links.append(Link("gcs", sysid, (c.bind_host, 0), (c.host, c.gcs_port)))
+        key = (c.signing_keys or {}).get(i)
+        if c.signing_keys is not None and key is None:
+            raise ValueError(f"signing is on but vehicle {i} has no key (keys for {sorted(c.signing_keys)})")
+        for link_id, link in enumerate(links):
+            if key is not None:
+                link.sign_with(key, link_id)
         return SitlVehicle(
             i,
             commander,

@@ -15,6 +15,10 @@ Link hygiene, for a network shared with strangers:
   of range is answered DENIED or FAILED; positions and altitudes stay within `GEO_LIMIT_M` of the origin.
 - Every datagram is parsed on its own and every exception, in a handler or in a stream's encoder, is caught
   and counted, so garbage never reaches the commander and never stops the server.
+- With a signing key (`Link.sign_with`, PX4's MAVLink 2 signing): every frame sent is signed, and a frame
+  received unsigned, signed with another key, or with a timestamp not after the last one of its stream (a
+  replay) is refused and counted (`LinkStats.bad_signature`). Each link is its own signing channel (link id
+  0 offboard, 1 GCS) and keeps its streams' timestamps across datagrams.
 Frames are converted with `frames` only; `Commander` (px4_modes) holds the flight logic. The vehicle reads
 the simulator through `VehicleView`, which the server fills each tick.
 """
@@ -139,6 +143,21 @@ class LinkStats:
     foreign: int = 0  # datagrams from an address other than the link's peer: ignored
     refused: int = 0  # messages from a system id not allowed to command the vehicle: ignored
     send_errors: int = 0  # stream messages that could not be built or encoded: skipped
+    bad_signature: int = 0  # with signing on: frames unsigned, wrongly signed or replayed: refused
+
+
+SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing timestamps count 10 us units from 2015-01-01 UTC
+
+
+def enable_signing(mav: mavlink2.MAVLink, key: bytes, link_id: int) -> None:
+    """Sign what `mav` packs and verify what it parses with `key` (unsigned frames refused), as link `link_id`;
+    the first timestamp is the wall clock's (the protocol's: a receiver takes a new stream at most a minute
+    behind its own newest timestamp)."""
+    mav.signing.secret_key = key
+    mav.signing.sign_outgoing = True
+    mav.signing.allow_unsigned_callback = None
+    mav.signing.link_id = link_id
+    mav.signing.timestamp = int(max(time.time() - SIGNING_EPOCH_S, 0.0) * 100_000)
 
 
 class Link:
@@ -154,9 +173,17 @@ class Link:
         self.sock.bind(bind)
         self.port = self.sock.getsockname()[1]
         self.encoder = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=AUTOPILOT_COMPONENT)
+        self.signing: mavlink2.MAVLinkSigning | None = None
         self.interval_s = {msg: (1.0 / hz if hz > 0 else 0.0) for msg, hz in DEFAULT_RATES_HZ.items()}
         self.next_due = dict.fromkeys(self.interval_s, 0.0)
         self.stats = LinkStats()
+
+    def sign_with(self, key: bytes, link_id: int) -> None:
+        """MAVLink 2 signing on this link (module docstring): `key` the vehicle's 32-byte secret."""
+        if len(key) != 32:
+            raise ValueError(f"a MAVLink signing key is 32 bytes, got {len(key)}")
+        enable_signing(self.encoder, key, link_id)
+        self.signing = self.encoder.signing  # shared by every datagram's parser: replays stay detectable
 
     def send(self, message) -> None:
         try:
@@ -248,6 +275,8 @@ class SitlVehicle:
     def _handle_datagram(self, link: Link, data: bytes) -> None:
         parser = mavlink2.MAVLink(None, srcSystem=self.sysid, srcComponent=AUTOPILOT_COMPONENT)
         parser.robust_parsing = True
+        if link.signing is not None:
+            parser.signing = link.signing
         try:
             messages = parser.parse_buffer(data) or []
         except Exception:  # pymavlink raises on some malformed frames even in robust mode
@@ -258,6 +287,8 @@ class SitlVehicle:
                 kind = message.get_type()
                 if kind == "BAD_DATA":
                     link.stats.dropped += 1
+                    if "signature" in str(getattr(message, "reason", "")).lower():
+                        link.stats.bad_signature += 1
                     continue
                 link.stats.messages += 1
                 if message.get_srcSystem() not in COMMAND_SYSIDS:

@@ -99,7 +99,13 @@ def test_short_demo_flies_the_mission_with_a_takeover_on_a_secured_mesh(tmp_path
         assert summary["security"].startswith(f"Zenoh: mutual TLS as drone-{i}.demo"), summary["security"]
         assert "access control deny-by-default" in summary["security"]
         assert (out / "keys" / f"drone_{i}" / "key.pem").stat().st_mode & 0o077 == 0
+        if summary["landed"]:  # MAVSDK flew it through the signing relay, both ways
+            relay = summary["mavlink_signing"]
+            assert relay["to_vehicle"] > 100 and relay["to_client"] > 100 and relay["refused"] == {}, relay
     assert "setup    Zenoh: mutual TLS as ground.demo" in result.stdout
+    assert "signing on (MAVLink 2" in (out / "sitl.log").read_text()
+    vehicles = json.loads((out / "sitl" / "metrics.json").read_text())["vehicles"]
+    assert all(v["links"]["offboard"]["bad_signature"] == 0 for v in vehicles)
     assert_nothing_left(out)
 
 

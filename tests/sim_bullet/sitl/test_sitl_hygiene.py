@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_bullet.sitl import SitlConfig, SitlServer
 from sim_bullet.sitl.px4_modes import FORCE_MAGIC
-from sim_bullet.sitl.vehicle import GEO_LIMIT_M
+from sim_bullet.sitl.vehicle import GEO_LIMIT_M, enable_signing
 from tests.mavlink_client import RawClient, running_vehicle
 
 NO_OBSTACLES = {"arena.obstacles": None, "sensors.noise": False}
@@ -271,3 +271,72 @@ def test_a_field_fuzz_of_every_handled_message_leaves_every_vehicle_alive_and_fl
         climbed = [float(v.view.position_m[2] - z) for v, z in zip(server.vehicles, ground, strict=True)]
         assert min(climbed) >= 0.5, climbed
         assert max(float(np.abs(v.view.position_m[:2]).max()) for v in server.vehicles) < GEO_LIMIT_M
+
+
+# ---------------------------------------------------------------- MAVLink 2 signing
+
+KEY = bytes(range(32))
+
+
+@pytest.fixture
+def signed_vehicle():
+    client = RawClient()
+    config = SitlConfig(
+        offboard_ports=(client.port,), gcs_port=None, scenario_overrides=NO_OBSTACLES, signing_keys={0: KEY}
+    )
+    server = SitlServer(config)
+    server.start()
+    try:
+        enable_signing(client.parser, KEY, 0)  # the vehicle's frames verify with it
+        client.wait_for(lambda m: m.get_type() == "HEARTBEAT")
+        yield server, client
+    finally:
+        client.close()
+        server.close()
+
+
+def signed_with(key: bytes, message, sysid: int = 255) -> bytes:
+    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=190)
+    enable_signing(mav, key, 3)
+    return message.pack(mav)
+
+
+def test_with_signing_on_only_frames_signed_with_the_vehicles_key_are_obeyed(signed_vehicle):
+    server, client = signed_vehicle
+    v = server.vehicles[0]
+    link = v.links[0]
+    assert client.parser.signing.goodsig_count > 0  # the vehicle signs what it sends
+    arm = mavlink2.MAVLink(None).command_long_encode(
+        1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+    )
+    unsigned = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+    client.send_raw(arm.pack(unsigned))
+    client.send_raw(signed_with(bytes(32), arm))  # another key
+    client.pump(0.5)
+    assert not v.commander.armed and link.stats.bad_signature == 2
+    assert not [m for m in client.received if m.get_type() == "COMMAND_ACK"]
+    signed = signed_with(KEY, arm)
+    client.send_raw(signed)
+    ack = client.wait_for(
+        lambda m: m.get_type() == "COMMAND_ACK" and m.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
+    )
+    assert ack.result == ACCEPTED and v.commander.armed
+    disarm = mavlink2.MAVLink(None).command_long_encode(
+        1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0
+    )
+    client.send_raw(signed_with(KEY, disarm))
+    client.wait_for(lambda m: m.get_type() == "HEARTBEAT" and not m.base_mode & 128)
+    client.send_raw(signed)  # the arm again, replayed byte for byte: its timestamp is not new
+    client.pump(0.5)
+    assert not v.commander.armed and link.stats.bad_signature == 3
+
+
+def test_the_sitl_command_takes_a_swarms_keys_and_refuses_a_folder_without_them(tmp_path, capsys):
+    from flightstack.ground.keys import init_swarm
+    from sim_bullet.cli import main
+
+    init_swarm(tmp_path / "keys", "demo", 2)
+    argv = ["sitl", "--vehicles", "2", "--duration", "0.5", "--gcs-port", "0", "--json"]
+    assert main([*argv, "--signing-keys", str(tmp_path / "keys")]) == 0
+    assert main([*argv, "--vehicles", "3", "--signing-keys", str(tmp_path / "keys")]) == 2
+    assert "no usable key for vehicle 2" in capsys.readouterr().err
