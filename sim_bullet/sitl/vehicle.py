@@ -370,8 +370,11 @@ class SitlVehicle:
                 target[2] = self.view.position_m[2]
             return c.hold(target)
         if command == mavlink2.MAV_CMD_DO_CHANGE_SPEED:
-            if p[1] > 0:
-                self.params.set("MPC_XY_CRUISE", p[1])
+            if p[1] == -1.0:  # the protocol's "no change"
+                return ACCEPTED, ""
+            if not (math.isfinite(p[1]) and p[1] > 0):
+                return DENIED, f"speed {p[1]:g} m/s is not a speed"
+            self.params.set("MPC_XY_CRUISE", p[1])
             return ACCEPTED, ""
         if command == mavlink2.MAV_CMD_DO_SET_HOME:
             if p[0] > 0.5:

@@ -112,6 +112,8 @@ def test_out_of_range_positions_are_denied_and_the_vehicle_keeps_streaming(vehic
         "home 1,100 km away": (mavlink2.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, lat + 10, lon, 488),
         "reposition off the globe": (mavlink2.MAV_CMD_DO_REPOSITION, -1, 0, 0, math.nan, 95.0, lon, 500),
         "takeoff to 1,000 km": (mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1e6),
+        "a negative speed": (mavlink2.MAV_CMD_DO_CHANGE_SPEED, 1, -3.0),
+        "a speed that is not a number": (mavlink2.MAV_CMD_DO_CHANGE_SPEED, 1, math.nan),
     }
     for what, (command, *params) in cases.items():
         assert owner.command(command, *params).result == DENIED, what
