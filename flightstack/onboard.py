@@ -4,6 +4,9 @@ Everything the drone needs is in its config file (`OnboardConfig`, JSON): the lo
 rate, geofence, mission), the safety thresholds, the MAVSDK address of its vehicle, its Zenoh endpoints (the
 swarm mesh, and the ground station's control endpoint), the policy, the takeoff altitude and, for a scripted
 motor failure, the mission time at which it cuts its own motors. Nothing here knows the simulator exists.
+With `credentials` both Zenoh sessions are mutual TLS with access control, with `mavlink_key` MAVSDK talks to
+the vehicle through a MAVLink 2 signing relay (`flightstack.signing`; docs/security.md); the first log line
+says which protections are on, and so does the summary.
 
 The flight, in order:
 1. open the control session to the ground station and the peer link to the swarm; publish progress (the

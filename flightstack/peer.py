@@ -51,13 +51,13 @@ MAX_DRONE_ID = 2**31 - 1
 MAX_SEQ = 2**63 - 1
 # Plausibility bounds: far beyond any arena or Crazyflie-class speed, tight enough to catch garbage.
 POSITION_LIMIT_M = 1.0e4
+VELOCITY_LIMIT_M_S = 100.0
 # Sequence numbers: a state may run ahead of the last one stored by at most SEQ_SLACK plus SEQ_RATE_MAX_HZ
 # per second since it arrived (no loop publishes faster), so that one forged huge seq cannot silence a
 # drone; and a peer heard only out of order for SEQ_RESYNC_S is taken up again at its newest seq.
 SEQ_SLACK = 100
 SEQ_RATE_MAX_HZ = 1000.0
 SEQ_RESYNC_S = 1.0
-VELOCITY_LIMIT_M_S = 100.0
 
 HEADER = bytes([len(PEER_SCHEMA)]) + PEER_SCHEMA.encode("ascii")
 BODY = struct.Struct("<iqd3d3dBB")
