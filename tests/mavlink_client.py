@@ -43,6 +43,24 @@ class RawClient:
         self.inbox += got
         return got
 
+    def drain(self) -> list[tuple[float, object]]:
+        """Whatever has arrived, without waiting: (arrival time, message) pairs (also kept in `received`)."""
+        got = []
+        self.sock.setblocking(False)
+        try:
+            while True:
+                try:
+                    data, sender = self.sock.recvfrom(65535)
+                except BlockingIOError:
+                    break
+                self.vehicle = sender
+                now = time.monotonic()
+                got += [(now, m) for m in (self.parser.parse_buffer(data) or []) if m.get_type() != "BAD_DATA"]
+        finally:
+            self.sock.settimeout(0.05)
+        self.received += [m for _, m in got]
+        return got
+
     def wait_for(self, accept, timeout_s: float = 3.0):
         """The first message in the inbox that `accept`s, waiting up to timeout_s for it."""
         deadline = time.monotonic() + timeout_s

@@ -236,20 +236,29 @@ def test_a_field_fuzz_of_every_handled_message_leaves_every_vehicle_alive_and_fl
     with two_vehicles() as (server, clients):
         handled_before = [v.links[0].stats.messages for v in server.vehicles]
         beats: list[list[float]] = [[], []]
+
+        def listen() -> None:  # both vehicles at once, without waiting
+            for j, client in enumerate(clients):
+                beats[j] += [t for t, m in client.drain() if m.get_type() == "HEARTBEAT"]
+
+        started = time.monotonic()
         for k in range(count):
             i = k % 2
             clients[i].send(random_message(rng, server.vehicles[i].sysid))
             if k % 50 == 49:  # paced, so that the kernel's receive buffers drop nothing
-                for j, client in enumerate(clients):
-                    beats[j] += heartbeat_times(client, 0.003)
-        for j, client in enumerate(clients):
-            beats[j] += heartbeat_times(client, 1.5)
+                time.sleep(0.002)
+                listen()
+        settled = time.monotonic() + 1.2  # and a little after it
+        while time.monotonic() < settled:
+            listen()
+            time.sleep(0.01)
+        ended = time.monotonic()
         assert server._thread is not None and server._thread.is_alive() and server._error is None
         assert server.vehicle_errors == [0, 0]
         for v, before, heard in zip(server.vehicles, handled_before, beats, strict=True):
             assert v.links[0].stats.messages - before >= 0.99 * count / 2  # the fuzz reached the handlers
             assert np.isfinite(v.view.position_m).all() and np.isfinite(v.view.velocity_m_s).all()
-            assert len(heard) >= 3  # streaming throughout
+            assert np.diff([started, *heard, ended]).max() < 1.6  # its 1 Hz heartbeat throughout
 
         # and flies: from a known state, every vehicle arms and climbs
         for v, client in zip(server.vehicles, clients, strict=True):
