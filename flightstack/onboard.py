@@ -69,15 +69,17 @@ from .guidance import GuidanceConfig
 from .loop import DroneLoop, LoopConfig, MissionConfig, Policy, check_realtime_priority, realtime, settle_heap
 from .observation import ObservationSpec
 from .peer import PeerLink, security_line, zenoh_config
+from .ports import free_ports
 from .profile import load_profile
 from .safety import Geofence, SafetyConfig, SafetyMonitor
-from .signing import SigningRelay, read_key
+from .signing import read_key
 from .usage import UsageMeter
 from .vehicle import VehicleError, WallClock
 from .zones import ZoneRadii
 
 CONFIG_FORMAT = "flightstack-onboard-v1"
 PROGRESS_PERIOD_S = 0.5
+RELAY_START_TIMEOUT_S = 10.0
 DROP_BURST = 10
 """Refused messages within one progress period that make the drone warn on stderr: garbage or forgeries, or
 a peer publishing another version."""
@@ -335,7 +337,10 @@ class Onboard:
             clock=self.clock.now,
         )
         self.control: ControlLink | None = None
-        self.relay: SigningRelay | None = None
+        self.relay: asyncio.subprocess.Process | None = None
+        self.relay_stats: dict[str, Any] | None = None
+        """The signing relay's counters (`flightstack.signing.RelayStats`) when it ran."""
+        self.relay_stats_path = Path(config.summary_path).with_suffix(".relay.json")
         loop_config = dataclasses.replace(config.loop, takeoff_altitude_m=None)
         header = {
             **config.header,
@@ -411,7 +416,7 @@ class Onboard:
             "peer_drops": self.peers.drops(),
             "peer_drop_details": self.peers.drop_details(),
             "security": security_line(self.config.credentials),
-            "mavlink_signing": None if self.relay is None else dataclasses.asdict(self.relay.stats),
+            "mavlink_signing": self.relay_stats,
         }
 
     async def fly(self) -> int:
@@ -464,8 +469,7 @@ class Onboard:
             self.log.close()
             self.peers.close()
             await self.vehicle.close()
-            if self.relay is not None:  # after the link: its last messages still go out signed
-                self.relay.close()
+            await self._stop_relay()  # after the link: its last messages still go out signed
             if self.control is not None:
                 self.control.close()
 
@@ -556,20 +560,47 @@ class Onboard:
             self.error += f"; landing failed: {exc}"
 
     async def _start_relay(self) -> None:
-        """MAVSDK through the signing relay (`OnboardConfig.mavlink_key`)."""
+        """MAVSDK through the signing relay (`OnboardConfig.mavlink_key`), a process of its own
+        (`python -m flightstack.signing`): its hashing never takes this loop's thread."""
         assert self.config.mavlink_key is not None
         match = re.fullmatch(r"udpin://([^:/]+):(\d+)", self.config.address)
         if match is None:
             raise VehicleError(f"signing needs a udpin://HOST:PORT vehicle address, got {self.config.address!r}")
         try:
-            key = read_key(self.config.mavlink_key)
+            read_key(self.config.mavlink_key)
         except (OSError, ValueError) as exc:
             raise VehicleError(f"MAVLink signing key: {exc}") from exc
-        self.relay = SigningRelay(key, (match.group(1), int(match.group(2))))
-        port = await self.relay.start()
+        port = free_ports(1, "udp")[0]
+        self.relay_stats_path = Path(self.config.summary_path).with_suffix(".relay.json")
+        command = [sys.executable, "-m", "flightstack.signing", "--key", self.config.mavlink_key,
+                   "--listen", f"{match.group(1)}:{match.group(2)}", "--client-port", str(port),
+                   "--stats", str(self.relay_stats_path)]  # fmt: skip
+        self.relay = await asyncio.create_subprocess_exec(*command, stdout=asyncio.subprocess.PIPE)
+        assert self.relay.stdout is not None
+        try:
+            line = await asyncio.wait_for(self.relay.stdout.readline(), RELAY_START_TIMEOUT_S)
+        except TimeoutError:
+            line = b""
+        if line.strip() != b"ready":
+            raise VehicleError(f"the signing relay did not start (exit code {self.relay.returncode}, said {line!r})")
         self.vehicle.address = f"udpin://127.0.0.1:{port}"
-        print(f"flightstack onboard: drone {self.drone_id}: MAVLink 2 signing relay on {self.config.address} for "
-              f"MAVSDK at {self.vehicle.address}", flush=True)  # fmt: skip
+        print(f"flightstack onboard: drone {self.drone_id}: MAVLink 2 signing relay (pid {self.relay.pid}) on "
+              f"{self.config.address} for MAVSDK at {self.vehicle.address}", flush=True)  # fmt: skip
+
+    async def _stop_relay(self) -> None:
+        """End the relay process and keep its counters for the summary."""
+        if self.relay is None:
+            return
+        if self.relay.returncode is None:
+            with contextlib.suppress(ProcessLookupError):
+                self.relay.terminate()
+            try:
+                await asyncio.wait_for(self.relay.wait(), RELAY_START_TIMEOUT_S)
+            except TimeoutError:
+                self.relay.kill()
+                await self.relay.wait()
+        with contextlib.suppress(OSError, ValueError):
+            self.relay_stats = json.loads(self.relay_stats_path.read_text())
 
     async def _report_progress(self) -> None:
         before: dict[str, int] = {}

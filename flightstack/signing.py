@@ -3,6 +3,9 @@ the vehicle. The standard library alone: the drone side has no MAVLink dialect p
 
     vehicle (signs, refuses unsigned)  <-UDP->  SigningRelay  <-UDP, loopback->  MAVSDK (udpin://127.0.0.1:P)
 
+The relay runs in a process of its own (`python -m flightstack.signing`, started by the onboard process), so
+that hashing hundreds of frames a second never takes the control loop's thread or its interpreter lock.
+
 From the vehicle, a frame is passed on only if it is signed with the vehicle's key and its timestamp is
 newer than the last one of its stream (link id, system, component); its signature is then stripped.
 Towards the vehicle, every MAVLink 2 frame is signed (link id `link_id`, a strictly increasing timestamp);
@@ -160,13 +163,13 @@ class SigningRelay:
     (udpin://127.0.0.1:PORT). The vehicle's address is the first sender whose frame verifies; the client's
     is the first sender on the loopback side."""
 
-    def __init__(self, key: bytes, listen: tuple[str, int], link_id: int = 0) -> None:
+    def __init__(self, key: bytes, listen: tuple[str, int], link_id: int = 0, client_port: int = 0) -> None:
         self.signer, self.verifier = Signer(key, link_id), Verifier(key)
         self.listen = listen
         self.stats = RelayStats()
         self.vehicle: tuple[str, int] | None = None
         self.client: tuple[str, int] | None = None
-        self.client_port = 0
+        self.client_port = client_port
         self._outer: asyncio.DatagramTransport | None = None
         self._inner: asyncio.DatagramTransport | None = None
 
@@ -174,7 +177,7 @@ class SigningRelay:
         loop = asyncio.get_running_loop()
         self._outer, _ = await loop.create_datagram_endpoint(lambda: _Side(self._from_vehicle), local_addr=self.listen)
         # MAVSDK listens on this port (udpin); the relay sends to it from an ephemeral port of its own
-        self.client_port = _free_udp_port()
+        self.client_port = self.client_port or _free_udp_port()
         self._inner, _ = await loop.create_datagram_endpoint(
             lambda: _Side(self._from_client), local_addr=("127.0.0.1", 0)
         )
@@ -240,4 +243,66 @@ def _free_udp_port() -> int:
     return free_ports(1, "udp")[0]
 
 
-__all__ = ["RelayStats", "Signer", "SigningRelay", "Verifier", "frames", "read_key"]
+STATS_EVERY_S = 0.5
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m flightstack.signing --key FILE --listen HOST:PORT --client-port P --stats FILE`: the relay
+    in a process of its own. Prints "ready" once bound; writes its `RelayStats` as JSON to --stats twice a
+    second and at the end; ends on SIGTERM or SIGINT, or when the process that started it is gone."""
+    import argparse
+    import dataclasses
+    import json
+    import os
+    import signal
+    import sys
+
+    parser = argparse.ArgumentParser(prog="python -m flightstack.signing", description=__doc__.split("\n")[0])
+    parser.add_argument("--key", type=Path, required=True, help="the vehicle's signing key (64 hex digits)")
+    parser.add_argument("--listen", required=True, help="HOST:PORT where the vehicle sends")
+    parser.add_argument("--client-port", type=int, required=True, help="the loopback port MAVSDK listens on")
+    parser.add_argument("--stats", type=Path, required=True, help="where to write the counters (JSON)")
+    args = parser.parse_args(argv)
+    host, _, port = args.listen.rpartition(":")
+    try:
+        key = read_key(args.key)
+        listen = (host, int(port))
+    except (OSError, ValueError) as exc:
+        print(f"flightstack.signing: {exc}", file=sys.stderr)
+        return 2
+    parent = os.getppid()
+
+    def save(relay: SigningRelay) -> None:
+        temporary = args.stats.with_name(args.stats.name + ".tmp")
+        temporary.write_text(json.dumps(dataclasses.asdict(relay.stats)))
+        os.replace(temporary, args.stats)
+
+    async def serve() -> None:
+        relay = SigningRelay(key, listen, client_port=args.client_port)
+        await relay.start()
+        print("ready", flush=True)
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for number in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(number, stop.set)
+        try:
+            while not stop.is_set() and os.getppid() == parent:
+                save(relay)
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(stop.wait(), STATS_EVERY_S)
+        finally:
+            relay.close()
+            save(relay)
+
+    try:
+        asyncio.run(serve())
+    except OSError as exc:  # the port is taken
+        print(f"flightstack.signing: cannot listen on {args.listen}: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+__all__ = ["RelayStats", "Signer", "SigningRelay", "Verifier", "frames", "main", "read_key"]
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -128,3 +128,30 @@ def test_the_relay_carries_a_signing_vehicle_and_ignores_a_stranger() -> None:
     assert out["heartbeats"] >= 1 and out["acks"] and out["acks"][0].result == mavlink2.MAV_RESULT_ACCEPTED
     assert armed  # the unsigned client's arm reached the vehicle signed
     assert out["stats"].to_vehicle >= 1 and out["stats"].refused.get("foreign", 0) >= 1
+
+
+def test_the_relay_process_refuses_a_bad_key_and_runs_until_told_to_stop(tmp_path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    from tests.support import REPO
+
+    bad = tmp_path / "bad.key"
+    bad.write_text("not a key")
+    stats = tmp_path / "relay.json"
+    command = [sys.executable, "-m", "flightstack.signing", "--listen", "127.0.0.1:0", "--client-port", "0"]
+    refused = subprocess.run([*command, "--key", str(bad), "--stats", str(stats)], capture_output=True, text=True,
+                             cwd=REPO, timeout=30)  # fmt: skip
+    assert refused.returncode == 2 and "64 hex digits" in refused.stderr
+    good = tmp_path / "good.key"
+    good.write_text(KEY.hex())
+    process = subprocess.Popen([*command, "--key", str(good), "--stats", str(stats)], stdout=subprocess.PIPE, text=True,
+                               cwd=REPO)  # fmt: skip
+    try:
+        assert process.stdout is not None and process.stdout.readline().strip() == "ready"
+        process.terminate()
+        assert process.wait(timeout=10) == 0
+    finally:
+        process.kill()
+    assert json.loads(stats.read_text()) == {"to_vehicle": 0, "to_client": 0, "refused": {}}
