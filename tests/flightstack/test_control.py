@@ -43,18 +43,10 @@ from flightstack.ground.station import GroundStation
 from flightstack.onboard import ControlLink
 from flightstack.peer import MAX_DRONE_ID, zenoh_config
 from flightstack.ports import free_ports
+from tests.support import wait_for
 
 SWARM = "test"
 WAIT_S = 5.0
-
-
-def wait_for(condition: Callable[[], Any], timeout_s: float = WAIT_S) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while not (value := condition()):
-        if time.monotonic() > deadline:
-            pytest.fail(f"condition not met within {timeout_s} s")
-        time.sleep(0.01)
-    return value
 
 
 def repeat_until(send: Callable[[], None], condition: Callable[[], Any], timeout_s: float = WAIT_S) -> Any:

@@ -9,9 +9,8 @@ from __future__ import annotations
 import json
 import shutil
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 import zenoh
@@ -19,19 +18,11 @@ import zenoh
 from flightstack.ground.keys import init_swarm, revoke_drone
 from flightstack.peer import PeerLink, PeerState, encode, estop_key, state_key, zenoh_config
 from flightstack.ports import free_ports
+from tests.support import wait_for
 
 SWARM = "sec"
 LEASE_MS = 500
 WAIT_S = 5.0
-
-
-def wait_for(condition: Callable[[], Any], timeout_s: float = WAIT_S) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while not (value := condition()):
-        if time.monotonic() > deadline:
-            pytest.fail(f"condition not met within {timeout_s} s")
-        time.sleep(0.01)
-    return value
 
 
 def state(drone_id: int, seq: int, position=(1.0, 2.0, 1.0)) -> PeerState:
