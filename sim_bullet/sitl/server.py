@@ -157,8 +157,8 @@ class SitlServer:
         key = (c.signing_keys or {}).get(i)
         if c.signing_keys is not None and key is None:
             raise ValueError(f"signing is on but vehicle {i} has no key (keys for {sorted(c.signing_keys)})")
-        for link_id, link in enumerate(links):
-            if key is not None:
+        if key is not None:
+            for link_id, link in enumerate(links):  # each link a signing channel of its own
                 link.sign_with(key, link_id)
         return SitlVehicle(
             i,
@@ -211,7 +211,7 @@ class SitlServer:
         self._refresh_views()
 
     def _write_journal(self, result) -> None:
-        """One line of ground truth (millimetres), as the tick that made it ends."""
+        """One line of ground truth (to 0.1 mm), as the tick that made it ends."""
         assert self._journal is not None
         s = self.sim.state
         line = {
