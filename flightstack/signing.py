@@ -278,13 +278,13 @@ def main(argv: list[str] | None = None) -> int:
         os.replace(temporary, args.stats)
 
     async def serve() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for number in (signal.SIGTERM, signal.SIGINT):  # before "ready": a stop right after it ends cleanly
+            loop.add_signal_handler(number, stop.set)
         relay = SigningRelay(key, listen, client_port=args.client_port)
         await relay.start()
         print("ready", flush=True)
-        stop = asyncio.Event()
-        loop = asyncio.get_running_loop()
-        for number in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(number, stop.set)
         try:
             while not stop.is_set() and os.getppid() == parent:
                 save(relay)
