@@ -226,14 +226,14 @@ def _cmd_px4_sim(args: argparse.Namespace) -> int:
 
 def _signing_keys(folder: Path, vehicles: int) -> dict[int, bytes]:
     """Vehicle i's MAVLink signing key from a swarm's credentials folder (drone_<i>/mavlink.key)."""
-    from flightstack.ground.keys import KeysError, read_mavlink_key
+    from flightstack.signing import read_key
 
     keys = {}
     for i in range(vehicles):
         path = folder / f"drone_{i}" / "mavlink.key"
         try:
-            keys[i] = read_mavlink_key(path)
-        except (OSError, KeysError) as exc:
+            keys[i] = read_key(path)
+        except (OSError, ValueError) as exc:
             raise UsageError("--signing-keys", f"no usable key for vehicle {i}: {exc}") from None
     return keys
 

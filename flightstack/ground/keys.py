@@ -34,9 +34,7 @@ import datetime
 import hashlib
 import json
 import os
-import re
 import secrets
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -63,36 +61,12 @@ class KeysError(ValueError):
     """A swarm folder that cannot be made or changed as asked; the message says why."""
 
 
-@dataclass(frozen=True)
-class NodeFiles:
-    """Where one node's credentials lie (`node_files`)."""
-
-    folder: Path
-    ca: Path
-    cert: Path
-    key: Path
-    access: Path
-    mavlink_key: Path | None  # drones only
-
-
 def drone_name(swarm: str, drone_id: int) -> str:
     return f"drone-{drone_id}.{swarm}"
 
 
 def ground_name(swarm: str) -> str:
     return f"ground.{swarm}"
-
-
-def node_files(folder: str | Path, drone_id: int | None = None) -> NodeFiles:
-    """A node's files inside a swarm folder (drone_id None: the ground station), or its own folder when
-    `folder` already is one (holds cert.pem)."""
-    folder = Path(folder)
-    if not (folder / "cert.pem").exists():
-        folder = folder / ("ground" if drone_id is None else f"drone_{drone_id}")
-    mavlink = folder / "mavlink.key" if drone_id is not None else None
-    return NodeFiles(
-        folder, folder / "ca.pem", folder / "cert.pem", folder / "key.pem", folder / "access.json", mavlink
-    )
 
 
 def read_manifest(folder: str | Path) -> dict[str, Any]:
@@ -108,14 +82,6 @@ def read_manifest(folder: str | Path) -> dict[str, Any]:
     if not isinstance(manifest, dict) or manifest.get("schema") != MANIFEST_SCHEMA:
         raise KeysError(f"{path}: not a {MANIFEST_SCHEMA} manifest")
     return manifest
-
-
-def read_mavlink_key(path: str | Path) -> bytes:
-    """A vehicle's 32-byte MAVLink 2 signing key from its hex file; KeysError names a malformed one."""
-    text = Path(path).read_text().strip()
-    if not re.fullmatch(r"[0-9a-f]{64}", text):
-        raise KeysError(f"{path}: a MAVLink signing key is {MAVLINK_KEY_BYTES} bytes as 64 hex digits")
-    return bytes.fromhex(text)
 
 
 def access_rules(swarm: str, drones: list[int]) -> dict[str, Any]:
@@ -303,14 +269,11 @@ def _write(path: Path, data: bytes, mode: int) -> None:
 
 __all__ = [
     "KeysError",
-    "NodeFiles",
     "access_rules",
     "add_drone",
     "drone_name",
     "ground_name",
     "init_swarm",
-    "node_files",
     "read_manifest",
-    "read_mavlink_key",
     "revoke_drone",
 ]

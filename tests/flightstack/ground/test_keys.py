@@ -20,10 +20,10 @@ from flightstack.ground.keys import (
     drone_name,
     init_swarm,
     read_manifest,
-    read_mavlink_key,
     revoke_drone,
 )
 from flightstack.peer import security_line, zenoh_config
+from flightstack.signing import read_key
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +55,7 @@ def test_a_new_swarm_folder_holds_every_nodes_files_with_private_keys_kept_priva
         assert {p.name for p in folder.iterdir()} >= {"ca.pem", "cert.pem", "key.pem", "access.json"}
         assert not (folder / "ca.key").exists()  # the authority's key never goes onto a node
     assert mode(swarm / "drone_1" / "mavlink.key") == 0o600
-    keys = {read_mavlink_key(swarm / f"drone_{k}" / "mavlink.key") for k in range(3)}
+    keys = {read_key(swarm / f"drone_{k}" / "mavlink.key") for k in range(3)}
     assert len(keys) == 3 and all(len(k) == 32 for k in keys)  # one secret per vehicle
     assert not (swarm / "ground" / "mavlink.key").exists()
 
