@@ -415,6 +415,7 @@ class Onboard:
             "control_drops": {} if self.control is None else self.control.drops.counts(),
             "peer_drops": self.peers.drops(),
             "peer_drop_details": self.peers.drop_details(),
+            "refused_by_reason": self.refused(),
             "security": security_line(self.config.credentials),
             "mavlink_signing": self.relay_stats,
         }
@@ -571,7 +572,6 @@ class Onboard:
         except (OSError, ValueError) as exc:
             raise VehicleError(f"MAVLink signing key: {exc}") from exc
         port = free_ports(1, "udp")[0]
-        self.relay_stats_path = Path(self.config.summary_path).with_suffix(".relay.json")
         command = [sys.executable, "-m", "flightstack.signing", "--key", self.config.mavlink_key,
                    "--listen", f"{match.group(1)}:{match.group(2)}", "--client-port", str(port),
                    "--stats", str(self.relay_stats_path)]  # fmt: skip

@@ -41,6 +41,11 @@ EPOCH_S = 1420070400  # 2015-01-01 UTC
 NEW_STREAM_WINDOW = 60 * 100_000  # a new stream's timestamp may lie at most a minute behind the newest seen
 
 
+def timestamp_now() -> int:
+    """The wall clock as a signing timestamp: 10 us units since 2015-01-01 UTC."""
+    return int(max(time.time() - EPOCH_S, 0.0) * 100_000)
+
+
 def _crc(data: bytes, crc: int = 0xFFFF) -> int:
     for byte in data:
         tmp = byte ^ (crc & 0xFF)
@@ -104,8 +109,7 @@ class Signer:
         """An unsigned MAVLink 2 frame, signed; ValueError for anything else."""
         if frame[0] != STX_V2 or frame[2] & SIGNED or len(frame) != HEADER + frame[1] + 2:
             raise ValueError("only an unsigned MAVLink 2 frame can be signed")
-        now = int(max(time.time() - EPOCH_S, 0.0) * 100_000)
-        self.timestamp = max(now, self.timestamp + 1)
+        self.timestamp = max(timestamp_now(), self.timestamp + 1)
         body = bytearray(frame)
         body[2] |= SIGNED
         crc = struct.unpack_from("<H", body, len(body) - 2)[0] ^ _DELTAS[frame[1]]
@@ -302,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["RelayStats", "Signer", "SigningRelay", "Verifier", "frames", "main", "read_key"]
+__all__ = ["RelayStats", "Signer", "SigningRelay", "Verifier", "frames", "main", "read_key", "timestamp_now"]
 
 if __name__ == "__main__":
     raise SystemExit(main())

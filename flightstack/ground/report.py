@@ -261,10 +261,7 @@ def build_report(
                 "scheduling": s.get("scheduling"),
                 "process": s.get("process") or {},
                 "safety_states": dict(states),
-                "refused": {
-                    **{f"peer.{k}": n for k, n in (s.get("peer_drops") or {}).items()},
-                    **{f"control.{k}": n for k, n in (s.get("control_drops") or {}).items()},
-                },
+                "refused": s.get("refused_by_reason") or {},
                 "error": s.get("error", "no summary written"),
             }
         )

@@ -35,6 +35,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from flightstack.signing import timestamp_now
+
 from . import frames
 from .frames import GeoOrigin
 from .params import ParamStore, decode_value, encode_value, param_name
@@ -146,9 +148,6 @@ class LinkStats:
     bad_signature: int = 0  # with signing on: frames unsigned, wrongly signed or replayed: refused
 
 
-SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing timestamps count 10 us units from 2015-01-01 UTC
-
-
 def enable_signing(mav: mavlink2.MAVLink, key: bytes, link_id: int) -> None:
     """Sign what `mav` packs and verify what it parses with `key` (unsigned frames refused), as link `link_id`;
     the first timestamp is the wall clock's (the protocol's: a receiver takes a new stream at most a minute
@@ -157,7 +156,7 @@ def enable_signing(mav: mavlink2.MAVLink, key: bytes, link_id: int) -> None:
     mav.signing.sign_outgoing = True
     mav.signing.allow_unsigned_callback = None
     mav.signing.link_id = link_id
-    mav.signing.timestamp = int(max(time.time() - SIGNING_EPOCH_S, 0.0) * 100_000)
+    mav.signing.timestamp = timestamp_now()
 
 
 class Link:
@@ -363,7 +362,7 @@ class SitlVehicle:
         if command == mavlink2.MAV_CMD_DO_REPOSITION:
             if not (math.isfinite(p[4]) and math.isfinite(p[5])):
                 return DENIED, "reposition needs latitude and longitude"
-            target = self._geo_target("reposition", p[4], p[5], p[6], self.origin.altitude_m)
+            target = self._geo_target("reposition", p[4], p[5], p[6])
             if isinstance(target, str):
                 return DENIED, target
             if not math.isfinite(p[6]):
@@ -380,7 +379,7 @@ class SitlVehicle:
             if p[0] > 0.5:
                 c.home_m = self.view.position_m.copy()
             elif math.isfinite(p[4]) and math.isfinite(p[5]):
-                home = self._geo_target("home", p[4], p[5], p[6], self.origin.altitude_m)
+                home = self._geo_target("home", p[4], p[5], p[6])
                 if isinstance(home, str):
                     return DENIED, home
                 c.home_m = home
@@ -414,11 +413,12 @@ class SitlVehicle:
             return ACCEPTED, ""
         return UNSUPPORTED, ""
 
-    def _geo_target(self, what: str, lat: float, lon: float, alt: float, default_alt: float) -> np.ndarray | str:
-        """World ENU of a global position, or why it is refused (off the globe, or beyond GEO_LIMIT_M)."""
+    def _geo_target(self, what: str, lat: float, lon: float, alt: float) -> np.ndarray | str:
+        """World ENU of a global position (a NaN altitude: the origin's), or why it is refused (off the globe,
+        or beyond GEO_LIMIT_M)."""
         if not (abs(lat) <= 90.0 and abs(lon) <= 180.0):
             return f"{what}: lat/lon not on Earth ({lat:.4g}, {lon:.4g})"  # fits a STATUSTEXT
-        target = self.origin.to_enu(lat, lon, alt if math.isfinite(alt) else default_alt)
+        target = self.origin.to_enu(lat, lon, alt if math.isfinite(alt) else self.origin.altitude_m)
         if not float(np.abs(target).max()) <= GEO_LIMIT_M:
             distance_km = float(np.linalg.norm(target)) / 1000
             return f"{what}: {distance_km:.0f} km from origin, limit {GEO_LIMIT_M / 1000:g}"
