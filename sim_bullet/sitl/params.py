@@ -72,6 +72,12 @@ def default_params(profile: VehicleProfile, sysid: int) -> list[Param]:
         Param("NAV_DLL_ACT", 0, INT32, 0, 6),
         Param("RTL_RETURN_ALT", 1.0, REAL32, 0.0, 150.0),  # PX4: 60 m
         Param("RTL_DESCEND_ALT", 0.5, REAL32, 0.0, 100.0),
+        # 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land (PX4's default: hold)
+        Param("GF_ACTION", 2, INT32, 0, 5),
+        Param("GF_MAX_HOR_DIST", 0.0, REAL32, 0.0, 10000.0),  # from home, m; 0: no limit
+        Param("GF_MAX_VER_DIST", 0.0, REAL32, 0.0, 1000.0),  # above home, m; 0: no limit
+        Param("NAV_ACC_RAD", 0.15, REAL32, 0.05, 200.0),  # PX4: 10 m
+        Param("NAV_MC_ALT_RAD", 0.1, REAL32, 0.05, 10.0),  # PX4: 0.8 m
         Param("BAT_N_CELLS", profile.battery.cells, INT32, 1, 14),
         Param("BAT_CAPACITY", profile.battery.capacity_mah, REAL32, 0.0, 1e5),
     ]

@@ -9,6 +9,12 @@ here is ENU; the MAVLink edge (vehicle.py, frames.py) converts.
 
 PX4 custom_mode = main_mode << 16 | sub_mode << 24 (PX4's px4_custom_mode.h). There is no RC in this SITL, so
 the manual modes (MANUAL, STABILIZED, ACRO) are refused, and POSCTL/ALTCTL hold position like AUTO.LOITER.
+
+AUTO.MISSION flies the uploaded mission through its navigator (`mission.MissionRunner`): switching to it
+needs a mission, switching away pauses it, switching back resumes it. The geofence (`mission.Geofence`,
+GF_MAX_HOR_DIST and GF_MAX_VER_DIST from home) is checked every tick while armed: entering a breach says
+so and takes GF_ACTION (0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land, PX4's values), once per
+breach; arming is refused while in breach. Return mode flies to the nearest of home and the rally points.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from .frames import wrap_pi
+from .mission import Geofence, MissionRunner, NavItem, NavLimits
 from .params import ParamStore
 
 ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
@@ -35,6 +42,7 @@ AIRBORNE_HEIGHT_M = 0.05  # above the resting height: off the ground
 LAND_DETECT_S = 0.3  # on the ground and slow for this long: landed (PX4's land detector takes ~1 s)
 OFFBOARD_STREAM_GAP_S = 0.5  # PX4 enters offboard only while setpoints arrive at >= 2 Hz
 IDLE_DESCENT_M_S = 0.3  # armed on the ground: push down so the motors idle instead of hovering
+GF_ACTIONS = ("none", "warning", "hold", "return", "terminate", "land")  # GF_ACTION's values, in order
 
 
 class Mode(Enum):
@@ -133,6 +141,13 @@ class Commander:
         self._idle = True
         self._state: VehicleState | None = None
         self.now_s = 0.0
+        self.mission = MissionRunner([])
+        self.geofence = Geofence()
+        self.rally: list[NavItem] = []
+        self.fence_breach: str | None = None  # why the vehicle is outside its geofence now, or None
+        self.fence_breaches = 0
+        self._hold_speed: float | None = None  # a reposition's ground speed; None: MPC_XY_VEL_MAX
+        self._rtl_target = self.home_m.copy()
 
     # -- requests (each returns MAV_RESULT, reason) ----------------------------------------------------
     def prearm_failures(self) -> list[str]:
@@ -148,8 +163,12 @@ class Commander:
             failures.append("battery critical")
         if s.tilt_rad > math.radians(30):
             failures.append("attitude not level")
-        if self.mode in (Mode.AUTO_LAND, Mode.AUTO_RTL, Mode.AUTO_MISSION):
+        if self.mode in (Mode.AUTO_LAND, Mode.AUTO_RTL):
             failures.append(f"arming not allowed in {self.mode.name}")
+        if self.mode is Mode.AUTO_MISSION and not self.mission.items:
+            failures.append("no mission")
+        if self.geofence_on and self._fence_violation(s) is not None:
+            failures.append("outside the geofence")
         if self.mode is Mode.OFFBOARD and not self._stream_alive():
             failures.append("no offboard setpoint stream")
         return failures
@@ -169,6 +188,8 @@ class Commander:
         self.reset_controller = True
         if self._state is not None and self.landed:
             self.home_m = self._state.position_m.copy()
+        if self.mode is Mode.AUTO_MISSION:
+            self.mission.begin(self.landed)
         return ACCEPTED, "armed"
 
     def disarm(self, force: bool = False) -> tuple[int, str]:
@@ -201,15 +222,47 @@ class Commander:
     def return_to_launch(self) -> tuple[int, str]:
         self._capture_hold()
         self._rtl_phase = "climb"
+        self._rtl_target = self._return_destination()
         self._set(Mode.AUTO_RTL)
         return ACCEPTED, "return"
 
-    def hold(self, position_m: np.ndarray | None = None) -> tuple[int, str]:
+    def hold(
+        self, position_m: np.ndarray | None = None, speed_m_s: float | None = None, yaw_rad: float | None = None
+    ) -> tuple[int, str]:
+        """AUTO.LOITER where the vehicle is, or at `position_m` (a reposition: flown at `speed_m_s`, facing
+        `yaw_rad`, when given)."""
         self._capture_hold()
         if position_m is not None:
             self._hold_m = np.array(position_m, dtype=float)
+            self._hold_speed = speed_m_s
+        if yaw_rad is not None:
+            self._hold_yaw = yaw_rad
         self._set(Mode.AUTO_LOITER)
         return ACCEPTED, "hold"
+
+    def load_mission(self, items: list[NavItem]) -> None:
+        """A new mission (uploaded whole): flown from its first item, at once if flying the old one."""
+        self.mission = MissionRunner(items)
+        if items:
+            self.mission.events.append(("current", 0))
+            if self.mode is Mode.AUTO_MISSION:
+                self.mission.begin(self.landed)
+        elif self.mode is Mode.AUTO_MISSION:
+            self._say("Mission cleared, holding", mavlink2.MAV_SEVERITY_WARNING)
+            self.hold()
+
+    def start_mission(self, first: int | None = None) -> tuple[int, str]:
+        """MISSION_START: AUTO.MISSION from item `first` (None: the current one)."""
+        if first is not None and not self.mission.set_current(first):
+            return DENIED, f"mission has no item {first}"
+        return self.set_mode(Mode.AUTO_MISSION)
+
+    @property
+    def geofence_on(self) -> bool:
+        """Whether the geofence is active: an action other than none, and zones or a distance limit."""
+        p = self.params
+        limits = p.get("GF_MAX_HOR_DIST") > 0 or p.get("GF_MAX_VER_DIST") > 0
+        return int(p.get("GF_ACTION")) != 0 and (bool(self.geofence) or limits)
 
     def set_mode(self, mode: Mode | None) -> tuple[int, str]:
         if mode is None:
@@ -219,7 +272,11 @@ class Commander:
         if mode in NEEDS_RC:
             return DENIED, f"{mode.name} needs manual control (no RC in SITL)"
         if mode is Mode.AUTO_MISSION:
-            return DENIED, "no mission loaded"
+            if not self.mission.items:
+                return DENIED, "Mission denied: no mission loaded"
+            self.mission.begin(self.landed)
+            self._set(Mode.AUTO_MISSION)
+            return ACCEPTED, "mission"
         if mode is Mode.OFFBOARD:
             if not self._stream_alive():
                 return DENIED, "Offboard denied: no setpoint stream (>= 2 Hz) before entry"
@@ -250,6 +307,7 @@ class Commander:
                 self._disarm("vehicle crashed", severity=mavlink2.MAV_SEVERITY_CRITICAL)
             return Guidance(np.zeros(3), 0.0, False)
         self._offboard_failsafe()
+        self._check_geofence(state)
         self._auto_disarm()
         if not self.armed:
             return Guidance(np.zeros(3), 0.0, False)
@@ -278,6 +336,8 @@ class Commander:
     # -- internals -------------------------------------------------------------------------------------
     def _set(self, mode: Mode) -> None:
         self.mode = mode
+        if mode is not Mode.AUTO_LOITER:
+            self._hold_speed = None
 
     def _say(self, text: str, severity: int = mavlink2.MAV_SEVERITY_INFO) -> None:
         self.messages.append((severity, text))
@@ -290,9 +350,52 @@ class Commander:
             self._set(Mode.AUTO_LOITER)
 
     def _capture_hold(self) -> None:
+        self._hold_speed = None
         if self._state is not None:
             self._hold_m = self._state.position_m.copy()
             self._hold_yaw = self._state.yaw_rad
+
+    def _return_destination(self) -> np.ndarray:
+        """Home or the nearest rally point (PX4's RTL_TYPE 0), horizontally from where the vehicle is."""
+        here = self._state.position_m if self._state is not None else self.home_m
+        best = self.home_m.copy()
+        best_distance = float(np.hypot(*(best[:2] - here[:2])))
+        for point in self.rally:
+            assert point.xy is not None
+            z = self.home_m[2] if point.z is None else point.z + (self.home_m[2] if point.z_relative else 0.0)
+            distance = float(np.hypot(*(point.xy - here[:2])))
+            if distance < best_distance:
+                best, best_distance = np.array([point.xy[0], point.xy[1], z]), distance
+        return best
+
+    def _fence_violation(self, s: VehicleState) -> str | None:
+        p = self.params
+        offset = s.position_m - self.home_m
+        max_hor, max_ver = p.get("GF_MAX_HOR_DIST"), p.get("GF_MAX_VER_DIST")
+        if max_hor > 0 and float(np.hypot(*offset[:2])) > max_hor:
+            return f"beyond {max_hor:g} m from home"
+        if max_ver > 0 and float(offset[2]) > max_ver:
+            return f"above {max_ver:g} m over home"
+        return self.geofence.violation(s.position_m[:2])
+
+    def _check_geofence(self, s: VehicleState) -> None:
+        """Enter or leave a breach; the action is taken on entering, once."""
+        why = self._fence_violation(s) if self.armed and self.geofence_on else None
+        if why is None or self.fence_breach is not None:
+            self.fence_breach = why
+            return
+        self.fence_breach = why
+        self.fence_breaches += 1
+        action = GF_ACTIONS[int(self.params.get("GF_ACTION"))]
+        self._say(f"Geofence breached: {why}, action {action}", mavlink2.MAV_SEVERITY_CRITICAL)
+        if action == "hold":
+            self.hold()
+        elif action == "return":
+            self.return_to_launch()
+        elif action == "land":
+            self.land()
+        elif action == "terminate":
+            self._disarm("flight termination (geofence)", mavlink2.MAV_SEVERITY_EMERGENCY)
 
     def _stream_alive(self) -> bool:
         """PX4's offboard availability: the newest setpoint is at most 0.5 s old (a >= 2 Hz stream). PX4
@@ -384,7 +487,31 @@ class Commander:
             return self._rtl_command(s), self._heading(s, self._hold_yaw)
         if self.mode is Mode.OFFBOARD and self._setpoint is not None:
             return self._offboard_command(s)
-        return self._goto(s, self._hold_m, p.get("MPC_XY_VEL_MAX")), self._heading(s, self._hold_yaw)
+        if self.mode is Mode.AUTO_MISSION:
+            return self._mission_command(s)
+        speed = p.get("MPC_XY_VEL_MAX") if self._hold_speed is None else self._hold_speed
+        return self._goto(s, self._hold_m, speed), self._heading(s, self._hold_yaw)
+
+    def _mission_command(self, s: VehicleState) -> tuple[np.ndarray, float]:
+        p = self.params
+        limits = NavLimits(self.home_m[2], p.get("MIS_TAKEOFF_ALT"), p.get("NAV_ACC_RAD"), p.get("NAV_MC_ALT_RAD"))
+        order = self.mission.step(s.position_m, self.landed, self.now_s, limits)
+        if order.kind == "return":
+            self.return_to_launch()
+            return self._rtl_command(s), self._heading(s, self._hold_yaw)
+        self._hold_m = order.target.copy()  # the land command descends over it
+        if order.kind == "land":
+            velocity = self._land_command(s)
+            if order.speed_down is not None:
+                velocity[2] = -min(order.speed_down, p.get("MPC_Z_VEL_MAX_DN"))
+            return velocity, self._heading(s, self._hold_yaw)
+        cruise = p.get("MPC_XY_CRUISE") if order.speed_xy is None else min(order.speed_xy, p.get("MPC_XY_VEL_MAX"))
+        velocity = self._goto(s, order.target, cruise)
+        if order.speed_up is not None:
+            velocity[2] = min(velocity[2], order.speed_up)
+        if order.speed_down is not None:
+            velocity[2] = max(velocity[2], -order.speed_down)
+        return velocity, self._heading(s, self._hold_yaw)
 
     def _land_command(self, s: VehicleState) -> np.ndarray:
         velocity = self._goto(s, np.array([self._hold_m[0], self._hold_m[1], s.position_m[2]]), 0.5)
@@ -399,7 +526,7 @@ class Commander:
                 self._rtl_phase = "return"
             return self._goto(s, np.array([self._hold_m[0], self._hold_m[1], return_alt]), p.get("MPC_XY_CRUISE"))
         if self._rtl_phase == "return":
-            target = np.array([self.home_m[0], self.home_m[1], return_alt])
+            target = np.array([self._rtl_target[0], self._rtl_target[1], return_alt])
             if np.hypot(*(target[:2] - s.position_m[:2])) < 0.1:
                 self._rtl_phase = "land"
                 self._hold_m = target

@@ -19,8 +19,10 @@ Link hygiene, for a network shared with strangers:
   received unsigned, signed with another key, or with a timestamp not after the last one of its stream (a
   replay) is refused and counted (`LinkStats.bad_signature`). Each link is its own signing channel (link id
   0 offboard, 1 GCS) and keeps its streams' timestamps across datagrams.
-Frames are converted with `frames` only; `Commander` (px4_modes) holds the flight logic. The vehicle reads
-the simulator through `VehicleView`, which the server fills each tick.
+Frames are converted with `frames` only; `Commander` (px4_modes) holds the flight logic, `MissionProtocol`
+(mission_protocol) the mission, fence and rally plans, which the vehicle hands to the commander resolved in
+world ENU whenever one changes. The vehicle reads the simulator through `VehicleView`, which the server
+fills each tick.
 """
 
 from __future__ import annotations
@@ -39,6 +41,8 @@ from flightstack.signing import timestamp_now
 
 from . import frames
 from .frames import GeoOrigin
+from .mission import FENCE, MISSION, Geofence, rally_points, resolve
+from .mission_protocol import MissionProtocol, MissionStore
 from .params import ParamStore, decode_value, encode_value, param_name
 from .px4_modes import (
     ACCEPTED,
@@ -47,8 +51,10 @@ from .px4_modes import (
     FORCE_MAGIC,
     UNSUPPORTED,
     Commander,
+    Mode,
     OffboardSetpoint,
     heartbeat_fields,
+    mode_from_custom,
     mode_from_main_sub,
 )
 
@@ -73,7 +79,9 @@ DEFAULT_RATES_HZ = {
     mavlink2.MAVLINK_MSG_ID_DISTANCE_SENSOR: 10.0,
     mavlink2.MAVLINK_MSG_ID_OBSTACLE_DISTANCE: 10.0,
     mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU: 0.0,
+    mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
 }
+REACHED_REPEATS = 10  # PX4 repeats the last MISSION_ITEM_REACHED with MISSION_CURRENT this many times
 
 _SENSORS = (
     mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO
@@ -93,8 +101,13 @@ _SENSORS = (
     | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY
     | mavlink2.MAV_SYS_STATUS_SENSOR_PROXIMITY
 )
+_GEOFENCE = mavlink2.MAV_SYS_STATUS_GEOFENCE
 _CAPABILITIES = (
     mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
     | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
     | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
@@ -246,7 +259,18 @@ class SitlVehicle:
             mavlink2.MAVLINK_MSG_ID_OBSTACLE_DISTANCE: self._obstacle_distance,
             mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU: self._highres_imu,
             mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+            mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT: self._mission_current,
         }
+        self.missions = MissionStore()
+        self.mission_protocol = MissionProtocol(
+            self.sysid,
+            self.missions,
+            self._on_plan_change,
+            lambda seq: self.commander.mission.set_current(seq),
+            lambda: self.commander.mission.current,
+            lambda severity, text: self.commander.messages.append((severity, text)),
+        )
+        self._reached_resends: dict[int, int] = {}  # link index -> MISSION_ITEM_REACHED repeats left
         self.handlers = {
             "COMMAND_LONG": self._on_command,
             "COMMAND_INT": self._on_command,
@@ -255,6 +279,8 @@ class SitlVehicle:
             "PARAM_REQUEST_READ": self._on_param_request_read,
             "PARAM_SET": self._on_param_set,
             "TIMESYNC": self._on_timesync,
+            "SET_MODE": self._on_set_mode,
+            **dict.fromkeys(self.mission_protocol.handlers, self.mission_protocol.handle),
         }
         self.commands_seen: dict[int, int] = {}  # command id -> count, for tests and diagnostics
         self.setpoints_received = 0
@@ -367,7 +393,19 @@ class SitlVehicle:
                 return DENIED, target
             if not math.isfinite(p[6]):
                 target[2] = self.view.position_m[2]
-            return c.hold(target)
+            speed = p[0] if math.isfinite(p[0]) and p[0] > 0 else None  # -1: the default speed
+            yaw = float(frames.yaw_ned_to_enu(math.radians(p[3]))) if math.isfinite(p[3]) else None
+            return c.hold(target, speed, yaw)
+        if command == mavlink2.MAV_CMD_MISSION_START:
+            first = int(p[0]) if math.isfinite(p[0]) and p[0] >= 0 else None
+            return c.start_mission(first)
+        if command == mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT:
+            if math.isfinite(p[1]) and int(p[1]) == 1:
+                c.mission.restart()
+            if math.isfinite(p[0]) and p[0] >= 0 and not c.mission.set_current(int(p[0])):
+                return DENIED, f"mission has no item {p[0]:g}"
+            after.append(self._mission_current(link))
+            return ACCEPTED, ""
         if command == mavlink2.MAV_CMD_DO_CHANGE_SPEED:
             if p[1] == -1.0:  # the protocol's "no change"
                 return ACCEPTED, ""
@@ -503,14 +541,36 @@ class SitlVehicle:
         self.params.set(name, decode_value(m.param_value, p.type))
         link.send(self._param_value(link, self.params.index_of(name)))
 
+    def _on_set_mode(self, link: Link, m) -> None:
+        """SET_MODE, the message older ground stations send instead of DO_SET_MODE."""
+        if m.target_system != self.sysid or not m.base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return
+        before = (self.commander.mode, self.commander.armed)
+        result, reason = self.commander.set_mode(mode_from_custom(m.custom_mode))
+        if result != ACCEPTED and reason:
+            self.commander.messages.append((mavlink2.MAV_SEVERITY_WARNING, reason))
+        if (self.commander.mode, self.commander.armed) != before:
+            self.announce_state()
+
+    def _on_plan_change(self, mission_type: int) -> None:
+        items = self.missions.plans[mission_type]
+        if mission_type == MISSION:
+            self.commander.load_mission(resolve(items, self.origin))
+        elif mission_type == FENCE:
+            self.commander.geofence = Geofence.from_items(items, self.origin)
+        else:
+            self.commander.rally = rally_points(items, self.origin)
+
     def _on_timesync(self, link: Link, m) -> None:
         if m.tc1 == 0:
             link.send(link.encoder.timesync_encode(time.monotonic_ns(), m.ts1))
 
     # -- streams -------------------------------------------------------------------------------------
     def send_due(self, now_wall_s: float) -> None:
-        """Send every stream whose interval has passed, on every link."""
-        for link in self.links:
+        """Send every stream whose interval has passed, on every link, and the mission's news."""
+        self.mission_protocol.tick()
+        self._send_mission_events()
+        for k, link in enumerate(self.links):
             for msg_id, interval in link.interval_s.items():
                 if interval <= 0 or now_wall_s < link.next_due[msg_id]:
                     continue
@@ -522,7 +582,40 @@ class SitlVehicle:
                     link.stats.send_errors += 1
                     continue
                 link.send(message)
+                if msg_id == mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT:
+                    self._repeat_reached(k, link)
         self._flush_statustext()
+
+    def _send_mission_events(self) -> None:
+        """MISSION_CURRENT when the current item changes and MISSION_ITEM_REACHED when one is reached, on every
+        link at once (the 1 Hz MISSION_CURRENT stream repeats them)."""
+        events = self.commander.mission.events
+        while events:
+            kind, seq = events.pop(0)
+            for link in self.links:
+                if kind == "current":
+                    link.send(self._mission_current(link))
+                else:
+                    link.send(link.encoder.mission_item_reached_encode(seq))
+            if kind == "reached":
+                self._reached_resends = dict.fromkeys(range(len(self.links)), REACHED_REPEATS)
+
+    def _repeat_reached(self, k: int, link: Link) -> None:
+        """With link k's MISSION_CURRENT, the last MISSION_ITEM_REACHED again, REACHED_REPEATS times."""
+        reached = self.commander.mission.reached
+        if self._reached_resends.get(k, 0) > 0 and reached >= 0:
+            self._reached_resends[k] -= 1
+            link.send(link.encoder.mission_item_reached_encode(reached))
+
+    def _mission_current(self, link: Link):
+        runner = self.commander.mission
+        in_mission = self.commander.mode is Mode.AUTO_MISSION
+        return link.encoder.mission_current_encode(
+            runner.current if runner.items else 0,
+            len(runner.items) if runner.items else UINT16_MAX,
+            runner.state(in_mission),
+            1 if in_mission else 2,
+        )
 
     def _flush_statustext(self) -> None:
         while self.commander.messages:
@@ -560,6 +653,10 @@ class SitlVehicle:
         present = _SENSORS | mavlink2.MAV_SYS_STATUS_PREARM_CHECK
         if not self.commander.prearm_failures():
             health |= mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+        if self.commander.geofence_on:  # present only when set up, healthy unless breached
+            present |= _GEOFENCE
+            if self.commander.fence_breach is None:
+                health |= _GEOFENCE
         return link.encoder.sys_status_encode(
             present,
             present,
