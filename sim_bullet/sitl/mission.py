@@ -328,6 +328,7 @@ class MissionRunner:
     speed_down: float | None = None
     _anchor: np.ndarray | None = None  # where the current item began (targets "where the vehicle is")
     _arrived_s: float | None = None
+    _held_at: np.ndarray | None = None  # where the last item held: the mission ends holding there
     _jumps_done: dict[int, int] = field(default_factory=dict)
     _climbing_first: bool = False
 
@@ -371,7 +372,7 @@ class MissionRunner:
         for _ in range(len(self.items) + 1):  # items without a position pass in the same tick
             if self.finished or not self.items:
                 if self._anchor is None:
-                    self._anchor = position.copy()
+                    self._anchor = position.copy() if self._held_at is None else self._held_at
                 return self._goto(self._here(position))  # PX4 loiters where the mission ended
             item = self.items[self.current]
             if self._anchor is None:
@@ -434,6 +435,7 @@ class MissionRunner:
     def _reached_then(self, item: NavItem, hold_at: np.ndarray, now_s: float, hold_s: float) -> Order | None:
         if self._arrived_s is None:
             self._arrived_s = now_s
+        self._held_at = hold_at
         if now_s - self._arrived_s < hold_s or not item.autocontinue:
             if not item.autocontinue and self.reached != self.current:
                 self._reach()
@@ -470,6 +472,7 @@ class MissionRunner:
     def _jump(self, item: NavItem) -> Order | None:
         repeat = int(item.params[1])
         done = self._jumps_done.get(item.seq, 0)
+        self._reach()
         if repeat < 0 or done < repeat:
             self._jumps_done[item.seq] = done + 1
             self.set_current(int(item.params[0]))
@@ -496,6 +499,7 @@ class MissionRunner:
     def _start_item(self) -> None:
         self._anchor = None
         self._arrived_s = None
+        self._held_at = None
 
 
 # -- geofence and rally points -------------------------------------------------------------------------

@@ -41,6 +41,7 @@ from flightstack.signing import timestamp_now
 
 from . import frames
 from .frames import GeoOrigin
+from .ftp import COMPONENT_METADATA_ID, FtpServer, component_metadata, vehicle_files
 from .mission import FENCE, MISSION, Geofence, rally_points, resolve
 from .mission_protocol import MissionProtocol, MissionStore
 from .params import ParamStore, decode_value, encode_value, param_name
@@ -108,6 +109,7 @@ _CAPABILITIES = (
     | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT
     | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
     | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_FTP
     | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
     | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
@@ -260,7 +262,10 @@ class SitlVehicle:
             mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU: self._highres_imu,
             mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
             mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT: self._mission_current,
+            COMPONENT_METADATA_ID: self._component_metadata,
         }
+        self.files = vehicle_files(params)  # what MAVLink FTP serves: PX4's component metadata
+        self.ftp = FtpServer(self.files)
         self.missions = MissionStore()
         self.mission_protocol = MissionProtocol(
             self.sysid,
@@ -280,6 +285,7 @@ class SitlVehicle:
             "PARAM_SET": self._on_param_set,
             "TIMESYNC": self._on_timesync,
             "SET_MODE": self._on_set_mode,
+            "FILE_TRANSFER_PROTOCOL": self._on_ftp,
             **dict.fromkeys(self.mission_protocol.handlers, self.mission_protocol.handle),
         }
         self.commands_seen: dict[int, int] = {}  # command id -> count, for tests and diagnostics
@@ -552,6 +558,15 @@ class SitlVehicle:
         if (self.commander.mode, self.commander.armed) != before:
             self.announce_state()
 
+    def _on_ftp(self, link: Link, m) -> None:
+        """MAVLink FTP (`ftp.FtpServer`): every request answered, if only with a NAK, so no client waits for
+        a timeout."""
+        if m.target_system not in (0, self.sysid) or m.target_component not in (0, AUTOPILOT_COMPONENT):
+            return
+        client = (m.get_srcSystem(), m.get_srcComponent())
+        for payload in self.ftp.handle(bytes(m.payload), client):
+            link.send(link.encoder.file_transfer_protocol_encode(0, *client, list(payload)))
+
     def _on_plan_change(self, mission_type: int) -> None:
         items = self.missions.plans[mission_type]
         if mission_type == MISSION:
@@ -653,10 +668,10 @@ class SitlVehicle:
         present = _SENSORS | mavlink2.MAV_SYS_STATUS_PREARM_CHECK
         if not self.commander.prearm_failures():
             health |= mavlink2.MAV_SYS_STATUS_PREARM_CHECK
-        if self.commander.geofence_on:  # present only when set up, healthy unless breached
+        if self.commander.geofence_on:  # present only when set up
             present |= _GEOFENCE
-            if self.commander.fence_breach is None:
-                health |= _GEOFENCE
+        if self.commander.fence_breach is None:  # healthy unless breached (a clear bit reads as a breach)
+            health |= _GEOFENCE
         return link.encoder.sys_status_encode(
             present,
             present,
@@ -791,6 +806,9 @@ class SitlVehicle:
         return link.encoder.highres_imu_encode(
             self._time_usec(), *acc.tolist(), *gyro.tolist(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 20.0, 0b111111
         )
+
+    def _component_metadata(self, link: Link):
+        return component_metadata(self.files, self._time_boot_ms()).message()
 
     def _autopilot_version(self, link: Link):
         return link.encoder.autopilot_version_encode(

@@ -1,12 +1,13 @@
 """Unmodified MAVSDK 4 flies PX4 missions on a SITL vehicle: upload, fly with MissionProgress to the last item,
 pause and resume, download back equal; a geofence uploaded and a breach answered with GF_ACTION; goto_location
-(DO_REPOSITION) flown to its target at its altitude. One lockstep SITL world driven at 3x simulated time on
-a background thread, on a free UDP port chosen at run time."""
+(DO_REPOSITION) flown to its target at its altitude; MAVLink FTP lists and reads the component metadata, and
+MAVSDK's component-metadata plugin fetches the parameter metadata through it. One lockstep SITL world driven
+at 3x simulated time on a background thread, on a free UDP port chosen at run time."""
 
 from __future__ import annotations
 
 import asyncio
-import math
+import json
 import threading
 import time
 
@@ -17,6 +18,8 @@ mavsdk = pytest.importorskip("mavsdk.asyncio")
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
+from mavsdk.asyncio.plugins.component_metadata import ComponentMetadataAsync, MetadataType  # noqa: E402
+from mavsdk.asyncio.plugins.ftp import FilesystemEntry, FtpAsync  # noqa: E402
 from mavsdk.asyncio.plugins.geofence import Circle, FenceType, GeofenceAsync, GeofenceData, Point, Polygon  # noqa: E402
 from mavsdk.asyncio.plugins.mission import MissionAsync, MissionItem, MissionPlan  # noqa: E402
 from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
@@ -117,7 +120,29 @@ async def _mission_flight(port: int, server: SitlServer) -> dict:
     return out
 
 
-def _fly_in_lockstep(coroutine_of, timeout_s: float) -> tuple[dict, SitlServer]:
+async def _files(port: int, server: SitlServer, local_dir: str) -> dict:
+    out: dict = {}
+    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
+        await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+        system = await sdk.first_autopilot(10.0)
+        assert system is not None, "no autopilot discovered"
+        ftp = FtpAsync(system)
+        t0 = time.monotonic()
+        out["root"] = {e.name: e.entry_type for e in (await ftp.list_directory("/")).entries}
+        out["extras"] = {e.name: e.size_bytes for e in (await ftp.list_directory("/etc/extras")).entries}
+        async for _ in ftp.download("/etc/extras/component_general.json", local_dir, True):
+            pass
+        out["ftp_s"] = time.monotonic() - t0
+        metadata = ComponentMetadataAsync(system)
+        await metadata.request_autopilot_component()
+        async for available in metadata.subscribe_metadata_available():
+            if available.type == MetadataType.PARAMETER:
+                out["parameters"] = json.loads(available.json_metadata)
+                break
+    return out
+
+
+def _fly_in_lockstep(coroutine_of, timeout_s: float, *args) -> dict:
     port = free_udp_ports(1)[0]
     config = SitlConfig(lockstep=True, offboard_ports=(port,), gcs_port=None, scenario_overrides=NO_OBSTACLES)
     with SitlServer(config) as server:
@@ -132,18 +157,18 @@ def _fly_in_lockstep(coroutine_of, timeout_s: float) -> tuple[dict, SitlServer]:
         driver = threading.Thread(target=drive, daemon=True)
         driver.start()
         try:
-            result = asyncio.run(asyncio.wait_for(coroutine_of(port, server), timeout_s))
+            result = asyncio.run(asyncio.wait_for(coroutine_of(port, server, *args), timeout_s))
         finally:
             stop.set()
             driver.join(timeout=5.0)
         assert sum(server.vehicle_errors) == 0
         assert sum(link.stats.dropped for link in server.vehicles[0].links) == 0
-        return result, server
+        return result
 
 
 def test_mavsdk_flies_pauses_resumes_and_downloads_a_mission_then_a_geofence_breach_returns():
     t0 = time.monotonic()
-    flight, server = _fly_in_lockstep(_mission_flight, 120.0)
+    flight = _fly_in_lockstep(_mission_flight, 120.0)
     start = flight["start"]
     # uploaded as PX4 stores it: the takeoff, two waypoints (with a speed change each), a loiter, a landing
     commands = [item.command for item in flight["uploaded"]]
@@ -175,3 +200,16 @@ def test_mavsdk_flies_pauses_resumes_and_downloads_a_mission_then_a_geofence_bre
     assert not flight["fence_healthy_in_breach"]
     assert np.hypot(*(flight["returned_to"][:2] - landed[:2])) < 0.15  # home: where it armed the second time
     print(f"\nMAVSDK mission, pause/resume, download, reposition and geofence return: {time.monotonic() - t0:.1f} s")
+
+
+def test_mavsdk_lists_and_reads_the_component_metadata_over_ftp(tmp_path):
+    got = _fly_in_lockstep(_files, 60.0, str(tmp_path))
+    assert got["root"]["etc"] == FilesystemEntry.EntryType.DIRECTORY
+    assert {"component_general.json", "parameters.json"} <= set(got["extras"])
+    downloaded = (tmp_path / "component_general.json").read_bytes()
+    assert len(downloaded) == got["extras"]["component_general.json"]
+    general = json.loads(downloaded)
+    assert any(entry["type"] == 1 for entry in general["metadataTypes"])  # the parameter metadata
+    listed = {p["name"] for p in got["parameters"]["parameters"]}
+    assert {"GF_ACTION", "NAV_ACC_RAD", "MPC_XY_CRUISE", "COM_OF_LOSS_T"} <= listed
+    assert got["ftp_s"] < 10.0  # answered, never left to a client's timeouts

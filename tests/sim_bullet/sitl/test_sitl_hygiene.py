@@ -138,6 +138,16 @@ FUZZED = (
     (mavlink2.MAVLink_param_request_read_message, 0.04),
     (mavlink2.MAVLink_param_request_list_message, 0.01),
     (mavlink2.MAVLink_timesync_message, 0.02),
+    (mavlink2.MAVLink_set_mode_message, 0.02),
+    (mavlink2.MAVLink_file_transfer_protocol_message, 0.03),
+    (mavlink2.MAVLink_mission_count_message, 0.02),
+    (mavlink2.MAVLink_mission_item_int_message, 0.03),
+    (mavlink2.MAVLink_mission_item_message, 0.01),
+    (mavlink2.MAVLink_mission_request_int_message, 0.01),
+    (mavlink2.MAVLink_mission_request_list_message, 0.01),
+    (mavlink2.MAVLink_mission_ack_message, 0.01),
+    (mavlink2.MAVLink_mission_set_current_message, 0.01),
+    (mavlink2.MAVLink_mission_clear_all_message, 0.005),
 )
 HANDLED_COMMANDS = (
     mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
@@ -155,6 +165,8 @@ HANDLED_COMMANDS = (
     mavlink2.MAV_CMD_REQUEST_MESSAGE,
     mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
     mavlink2.MAV_CMD_GET_HOME_POSITION,
+    mavlink2.MAV_CMD_MISSION_START,
+    mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT,
 )
 INT_RANGES = {
     "uint8_t": (0, 2**8 - 1),
@@ -186,8 +198,11 @@ def random_message(rng: np.random.Generator, sysid: int):
     kinds, weights = zip(*FUZZED, strict=True)
     cls = kinds[rng.choice(len(kinds), p=np.array(weights) / sum(weights))]
     values = []
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
     for name, ftype in zip(cls.fieldnames, cls.fieldtypes, strict=True):
-        if name == "target_system" and rng.random() < 0.9:
+        if lengths[name] and ftype != "char":  # FILE_TRANSFER_PROTOCOL's payload: a request made of random bytes
+            values.append(list(rng.bytes(lengths[name])))
+        elif name == "target_system" and rng.random() < 0.9:
             values.append(int(rng.choice([sysid, 0])))
         elif name == "command" and rng.random() < 0.85:
             values.append(int(rng.choice(HANDLED_COMMANDS)))
