@@ -415,6 +415,14 @@ class SitlServer:
                     "setpoints_received": v.setpoints_received,
                     "commands": {str(k): n for k, n in sorted(v.commands_seen.items())},
                     "errors": self.vehicle_errors[v.index],
+                    "mission": {
+                        "items": len(v.commander.mission.items),
+                        "current": v.commander.mission.current,
+                        "reached": v.commander.mission.reached,
+                        "finished": v.commander.mission.finished,
+                        **v.mission_protocol.stats,
+                    },
+                    "geofence": {"on": v.commander.geofence_on, "breaches": v.commander.fence_breaches},
                     "links": {
                         link.name: {"port": link.port, "remote": list(link.remote), **vars(link.stats)}
                         for link in v.links

@@ -41,7 +41,7 @@ PROFILE = "cf21"  # the profile of the test scenario (tests/conftest.py BASE_SCE
 TAKEOFF_ALT_M = 2.0
 # East and north of the spawn point, at TAKEOFF_ALT_M: 3 m apart, their leg 1 m from the takeoff point
 WAYPOINTS_EN_M = ((1.5, 1.0), (-1.5, 1.0))
-REACHED_M = 0.5
+REACHED_M = 0.25  # NAV_ACC_RAD (0.15 m) plus the track's overshoot at a corner
 
 
 @contextlib.contextmanager
