@@ -1,7 +1,7 @@
 """`flightstack`: the drone-side command line: inspect and validate vehicle profiles (`profile`), fly a
 scenario through the onboard loops (`fly`), the main job on SITL vehicles with one onboard process per drone
 (`demo`) and one such process (`onboard`), measure the loop's compute, neighbour-state age and jitter
-(`bench`), make a swarm's credentials (`keys`)."""
+(`bench`), make a swarm's credentials (`keys`), check a fleet file (`fleet`)."""
 
 from __future__ import annotations
 
@@ -194,6 +194,26 @@ def _cmd_keys(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_fleet(args: argparse.Namespace) -> int:
+    from .ground.fleet import fleet_summary, load_fleet
+
+    summary = fleet_summary(load_fleet(args.file))  # a ConfigError: one line naming the key, exit 2
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    fence = summary["geofence"]
+    print(f"fleet {summary['swarm']} ({args.file}, sha256 {summary['sha256'][:16]}): scenario {summary['scenario']}, "
+          f"{len(summary['waypoints_m'])} waypoints, geofence {len(fence['polygon_m'])} vertices "
+          f"up to {fence['max_altitude_m']} m, action {fence['action']}")  # fmt: skip
+    print(f"  {'id':>3} {'type':<8} {'sysid':>5} {'link':<32} {'start (m)':<20} {'onboard':<7} enabled")
+    for v in summary["vehicles"]:
+        start = ", ".join(f"{c:.2f}" for c in v["start_m"])
+        row = f"{v['id']:>3} {v['type']:<8} {v['sysid']:>5} {v['link']:<32} {start:<20} {v['onboard']:<7}"
+        print(f"  {row} {v['enabled']}")
+    print(f"  on a vehicle failure: {summary['on_vehicle_failure']} (at least {summary['min_vehicles']} fly)")
+    return 0
+
+
 def _cmd_onboard(args: argparse.Namespace) -> int:
     from .onboard import onboard_main
 
@@ -313,6 +333,12 @@ def build_parser() -> argparse.ArgumentParser:
     for action in (init, add, revoke, show):
         action.add_argument("--json", action="store_true", help="print the manifest as JSON")
     keys.set_defaults(func=_cmd_keys)
+    fleet = sub.add_parser("fleet", help="a fleet of real vehicles: its fleet file (docs/fleet.md)")
+    fleet_actions = fleet.add_subparsers(dest="action", required=True, metavar="ACTION")
+    validate = fleet_actions.add_parser("validate", help="read and check a fleet file, and show what it resolves to")
+    validate.add_argument("file", type=a.existing_file, help="the fleet file (YAML)")
+    validate.add_argument("--json", action="store_true", help="print the resolved fleet as JSON")
+    fleet.set_defaults(func=_cmd_fleet)
     onboard = sub.add_parser("onboard", help="one drone's onboard process (what `demo` starts per drone)")
     onboard.add_argument(
         "--config", type=a.existing_file, required=True, help="the drone's onboard config (drone_<i>.json)"
