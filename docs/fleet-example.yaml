@@ -49,7 +49,7 @@ preflight:                    # each check's threshold; a vehicle failing one is
   start_tolerance_m: 0.3      # the vehicle's pose against its declared start
   position_variance_max_m2: 0.01
   clock_offset_max_ms: 20.0   # its onboard clock against the ground station's, after estimation
-  timeout_s: 10.0
+  timeout_s: 5.0             # a vehicle that does not answer within it fails its link check
 on_vehicle_failure: exclude   # exclude: fly without it; abort_all: nobody takes off
 min_vehicles: 4               # fewer than this pass preflight: nobody takes off
 ground_station_lost: {action: land, timeout_s: 5.0}   # finish, hold or land, after this long without it

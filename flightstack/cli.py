@@ -197,7 +197,10 @@ def _cmd_keys(args: argparse.Namespace) -> int:
 def _cmd_fleet(args: argparse.Namespace) -> int:
     from .ground.fleet import fleet_summary, load_fleet
 
-    summary = fleet_summary(load_fleet(args.file))  # a ConfigError: one line naming the key, exit 2
+    fleet = load_fleet(args.file)  # a ConfigError: one line naming the key, exit 2
+    if args.action == "check":
+        return _fleet_check(args, fleet)
+    summary = fleet_summary(fleet)
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
@@ -212,6 +215,23 @@ def _cmd_fleet(args: argparse.Namespace) -> int:
         print(f"  {row} {v['enabled']}")
     print(f"  on a vehicle failure: {summary['on_vehicle_failure']} (at least {summary['min_vehicles']} fly)")
     return 0
+
+
+def _fleet_check(args: argparse.Namespace, fleet) -> int:
+    """Preflight: 0 when the fleet may fly (its vehicles that passed), 1 when it may not."""
+    import asyncio
+
+    from .ground.preflight import format_report, preflight
+
+    progress = (lambda line: print(line, file=sys.stderr)) if args.json else print
+    report = asyncio.run(
+        preflight(fleet, set_params=args.set_params, upload_geofence=args.upload_geofence, progress=progress)
+    )
+    data = report.to_dict()
+    if args.out is not None:
+        args.out.write_text(json.dumps(data, indent=2))
+    print(json.dumps(data, indent=2) if args.json else format_report(report))
+    return 0 if report.go else 1
 
 
 def _cmd_onboard(args: argparse.Namespace) -> int:
@@ -338,6 +358,16 @@ def build_parser() -> argparse.ArgumentParser:
     validate = fleet_actions.add_parser("validate", help="read and check a fleet file, and show what it resolves to")
     validate.add_argument("file", type=a.existing_file, help="the fleet file (YAML)")
     validate.add_argument("--json", action="store_true", help="print the resolved fleet as JSON")
+    check = fleet_actions.add_parser(
+        "check", help="preflight every enabled vehicle at once: a table of checks, then who may fly (exit 1: nobody)"
+    )
+    check.add_argument("file", type=a.existing_file, help="the fleet file (YAML)")
+    check.add_argument("--set-params", action="store_true", help="set the PX4 parameters the file names first")
+    check.add_argument(
+        "--upload-geofence", action="store_true", help="upload the file's geofence to every vehicle first"
+    )
+    check.add_argument("--out", type=Path, help="also write the report here (JSON)")
+    check.add_argument("--json", action="store_true", help="print the report as JSON (progress lines on stderr)")
     fleet.set_defaults(func=_cmd_fleet)
     onboard = sub.add_parser("onboard", help="one drone's onboard process (what `demo` starts per drone)")
     onboard.add_argument(

@@ -408,7 +408,7 @@ def _preflight(s: Section) -> Preflight:
         start_tolerance_m=s.number("start_tolerance_m", 0.3, lo=0, lo_open=True),
         position_variance_max_m2=s.number("position_variance_max_m2", 0.01, lo=0, lo_open=True),
         clock_offset_max_ms=s.number("clock_offset_max_ms", 20.0, lo=0, lo_open=True),
-        timeout_s=s.number("timeout_s", 10.0, lo=1, hi=300),
+        timeout_s=s.number("timeout_s", 5.0, lo=1, hi=300),
     )
     s.finish()
     return preflight

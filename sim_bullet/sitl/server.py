@@ -73,6 +73,8 @@ class SitlConfig:
     record: bool = False  # keep the ground-truth flight for `write_record` (plots, GIF, metrics)
     journal: str | Path | None = None  # append the ground truth to this JSON Lines file every tick
     signing_keys: dict[int, bytes] | None = None  # vehicle index -> its MAVLink 2 signing key: signing on
+    spawn_m: tuple[tuple[float, float], ...] | None = None  # each vehicle's start (east, north); None: the scenario's
+    battery_soc: tuple[float, ...] | None = None  # each vehicle's starting state of charge; None: full
 
 
 class SitlServer:
@@ -86,6 +88,11 @@ class SitlServer:
         for port in [*ports, *([] if config.gcs_port is None else [config.gcs_port])]:
             if not 1 <= port <= 65535:
                 raise ValueError(f"UDP port {port} is outside [1, 65535]")
+        for what, values in (("spawn_m", config.spawn_m), ("battery_soc", config.battery_soc)):
+            if values is not None and len(values) != config.vehicles:
+                raise ValueError(f"{what} has {len(values)} entries for {config.vehicles} vehicles")
+        if config.battery_soc is not None and not all(0.0 <= soc <= 1.0 for soc in config.battery_soc):
+            raise ValueError(f"battery_soc must lie in [0, 1], got {config.battery_soc}")
         if not (math.isfinite(config.speed) and config.speed > 0):
             raise ValueError(f"speed must be a positive number (simulated s per wall s), got {config.speed}")
         overrides = {**config.scenario_overrides, "swarm.drones": config.vehicles, "areas": 1}
@@ -100,6 +107,8 @@ class SitlServer:
         self.rest_z = self.sim.profile.airframe.rest_height_m
         self._place_on_ground()
         self.battery = BatteryModel(self.sim.profile, self.sim.count)
+        if config.battery_soc is not None:
+            self.battery.soc[:] = config.battery_soc
         self.sim_time_s = 0.0
         self.ticks = 0
         self._lock = threading.Lock()
@@ -135,8 +144,10 @@ class SitlServer:
 
     # -- construction ------------------------------------------------------------------------------
     def _place_on_ground(self) -> None:
-        """Spawn points of the scenario, but resting on the floor with the motors stopped."""
+        """Spawn points of the scenario (or `SitlConfig.spawn_m`), resting on the floor with the motors stopped."""
         s = self.sim.state
+        if self.config.spawn_m is not None:
+            s.pos[:, :2] = np.array(self.config.spawn_m, dtype=float)
         s.pos[:, 2] = self.rest_z
         s.vel[:] = 0.0
         s.omega[:] = 0.0
