@@ -200,6 +200,8 @@ def _cmd_fleet(args: argparse.Namespace) -> int:
     fleet = load_fleet(args.file)  # a ConfigError: one line naming the key, exit 2
     if args.action == "check":
         return _fleet_check(args, fleet)
+    if args.action in ("status", "land", "estop"):
+        return _fleet_command(args, fleet)
     summary = fleet_summary(fleet)
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -232,6 +234,29 @@ def _fleet_check(args: argparse.Namespace, fleet) -> int:
         args.out.write_text(json.dumps(data, indent=2))
     print(json.dumps(data, indent=2) if args.json else format_report(report))
     return 0 if report.go else 1
+
+
+def _fleet_command(args: argparse.Namespace, fleet) -> int:
+    """status, land, estop [--kill]: 0 when every enabled vehicle answered (and confirmed), else 1."""
+    import asyncio
+
+    from .arguments import UsageError
+    from .ground.fleet_ops import fleet_command, statuses_to_dict
+
+    action = "kill" if args.action == "estop" and args.kill else args.action
+    if action == "kill" and not args.yes:
+        if not sys.stdin.isatty():
+            raise UsageError("--kill", "cuts the motors in flight: confirm with --yes when not at a terminal")
+        answer = input(f"Cut the motors of {len(fleet.enabled)} vehicles now? They fall. Type KILL: ")
+        if answer.strip() != "KILL":
+            print("not confirmed: nothing sent", file=sys.stderr)
+            return 1
+    progress = (lambda line: print(line, file=sys.stderr)) if args.json else print
+    statuses = asyncio.run(fleet_command(fleet, action, timeout_s=args.timeout, progress=progress))
+    if args.json:
+        print(json.dumps(statuses_to_dict(statuses), indent=2))
+    ok = all(s.reached and (action == "status" or s.confirmed) for s in statuses)
+    return 0 if ok else 1
 
 
 def _cmd_onboard(args: argparse.Namespace) -> int:
@@ -368,6 +393,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     check.add_argument("--out", type=Path, help="also write the report here (JSON)")
     check.add_argument("--json", action="store_true", help="print the report as JSON (progress lines on stderr)")
+    status = fleet_actions.add_parser("status", help="every vehicle's mode, arming, landed state, battery, position")
+    land = fleet_actions.add_parser("land", help="land every vehicle now (through PX4, not the onboard processes)")
+    estop = fleet_actions.add_parser("estop", help="land-now to every vehicle, repeated until each confirms")
+    estop.add_argument("--kill", action="store_true", help="cut the motors instead (they fall); asks to confirm")
+    estop.add_argument("--yes", action="store_true", help="with --kill: confirmed, do not ask")
+    for each in (status, land, estop):
+        each.add_argument("file", type=a.existing_file, help="the fleet file (YAML)")
+        each.add_argument(
+            "--timeout", type=a.number(0.1, 600), help="seconds per vehicle (default: preflight.timeout_s)"
+        )
+        each.add_argument("--json", action="store_true", help="print every vehicle's state as JSON")
     fleet.set_defaults(func=_cmd_fleet)
     onboard = sub.add_parser("onboard", help="one drone's onboard process (what `demo` starts per drone)")
     onboard.add_argument(

@@ -28,6 +28,7 @@ from ..frames import ned_to_enu
 from ..policy_runtime import load_policy
 from ..profile import load_profile
 from .fleet import Fleet, FleetVehicle, Origin
+from .fleet_ops import connected
 
 SAMPLE_S = 2.2  # how long link rate, position spread and pose are sampled: three beats of a 1 Hz heartbeat
 PARAM_RTOL = 1e-4
@@ -125,14 +126,10 @@ async def check_vehicle(
 ) -> VehicleReport:
     """Every MAVLink check of one vehicle; a link that does not answer within the preflight timeout fails
     the link check and skips the rest."""
-    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
-
     started = time.monotonic()
     report = VehicleReport(vehicle.id, vehicle.link.mavsdk_url)
     timeout = fleet.preflight.timeout_s if timeout_s is None else timeout_s
-    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
-        await sdk.add_any_connection(vehicle.link.mavsdk_url)
-        system = await sdk.first_autopilot(timeout)
+    async with connected(vehicle, timeout) as system:
         if system is None:
             report.checks.append(Check("link", f"no autopilot within {timeout:g} s", "a heartbeat", FAIL))
             _skip_rest(report, "no link")
