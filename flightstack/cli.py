@@ -202,6 +202,10 @@ def _cmd_fleet(args: argparse.Namespace) -> int:
         return _fleet_check(args, fleet)
     if args.action in ("status", "land", "estop"):
         return _fleet_command(args, fleet)
+    if args.action == "rehearse":
+        from .ground.rehearsal import rehearse
+
+        return rehearse(fleet, args.out, limit_s=args.limit_s)
     summary = fleet_summary(fleet)
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -393,6 +397,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     check.add_argument("--out", type=Path, help="also write the report here (JSON)")
     check.add_argument("--json", action="store_true", help="print the report as JSON (progress lines on stderr)")
+    rehearse = fleet_actions.add_parser(
+        "rehearse", help="fly the fleet file in SITL (declared starts, its parameters, mission and policy); record it"
+    )
+    rehearse.add_argument("file", type=a.existing_file, help="the fleet file (YAML)")
+    rehearse.add_argument("--out", type=Path, default=Path("runs/rehearsal"), help="run directory (replaced)")
+    rehearse.add_argument("--limit-s", type=a.number(1.0), default=170.0, help="wall-clock limit of the rehearsal")
     status = fleet_actions.add_parser("status", help="every vehicle's mode, arming, landed state, battery, position")
     land = fleet_actions.add_parser("land", help="land every vehicle now (through PX4, not the onboard processes)")
     estop = fleet_actions.add_parser("estop", help="land-now to every vehicle, repeated until each confirms")

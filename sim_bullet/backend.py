@@ -51,11 +51,18 @@ def sitl_command(
     offboard_port: int,
     out_dir: Path,
     signing_keys: Path | None = None,
+    spawn_m: tuple[tuple[float, float], ...] | None = None,
+    params: dict[str, float] | None = None,
 ) -> list[str]:
     """`sim-bullet sitl` serving the scenario's vehicles on the wall clock, with no GCS link (the demo's
     drones are the only ones talking to them); on SIGTERM it writes its ground truth into out_dir.
-    signing_keys: a swarm's credentials folder: MAVLink 2 signing on, vehicle i with drone_<i>/mavlink.key."""
-    signing = [] if signing_keys is None else ["--signing-keys", str(signing_keys)]
+    signing_keys: a swarm's credentials folder: MAVLink 2 signing on, vehicle i with drone_<i>/mavlink.key.
+    spawn_m: vehicle i starts at spawn_m[i] (east, north) instead of the scenario's spawn point; params: PX4
+    parameter defaults of every vehicle (a fleet's rehearsal)."""
+    extra = [] if signing_keys is None else ["--signing-keys", str(signing_keys)]
+    extra += [f"--spawn={east!r},{north!r}" for east, north in spawn_m or ()]
+    for name, value in (params or {}).items():
+        extra += ["--param", f"{name}={value!r}"]
     return [
         sys.executable, "-m", "sim_bullet.cli", "sitl",
         "--vehicles", str(vehicles),
@@ -64,7 +71,7 @@ def sitl_command(
         "--offboard-port", str(offboard_port),
         "--gcs-port", "0",
         "--out", str(out_dir),
-        *signing,
+        *extra,
     ]  # fmt: skip
 
 

@@ -238,6 +238,26 @@ def _signing_keys(folder: Path, vehicles: int) -> dict[int, bytes]:
     return keys
 
 
+def _spawn(points: list[str] | None, vehicles: int, scenario) -> tuple[tuple[float, float], ...] | None:
+    """`--spawn E,N ...`: one start per vehicle, inside the arena."""
+    if points is None:
+        return None
+    if len(points) != vehicles:
+        raise UsageError("--spawn", f"needs one EAST,NORTH per vehicle ({vehicles}), got {len(points)}")
+    half_x, half_y = scenario.arena.size_m[0] / 2, scenario.arena.size_m[1] / 2
+    starts = []
+    for text in points:
+        parts = text.split(",")
+        try:
+            east, north = (float(v) for v in parts)
+        except ValueError:
+            raise UsageError("--spawn", f"{text!r} is not EAST,NORTH (metres)") from None
+        if not (abs(east) < half_x and abs(north) < half_y):
+            raise UsageError("--spawn", f"{text!r} lies outside the {2 * half_x:g} x {2 * half_y:g} m arena")
+        starts.append((east, north))
+    return tuple(starts)
+
+
 def _cmd_sitl(args: argparse.Namespace) -> int:
     _check_home(args.home)
     if args.px4_sim:
@@ -273,6 +293,7 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
         params=params,
         seed=args.seed,
         signing_keys=_signing_keys(args.signing_keys, args.vehicles) if args.signing_keys else None,
+        spawn_m=_spawn(args.spawn, args.vehicles, scenario),
     )
     if not args.json:
         gcs = f", GCS link to {config.gcs_port}" if config.gcs_port else ""
@@ -407,6 +428,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sitl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
     sitl.add_argument("--seed", type=a.seed, help="override the scenario's seed")
+    sitl.add_argument(
+        "--spawn",
+        action="append",
+        metavar="EAST,NORTH",
+        help="a vehicle's start (m, world ENU) instead of the scenario's, once per vehicle in order "
+        "(--spawn=-4,-1 for a negative east)",
+    )
     sitl.add_argument(
         "--duration",
         type=a.positive_seconds,

@@ -39,7 +39,9 @@ class Backend:
     scenario (vehicle i sends its offboard link to UDP offboard_port + i), ends cleanly on SIGTERM and then
     writes its ground truth into out_dir (flight.npz, metrics.json, trajectories.png, flight.gif). With
     `signing_keys=` (a swarm's credentials folder, `flightstack demo --secure`) its vehicles sign MAVLink 2
-    with drone_<i>/mavlink.key and refuse unsigned frames."""
+    with drone_<i>/mavlink.key and refuse unsigned frames. With `spawn_m=` (one (east, north) per vehicle) and
+    `params=` (PX4 parameter defaults), a fleet's rehearsal places its vehicles where the fleet file declares
+    them and sets what it names."""
 
 
 class BackendError(RuntimeError):

@@ -113,6 +113,10 @@ class DemoOptions:
     secure: bool = False
     """Swarm credentials generated into the run directory (keys/, `flightstack.ground.keys`): the mesh and the
     control sessions are mutual TLS with access control. False: plain TCP on loopback."""
+    spawn_m: tuple[tuple[float, float], ...] | None = None
+    """Drone i's vehicle starts at spawn_m[i] (east, north) instead of the brief's spawn point (a rehearsal)."""
+    sitl_params: dict[str, float] = field(default_factory=dict)
+    """PX4 parameter defaults of every SITL vehicle (a rehearsal: the fleet file's)."""
 
 
 # -- the plan: every drone's config, from the scenario -------------------------------------------------------
@@ -367,7 +371,11 @@ class Demo:
     def _start_sitl(self, plan: DemoPlan) -> None:
         out = self.options.out
         assert self.backend is not None
-        signing = {"signing_keys": out / "keys"} if self.options.secure else {}
+        signing: dict[str, Any] = {"signing_keys": out / "keys"} if self.options.secure else {}
+        if self.options.spawn_m is not None:
+            signing["spawn_m"] = self.options.spawn_m
+        if self.options.sitl_params:
+            signing["params"] = self.options.sitl_params
         sitl_command = self.backend.sitl_command(
             vehicles=plan.drones,
             scenario_path=plan.scenario_path,

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..baseline import FLOCKING_VARIANTS
 from ..config import ConfigError, Section, check_vector, load_yaml_mapping
 from ..profile import load_profile
 from ..scenario import Scenario, load_scenario
@@ -91,7 +92,7 @@ class BatteryThresholds:
 class VehicleType:
     name: str
     profile: str
-    policy: str  # "baseline", or an exported .onnx policy (relative paths: from the fleet file's folder)
+    policy: str  # a flocking variant ("baseline", "chain") or an exported .onnx policy (relative to the file)
     px4_params: dict[str, float]  # PX4 parameters every vehicle of this type must have (checked, or set)
     battery: BatteryThresholds
 
@@ -320,7 +321,7 @@ def _geofence(s: Section, scenario: Scenario) -> Geofence:
             raise s.error(f"exclusion_circles_m[{i}]", f"radius must be > 0, got {radius!r}")
     ceiling = s.raw("max_altitude_m", scenario.arena.height_m)
     if ceiling is not None:
-        ceiling = s.number("max_altitude_m", lo=0, lo_open=True)
+        ceiling = s.number("max_altitude_m", scenario.arena.height_m, lo=0, lo_open=True)
     fence = Geofence(vertices, exclusions, ceiling, s.string("action", "land", choices=GF_ACTIONS))
     s.finish()
     return fence
@@ -350,10 +351,12 @@ def _type(name: str, s: Section, base: VehicleType | None, folder: Path) -> Vehi
         raise s.error("profile", f"does not load: {exc}") from exc
     inherited = base is not None and not s.has("policy")
     policy = s.string("policy", base.policy if base else "baseline")
-    if policy != "baseline" and not inherited:
+    if policy not in FLOCKING_VARIANTS and not inherited:
         policy = _relative(folder, policy)
         if not Path(policy).is_file():
-            raise s.error("policy", f"{policy} is not a file (an exported .onnx policy, or 'baseline')")
+            raise s.error(
+                "policy", f"{policy} is not a file (an exported .onnx policy, or {sorted(FLOCKING_VARIANTS)})"
+            )
     params = dict(base.px4_params) if base else {}
     raw = s.section("px4_params", {})
     for key in raw.data:

@@ -168,3 +168,23 @@ def test_the_command_line_shows_the_resolved_fleet_and_refuses_a_bad_file(tmp_pa
     bad.write_text(yaml.safe_dump(data))
     assert main(["fleet", "validate", str(bad)]) == 2
     assert "vehicles[3].sysid" in capsys.readouterr().err
+
+
+def test_a_minimal_file_takes_the_documented_defaults(tmp_path):
+    minimal = {
+        "fleet": 1,
+        "swarm": "lab",
+        "origin": {"latitude_deg": 47.0, "longitude_deg": 8.0, "altitude_m": 400.0},
+        "mission": {"scenario": "demo"},
+        "types": {"all": {}},
+        "vehicles": [{"id": 0, "link": "udp://:14540", "sysid": 1, "start_m": [-4.0, 0.0, 0.0]}],
+    }
+    path = tmp_path / "fleet.yaml"
+    path.write_text(yaml.safe_dump(minimal))
+    fleet = load_fleet(path)
+    arena = fleet.scenario.arena
+    assert fleet.geofence.max_altitude_m == arena.height_m and fleet.geofence.action == "land"
+    assert fleet.geofence.polygon_m[2] == (arena.size_m[0] / 2 - 0.1, arena.size_m[1] / 2 - 0.1)
+    assert fleet.types["all"].policy == "baseline" and fleet.types["all"].profile == "cf21"
+    assert fleet.preflight.timeout_s == 5.0 and fleet.on_vehicle_failure == "exclude" and fleet.min_vehicles == 1
+    assert fleet.ground_station_lost.action == "land" and fleet.vehicles[0].onboard == "local"
