@@ -2,12 +2,14 @@
 expressions, defined here once for every sender and receiver (`flightstack.onboard` on a drone,
 `flightstack.ground.station` at the ground station).
 
-Ground to drone: `Go` (the delay to the common start and the mission's length) and `Stop` (land now; `emergency`
-also asks the drone to relay the swarm's emergency stop to its peers). Drone to ground: `Ready` (airborne,
-meshed, waiting for the go) and `Progress` (where its flight stands, twice a second).
+Ground to drone: `Go` (the common start on the swarm's timebase and the mission's length) and `Stop` (land
+now; `emergency` also asks the drone to relay the swarm's emergency stop to its peers). Drone to ground:
+`Ready` (airborne, meshed, its clock measured, waiting for the go) and `Progress` (where its flight stands,
+twice a second). The clock exchange (`TimeRequest` as a query's payload, `TimeReply` as its reply) measures
+each drone's clock against the ground station's (`flightstack.timesync`).
 
 Wire format: one JSON object in UTF-8, the schema version first, then the message's type and its fields,
-e.g. `{"v":2,"type":"go","start_in_s":0.8,"duration_s":34.0}`. Why JSON here when the peer state is packed
+e.g. `{"v":3,"type":"go","start_at_s":5012.8,"duration_s":34.0}`. Why JSON here when the peer state is packed
 binary (`flightstack.peer`): these messages are few (a handful a second per drone), their fields grow with
 the mission, and an operator reads them with any Zenoh tool. What the binary codec gets from its fixed size,
 this one gets from strict decoding: a payload over `MAX_MESSAGE_BYTES`, text that is not JSON, NaN or
@@ -16,15 +18,17 @@ out of range, another schema version or another message type is refused with a `
 `reason` names the fault. Receivers count refusals (`DropCounts`) and drop the message; they never raise in
 a Zenoh callback. One exception, on the safe side: a drone treats a refused message on the stop key as a
 stop all the same (`flightstack.onboard.ControlLink`). A new schema is a new `v`, never a silent
-reinterpretation of a field.
+reinterpretation of a field (version 3 turned the go's delay into a time on the timebase and added the
+clock exchange).
 
 The swarm's emergency stop is not a message here: it lives on the peer mesh (`flightstack.peer.estop_key`,
 `PeerLink.send_estop`), where every drone hears it without the ground station, and any sample on its key
 latches, readable or not. `Stop.emergency` is how the ground station asks for it.
 
 Keys, under the swarm's prefix beside the peer state: `swarm/v1/<swarm>/ready/<id>`, `.../progress/<id>`,
-`.../go` and `.../stop`. A ready or progress message names its drone twice, in the key and in the body; the
-two must agree (`decode(..., key=...)`), so a drone cannot speak for another by mistake.
+`.../go`, `.../stop` and `.../time` (the ground station's queryable). A ready or progress message names its
+drone twice, in the key and in the body; the two must agree (`decode(..., key=...)`), so a drone cannot speak
+for another by mistake.
 """
 
 from __future__ import annotations
@@ -43,12 +47,13 @@ from .leadership import NO_LEADER
 from .peer import KEY_PREFIX, MAX_DRONE_ID, _id_chunk, _swarm_chunk, drone_id_of_key
 from .safety import SafetyState
 
-CONTROL_VERSION = 2
+CONTROL_VERSION = 3
 """The schema version every message carries as "v"."""
 MAX_MESSAGE_BYTES = 1024
 """Larger payloads are refused before parsing; every valid message is well under it."""
 MAX_START_IN_S = 60.0
-"""A go further ahead than this is refused: a start that far off is a mistake, not a mission."""
+"""A start further ahead than this is refused: a start that far off is a mistake (or a clock that is not the
+timebase), not a mission."""
 MAX_TEXT_CHARS = 160
 """The longest free text (a stop's reason); with JSON escapes it still fits MAX_MESSAGE_BYTES."""
 PHASES = ("starting", "connecting", "taking_off", "ready", "flying", "landing", "landed", "failed", "error")
@@ -143,24 +148,52 @@ class Ready:
 
 @dataclass(frozen=True)
 class Go:
-    """The ground station's start: every drone's loop starts start_in_s after it hears the go and flies
-    duration_s at most.
+    """The ground station's start: every drone's loop starts at start_at_s on the swarm's timebase (the
+    ground station's clock, `flightstack.timesync`) and flies duration_s at most.
 
-    Why a delay and not a time: drones and the ground station do not share a clock, so a start time on the
-    ground station's clock means nothing to a drone. Each drone turns the first go it hears into a start
-    on its own clock (hearing time + start_in_s); the ground station repeats the go with the delay that is
-    left, so a drone that hears a later copy starts at the same moment, to within the link's latency."""
+    Why a time on the timebase and not a delay: every drone reads the same number, so drones whose ticks
+    lie on the timebase's grid (`LoopConfig.tick_grid`) all pick the same first tick, bit for bit, and a
+    drone that hears only a late copy of the go still starts with the others; the start's error is the
+    drone's measured clock bound, not the go's unmeasured latency. A drone refuses a start more than
+    `MAX_START_IN_S` ahead of its own reading of the timebase (`flightstack.onboard.ControlLink`)."""
 
     TYPE: ClassVar[str] = "go"
-    start_in_s: float
-    """Seconds from this message to the start, in [0, MAX_START_IN_S]; 0: start now."""
+    start_at_s: float
+    """The common start on the swarm's timebase, >= 0."""
     duration_s: float
 
     def __post_init__(self) -> None:
-        _check_float(self, "start_in_s", 0.0)
-        if self.start_in_s > MAX_START_IN_S:
-            raise _bad(self, "start_in_s", f"at most {MAX_START_IN_S:g} s", self.start_in_s)
+        _check_float(self, "start_at_s", 0.0)
         _check_float(self, "duration_s", 0.0, low_open=True)
+
+
+@dataclass(frozen=True)
+class TimeRequest:
+    """A drone's query for the timebase (`flightstack.timesync`): the nonce names the exchange."""
+
+    TYPE: ClassVar[str] = "time_request"
+    nonce: int
+
+    def __post_init__(self) -> None:
+        _check_int(self, "nonce", 0, 2**63 - 1)
+
+
+@dataclass(frozen=True)
+class TimeReply:
+    """The ground station's answer to a `TimeRequest`: when it received the query and when it replied, on
+    its clock (the swarm's timebase)."""
+
+    TYPE: ClassVar[str] = "time_reply"
+    nonce: int
+    received_s: float
+    sent_s: float
+
+    def __post_init__(self) -> None:
+        _check_int(self, "nonce", 0, 2**63 - 1)
+        _check_float(self, "received_s")
+        _check_float(self, "sent_s")
+        if self.sent_s < self.received_s:
+            raise _bad(self, "sent_s", f"at least received_s {self.received_s!r}", self.sent_s)
 
 
 @dataclass(frozen=True)
@@ -215,14 +248,14 @@ class Progress:
         return dataclasses.asdict(self)
 
 
-ControlMessage = Ready | Go | Stop | Progress
-M = TypeVar("M", Ready, Go, Stop, Progress)
+ControlMessage = Ready | Go | Stop | Progress | TimeRequest | TimeReply
+M = TypeVar("M", Ready, Go, Stop, Progress, TimeRequest, TimeReply)
 
 
 # -- the codec ----------------------------------------------------------------------------------------------
 def encode(message: ControlMessage) -> bytes:
     """The message's wire form (module docstring); its fields were checked when it was built."""
-    if not isinstance(message, Ready | Go | Stop | Progress):
+    if not isinstance(message, Ready | Go | Stop | Progress | TimeRequest | TimeReply):
         raise TypeError(f"not a control message: {type(message).__name__}")
     body = {"v": CONTROL_VERSION, "type": message.TYPE, **dataclasses.asdict(message)}
     payload = json.dumps(body, separators=(",", ":"), ensure_ascii=False, allow_nan=False).encode("utf-8")
@@ -332,6 +365,11 @@ def stop_key(swarm: str) -> str:
     return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/stop"
 
 
+def time_key(swarm: str) -> str:
+    """The ground station's time queryable (`flightstack.timesync`)."""
+    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/time"
+
+
 __all__ = [
     "CONTROL_VERSION",
     "MAX_MESSAGE_BYTES",
@@ -347,6 +385,8 @@ __all__ = [
     "Progress",
     "Ready",
     "Stop",
+    "TimeReply",
+    "TimeRequest",
     "decode",
     "encode",
     "go_key",
@@ -355,4 +395,5 @@ __all__ = [
     "ready_key",
     "ready_selector",
     "stop_key",
+    "time_key",
 ]

@@ -592,7 +592,8 @@ class NeighbourTracks:
     A track's filter holds its estimate at the time of the newest information it fused (a message stamp or
     a range); `predict_all` and `snapshot` predict every track from there to now in one batched step
     without changing the filters, so a message that arrives late is still fused at its own stamp. Stamps
-    are the senders' clocks, assumed synchronised with now_s.
+    and now_s are on one clock: the caller converts a sender's stamp to it first (`DroneLoop` does, from
+    the swarm's timebase, `flightstack.timesync`).
 
     `update` and `update_range` fuse one measurement through the filter's own predict and update;
     `update_many` and `update_ranges` give the same result for a whole tick's worth, with the common case

@@ -22,19 +22,21 @@ A NaN, out-of-range or failing policy output never reaches the vehicle: it sets 
 safety monitor, which answers with a position hold. A vehicle that reports itself disarmed (landed,
 crashed, motors cut) ends the loop: it stops publishing and closes its links.
 
-Scheduling: tick k is due at start_s + k / rate_hz on the loop's clock (absolute deadlines, so no drift),
+Scheduling: tick k is due at start_s + k / rate_hz on the swarm's timebase (absolute deadlines, so no drift),
 shifted by the drone's tick phase (`LoopConfig.tick_phase_s`, for drones that share a computer);
 each tick records its lateness (wake-up time minus deadline) and its compute time (wall clock, without the
 waits inside the tick; the newest tick's split by stage is `last_tick`, a `TickStages`), and a tick that
 falls a whole period behind skips to the next deadline in the future, counting the missed ones. The peer
-link must stamp arrivals with the loop's clock (`PeerLink(clock=clock.now)`). The wait for a deadline is
-precise (`Clock.sleep_until(t, precise=True)`: asyncio alone wakes up to a millisecond late), and a runner
-may put the loop's thread at a real-time priority for the flight (`realtime`,
-`OnboardConfig.realtime_priority`).
+link must stamp arrivals with the loop's clock (`PeerLink(clock=clock.now)`): a neighbour's age is measured
+on this drone's clock, from the neighbour's stamp (on the timebase) converted to it (`DroneLoop.timebase`).
+The wait for a deadline is precise (`Clock.sleep_until(t, precise=True)`: asyncio alone wakes up to a
+millisecond late), and a runner may put the loop's thread at a real-time priority for the flight
+(`realtime`, `OnboardConfig.realtime_priority`).
 
-Aligned ticks (`LoopConfig.tick_grid`): tick deadlines lie on the grid k / rate_hz of the clock's own epoch,
-so every drone on a common clock (the same host's monotonic clock, or synchronised clocks) ticks at the
-same instants without a message between them. A tick then publishes first: right after the own-state
+Aligned ticks (`LoopConfig.tick_grid`): tick deadlines lie on the grid k / rate_hz of the swarm's timebase
+(the ground station's clock, `flightstack.timesync`), each waited for on the drone's own clock through the
+drone's measured offset and drift, so every drone ticks at the same instants, to within its clock's bound,
+without a message between them. A tick then publishes first: right after the own-state
 estimator, the drone's state at the tick's time goes out (its role and health as the previous tick left
 them), and the neighbours are read `read_offset_s` after the deadline, by when the other drones' states of
 the same tick have arrived, or earlier, as soon as every live neighbour's state of this tick is in. A
@@ -70,6 +72,7 @@ from .observation import ObservationInputs, ObservationSpec, build_own_observati
 from .peer import PeerLink, PeerMessageError, PeerState
 from .safety import Command, SafetyDecision, SafetyMonitor, SafetyState
 from .shield import shield_velocity
+from .timesync import SHARED, Timebase
 from .vehicle import HOVER, LAND, Clock, Setpoint, VehicleError, VehicleLink, WallClock
 
 HEALTH_OF_STATE = {
@@ -132,7 +135,7 @@ class LoopConfig:
     seed: int = 0
     """Seeds the random neighbour-slot arrangement (together with the drone id)."""
     tick_grid: bool = False
-    """Aligned ticks (module docstring): deadlines at k / rate_hz of the clock's epoch, own state published
+    """Aligned ticks (module docstring): deadlines at k / rate_hz of the timebase, own state published
     at the start of the tick, neighbours read `read_offset_s` later. False: deadlines from the run's start,
     own state published at the end of the tick. Not with lockstep (peer_sync_timeout_s > 0)."""
     tick_phase_s: float = 0.0
@@ -323,14 +326,18 @@ def realtime(priority: int | None) -> Iterator[str]:
         os.sched_setscheduler(0, *before)
 
 
-async def await_tick_states(peers, clock, deadline_s: float, period_s: float, read_offset_s: float) -> None:
+async def await_tick_states(
+    peers, clock, deadline_s: float, period_s: float, read_offset_s: float, stamp_deadline_s: float | None = None
+) -> None:
     """Aligned ticks: wait until every live neighbour still publishing has sent its state of the tick at
-    `deadline_s`, at most until `read_offset_s` after it (a neighbour silent for two periods is not
-    awaited). `peers` has `awaited_peers` (PeerLink), `clock` has `now` and `sleep_until`. A PeerLink on
-    the wall clock wakes the wait itself when the last awaited state arrives (`PeerLink.wait_tick_states`);
-    other peers (a lockstep test's) are polled every PEER_POLL_S on `clock`."""
+    `deadline_s` (on `clock`; `stamp_deadline_s`: the same instant on the swarm's timebase, which the
+    neighbours' stamps are on, default deadline_s), at most until `read_offset_s` after it (a neighbour
+    silent for two periods is not awaited). `peers` has `awaited_peers` (PeerLink), `clock` has `now` and
+    `sleep_until`. A PeerLink on the wall clock wakes the wait itself when the last awaited state arrives
+    (`PeerLink.wait_tick_states`); other peers (a lockstep test's) are polled every PEER_POLL_S on `clock`."""
     latest_s = deadline_s + read_offset_s
-    tick_s, silent_s = deadline_s - _EPS_S, deadline_s - 2.0 * period_s
+    stamp_s = deadline_s if stamp_deadline_s is None else stamp_deadline_s
+    tick_s, silent_s = stamp_s - _EPS_S, stamp_s - 2.0 * period_s
     if isinstance(clock, WallClock) and hasattr(peers, "wait_tick_states"):
         await peers.wait_tick_states(tick_s, silent_s, latest_s)
         return
@@ -356,8 +363,12 @@ class DroneLoop:
         estimator: OwnStateEstimator | None = None,
         tracks: NeighbourTracks | None = None,
         log: FlightLog | None = None,
+        timebase: Timebase = SHARED,
     ) -> None:
+        """timebase: the swarm's timebase against `clock` (`flightstack.timesync`): the peer states' stamps,
+        the start and the aligned ticks' grid are on it; SHARED where the clock is the timebase itself."""
         self.config = config
+        self.timebase = timebase
         self.vehicle = vehicle
         self.peers = peers
         self.policy = policy
@@ -428,17 +439,18 @@ class DroneLoop:
     # -- running -----------------------------------------------------------------------------------
     async def run(self, *, start_s: float | None = None, duration_s: float | None = None) -> LoopStats:
         """Connect, (take off,) tick until `stop()`, the vehicle goes down or duration_s has passed since
-        start_s (default: now); then close the vehicle and peer links. Returns the timing statistics."""
-        clock, period, phase = self.clock, self.period_s, self.config.tick_phase_s
+        start_s (on the timebase; default: now); then close the vehicle and peer links. Returns the timing
+        statistics. Deadlines are kept on the timebase and each is waited for on the loop's clock."""
+        clock, period, phase, timebase = self.clock, self.period_s, self.config.tick_phase_s, self.timebase
         self.running = True
         try:
             await self.vehicle.connect()
             await self.vehicle.arm()
             if self.config.takeoff_altitude_m is not None:
                 await self.vehicle.takeoff(self.config.takeoff_altitude_m)
-            start = clock.now() if start_s is None else start_s
+            start = timebase.to_reference(clock.now()) if start_s is None else start_s
             end = math.inf if duration_s is None else start + duration_s
-            if self.config.tick_grid:  # grid points k / rate_hz: every process computes the same floats
+            if self.config.tick_grid:  # grid points k / rate_hz of the timebase: every process computes the same floats
                 rate = self.config.rate_hz
                 first = math.ceil(start * rate - 1e-6)
 
@@ -453,19 +465,20 @@ class DroneLoop:
             k = 0
             while self._stop_reason is None:
                 deadline = deadline_of(k)
-                await clock.sleep_until(deadline, precise=True)
+                await clock.sleep_until(timebase.to_local(deadline), precise=True)
                 if self._stop_reason is not None:
                     break
                 if deadline >= end - _EPS_S:
                     self.stop("duration reached")
                     break
                 woke = clock.now()
-                behind = int((woke - deadline) // period)
+                behind = int((woke - timebase.to_local(deadline)) // period)
                 if behind >= 1:  # whole periods lost: skip to the newest due deadline
                     self.stats.missed_ticks += behind
                     k += behind
                     deadline = deadline_of(k)
-                await self.tick(deadline, woke - deadline)
+                local_deadline = timebase.to_local(deadline)
+                await self.tick(local_deadline, woke - local_deadline)
                 k += 1
         except VehicleError as exc:
             self.stop(f"vehicle error: {exc}")
@@ -480,8 +493,8 @@ class DroneLoop:
         return self.stats
 
     async def tick(self, deadline_s: float, lateness_s: float = 0.0) -> None:
-        """One tick at the loop's clock time (see the module docstring for the order of the parts); what each
-        stage took is in `last_tick` afterwards."""
+        """One tick due at deadline_s on the loop's clock (see the module docstring for the order of the
+        parts); what each stage took is in `last_tick` afterwards."""
         cfg = self.config
         if self._pending is not None:  # lockstep: the last tick's state, computed while still flying
             self.peers.publish(self._pending)
@@ -500,7 +513,8 @@ class DroneLoop:
         if cfg.tick_grid:  # publish first, then give the other drones' states of this tick time to arrive
             self._publish(now, self.estimator.position, self.estimator.velocity, self.safety.state)
             waiting, cpu_waiting = time.perf_counter(), time.thread_time()
-            await await_tick_states(self.peers, self.clock, deadline_s, self.period_s, cfg.read_offset_s)
+            await await_tick_states(self.peers, self.clock, deadline_s, self.period_s, cfg.read_offset_s,
+                                    self.timebase.to_reference(deadline_s))  # fmt: skip
             waited_s = time.perf_counter() - waiting
             cpu_waited_s = time.thread_time() - cpu_waiting
         positions, velocities, present, heard, claims = self._neighbours(now)
@@ -577,6 +591,7 @@ class DroneLoop:
                 {
                     "tick": self._tick,
                     "t_s": now,
+                    "swarm_t_s": self.timebase.to_reference(now),
                     "deadline_s": deadline_s,
                     "lateness_s": lateness_s,
                     "compute_s": compute_s,
@@ -616,7 +631,7 @@ class DroneLoop:
         if self._tick == 0:
             return
         deadline = time.monotonic() + self.config.peer_sync_timeout_s
-        previous = now - self.period_s - _EPS_S
+        previous = self.timebase.to_reference(now) - self.period_s - _EPS_S
         while True:
             latest = self.peers.peers()
             waiting = [
@@ -667,7 +682,8 @@ class DroneLoop:
             heard[i] = True
             if state.role == "leader":
                 claims.append(i)
-            messages.append(PeerMessage(i, state.stamp_s, state.seq, state.position_m, state.velocity_m_s))
+            stamp_s = self.timebase.to_local(state.stamp_s)  # the sender's stamp, on this drone's clock
+            messages.append(PeerMessage(i, stamp_s, state.seq, state.position_m, state.velocity_m_s))
         self.tracks.update_many(messages, now)
         ids, predicted_positions, predicted_velocities, _ = self.tracks.snapshot(now)
         positions = np.zeros((n, 3))
@@ -789,7 +805,7 @@ class DroneLoop:
         try:
             state = PeerState(
                 self.drone_id,
-                max(now, 0.0),
+                max(self.timebase.to_reference(now), 0.0),
                 self._seq,
                 tuple(np.asarray(position, dtype=float).tolist()),  # Python floats: PeerState's fast check
                 tuple(np.asarray(velocity, dtype=float).tolist()),

@@ -11,12 +11,17 @@ says which protections are on, and so does the summary.
 The flight, in order:
 1. open the control session to the ground station and the peer link to the swarm; publish progress (the
    phase, leader, waypoints) on `swarm/v1/<swarm>/progress/<id>` twice a second from here on (every
-   mission-control message and key is `flightstack.control`'s);
-2. connect to the vehicle, arm, take off; wait until every other drone's liveliness token is seen;
-3. announce readiness (`ready/<id>`) and wait for the ground station's go (`go`: the common start time on
-   CLOCK_MONOTONIC, which every process of this machine shares);
-4. run the `DroneLoop` from that start time until the ground station says stop (`stop`), the episode's
-   duration has passed, the vehicle goes down, or the process that started this one is gone;
+   mission-control message and key is `flightstack.control`'s), and measure this drone's clock against the
+   ground station's, the swarm's timebase, with clock exchanges on the control session from here on
+   (`flightstack.timesync`);
+2. connect to the vehicle, arm, take off; wait until every other drone's liveliness token is seen and the
+   clock is measured within `SYNC_MAX_BOUND_S` (the estimate goes to stdout, the flight log's `timebase`
+   event and the summary);
+3. announce readiness (`ready/<id>`) and wait for the ground station's go (`go`: the common start on the
+   timebase);
+4. run the `DroneLoop` (its peer stamps, start and aligned ticks on the timebase) from that start until the
+   ground station says stop (`stop`), the episode's duration has passed, the vehicle goes down, or the
+   process that started this one is gone;
 5. land, write the summary (`OnboardConfig.summary_path`) and exit.
 
 A drone given `fail_at_s` instead cuts its motors (MAVSDK kill) at that mission time and exits without
@@ -33,10 +38,12 @@ import argparse
 import asyncio
 import contextlib
 import dataclasses
+import itertools
 import json
 import math
 import os
 import re
+import secrets
 import signal
 import sys
 import threading
@@ -49,19 +56,24 @@ from typing import Any
 
 from .action import ActionSpec
 from .control import (
+    MAX_START_IN_S,
     PHASES,
+    ControlDropReason,
     ControlMessageError,
     DropCounts,
     Go,
     Progress,
     Ready,
     Stop,
+    TimeReply,
+    TimeRequest,
     decode,
     encode,
     go_key,
     progress_key,
     ready_key,
     stop_key,
+    time_key,
 )
 from .estimation import NeighbourConfig, NeighbourTracks, OwnStateConfig, OwnStateEstimator
 from .flightlog import FlightLog
@@ -73,6 +85,7 @@ from .ports import free_ports
 from .profile import load_profile
 from .safety import Geofence, SafetyConfig, SafetyMonitor
 from .signing import read_key
+from .timesync import MAX_ROUND_TRIP_S, ClockSync, TimeSample
 from .usage import UsageMeter
 from .vehicle import VehicleError, WallClock
 from .zones import ZoneRadii
@@ -88,6 +101,11 @@ TAKEOFF_TIMEOUT_S = 30.0
 MESH_TIMEOUT_S = 20.0
 GO_TIMEOUT_S = 60.0
 LAND_TIMEOUT_S = 20.0
+SYNC_FAST_PERIOD_S = 0.05
+SYNC_PERIOD_S = 0.5
+SYNC_TIMEOUT_S = 10.0
+SYNC_MAX_BOUND_S = 0.005
+"""A drone announces itself ready only once its clock is known to the timebase within this much."""
 
 
 # -- the config file ---------------------------------------------------------------------------------------
@@ -177,9 +195,19 @@ class OnboardConfig:
     """This drone's credentials folder (`flightstack keys init` makes drone_<k>/): the mesh and the control
     session are then mutual TLS with access control (`flightstack.peer.zenoh_config`), their endpoints
     tls/...; None: plain TCP, for loopback and tests."""
+    clock_offset_s: float = 0.0
+    """Test aid: this process's clock reads this much ahead of CLOCK_MONOTONIC (`WallClock(offset_s=...)`),
+    so that drones on one machine fly as if each had a computer of its own. 0 on a real drone."""
+    clock_drift_ppm: float = 0.0
+    """Test aid: this process's clock runs this many parts per million fast (negative: slow), within
+    +-1000. 0 on a real drone."""
 
     def __post_init__(self) -> None:
         check_realtime_priority(self.realtime_priority)
+        if not math.isfinite(self.clock_offset_s) or abs(self.clock_offset_s) > 1e6:
+            raise ValueError(f"clock_offset_s: must be finite and within +-1e6 s, got {self.clock_offset_s!r}")
+        if not math.isfinite(self.clock_drift_ppm) or abs(self.clock_drift_ppm) > 1000.0:
+            raise ValueError(f"clock_drift_ppm: must lie in [-1000, 1000], got {self.clock_drift_ppm!r}")
 
     def to_dict(self) -> dict[str, Any]:
         data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -234,13 +262,16 @@ class _LinkHeldOpen:
 
 
 class ControlLink:
-    """This drone's Zenoh session to the ground station: progress and readiness out, go and stop in.
+    """This drone's Zenoh session to the ground station: progress and readiness out, go and stop in, and the
+    clock exchange that measures this drone's clock against the ground station's (`sync`, a
+    `flightstack.timesync.ClockSync`; one exchange per `exchange()`).
 
-    The callbacks decode strictly and never raise. The first valid go fixes the start time on this drone's
-    clock (the ground station repeats the go, with the delay left, until every drone flies); a refused one
-    is counted and dropped. A message on
-    the stop key stops this drone even when it cannot be read (the refusal is counted too): a stop lost to a
-    parse error would leave the drone flying, a landing is the safe side.
+    The callbacks decode strictly and never raise. The first valid go fixes the start on the swarm's
+    timebase (`start_s`; the ground station repeats the go until every drone flies); a refused one is
+    counted and dropped, and so is a go heard before this drone's clock is measured, or one whose start
+    lies more than `MAX_START_IN_S` ahead. A message on the stop key stops this drone even when it cannot be
+    read (the refusal is counted too): a stop lost to a parse error would leave the drone flying, a landing
+    is the safe side.
     """
 
     def __init__(
@@ -251,9 +282,10 @@ class ControlLink:
         lease_ms: int = 500,
         clock: Callable[[], float] = time.monotonic,
         credentials: str | None = None,
+        sync: ClockSync | None = None,
     ) -> None:
         """endpoint: the ground station's control endpoint (`OnboardConfig.control`); clock: the drone's own
-        clock, which the go's delay is turned into a start time on (`start_s`); credentials: as
+        clock, which the clock exchange measures into `sync` (a new ClockSync by default); credentials: as
         `OnboardConfig.credentials`."""
         import zenoh
 
@@ -262,11 +294,16 @@ class ControlLink:
         self.go = threading.Event()
         self.stop = threading.Event()
         self.start_s = math.nan
+        """The common start on the swarm's timebase (`Go.start_at_s`); NaN before the go."""
         self.stop_reason = ""
         self.emergency = False
         """The stop asked for the swarm's emergency stop (`flightstack.control.Stop.emergency`)."""
         self.drops = DropCounts()
-        """Refused go and stop messages, by reason."""
+        """Refused go, stop and time messages, by reason."""
+        self.sync = ClockSync() if sync is None else sync
+        self._rounds: dict[int, tuple[float, list[tuple[float, TimeReply]]]] = {}
+        self._rounds_lock = threading.Lock()
+        self._nonces = itertools.count(secrets.randbits(62))
         self._session = zenoh.open(zenoh_config((), (endpoint,), lease_ms=lease_ms, credentials=credentials))
         self._declared = [
             self._session.declare_subscriber(go_key(self.swarm), self._on_go),
@@ -274,14 +311,64 @@ class ControlLink:
         ]
         self._progress = self._session.declare_publisher(progress_key(self.swarm, self.drone_id))
 
+    def exchange(self) -> None:
+        """Send one clock exchange (`flightstack.timesync`); its replies are fitted when the query ends."""
+        import zenoh
+
+        nonce = next(self._nonces)
+        payload = encode(TimeRequest(nonce))
+        with self._rounds_lock:
+            self._rounds[nonce] = (self._clock(), [])
+        self._session.get(
+            time_key(self.swarm),
+            zenoh.handlers.Callback(self._on_time_reply, lambda: self._end_round(nonce)),
+            payload=payload,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=MAX_ROUND_TRIP_S * 4,
+        )
+
+    def _on_time_reply(self, reply) -> None:
+        arrived_s = self._clock()
+        try:
+            answer = decode(reply.ok.payload.to_bytes(), TimeReply)
+        except Exception as exc:  # an error reply or garbage: counted, never raised
+            self.drops.count(exc)
+            return
+        with self._rounds_lock:
+            round_ = self._rounds.get(answer.nonce)
+            if round_ is not None:
+                round_[1].append((arrived_s, answer))
+        if round_ is None:
+            self.sync.refuse("unknown_nonce")
+
+    def _end_round(self, nonce: int) -> None:
+        """The query is over: fit its fastest reply, unless two replies of it disagree (a second replier)."""
+        with self._rounds_lock:
+            sent_s, replies = self._rounds.pop(nonce, (math.nan, []))
+        samples = [TimeSample(sent_s, r.received_s, r.sent_s, arrived_s) for arrived_s, r in replies]
+        if not samples:
+            return
+        low = max(s.t3 - s.t4 for s in samples)
+        high = min(s.t2 - s.t1 for s in samples)
+        if len(samples) > 1 and low > high:
+            self.sync.refuse("conflict")
+            return
+        self.sync.add(min(samples, key=lambda s: s.round_trip_s))
+
     def _on_go(self, sample) -> None:
         try:
             go = decode(sample.payload.to_bytes(), Go)
+            if not self.sync.locked:
+                raise ControlMessageError(ControlDropReason.BAD_FIELD, "a go before this drone's clock is measured")
+            ahead_s = go.start_at_s - self.sync.to_reference(self._clock())
+            if ahead_s > MAX_START_IN_S:
+                raise ControlMessageError(ControlDropReason.BAD_FIELD, f"a start {ahead_s:.1f} s ahead")
         except Exception as exc:  # a Zenoh callback never raises: the refusal is counted
             self.drops.count(exc)
             return
         if not self.go.is_set():
-            self.start_s = self._clock() + go.start_in_s
+            self.start_s = go.start_at_s
             self.go.set()
 
     def _on_stop(self, sample) -> None:
@@ -317,7 +404,9 @@ class Onboard:
 
         self.config = config
         self.drone_id = config.loop.drone_id
-        self.clock = WallClock()
+        self.clock = WallClock(config.clock_offset_s, config.clock_drift_ppm)
+        self.sync = ClockSync()
+        """This drone's clock against the swarm's timebase, measured by the control link's exchanges."""
         self._parent_pid = os.getppid()
         self._phase = "starting"
         self.error = ""
@@ -351,6 +440,7 @@ class Onboard:
             "rate_hz": loop_config.rate_hz,
             "swarm_size": loop_config.swarm_size,
             "clock": "CLOCK_MONOTONIC",
+            "timebase": "swarm_t_s: the ground station's clock, through this drone's measured offset and drift",
         }
         self.log = FlightLog(config.log_path, header)
         self.loop = DroneLoop(
@@ -363,6 +453,7 @@ class Onboard:
             estimator=OwnStateEstimator(OwnStateConfig.from_profile(profile)),
             tracks=NeighbourTracks(NeighbourConfig.from_profile(profile)),
             log=self.log,
+            timebase=self.sync,
         )
 
     @property
@@ -399,15 +490,43 @@ class Onboard:
         counts = {f"peer.{reason}": n for reason, n in self.peers.drops().items()}
         if self.control is not None:
             counts |= {f"control.{reason}": n for reason, n in self.control.drops.counts().items()}
+        counts |= {f"time.{reason}": n for reason, n in self.sync.refused().items()}
         return counts
+
+    def timebase(self) -> dict[str, Any]:
+        """This drone's clock against the swarm's timebase: the estimate, its bound now, the exchanges."""
+        estimate = self.sync.estimate
+        if estimate is None:
+            return {"measured": False, "accepted": 0, "refused": self.sync.refused()}
+        return {
+            "measured": True,
+            "locked": self.sync.locked,
+            **estimate.to_dict(),
+            "bound_now_ms": self.sync.bound_s(self.clock.now()) * 1e3,
+            "accepted": self.sync.accepted,
+            "refused": self.sync.refused(),
+        }
+
+    def timebase_line(self) -> str:
+        """The measured clock, for a log line."""
+        estimate = self.sync.estimate
+        if estimate is None:
+            return "clock: not measured against the ground station"
+        return (
+            f"clock: {estimate.offset_s:+.6f} s, {estimate.drift * 1e6:+.1f} ppm against the ground station, "
+            f"within {self.sync.bound_s(self.clock.now()) * 1e3:.3f} ms ({self.sync.accepted} exchanges, "
+            f"fastest round trip {estimate.round_trip_s * 1e3:.3f} ms)"
+        )
 
     def summary(self) -> dict[str, Any]:
         return {
             **self.progress().to_dict(),
             "error": self.error,
             "killed_at_s": self.killed_at_s,
+            "killed_at_swarm_s": None if self.killed_at_s is None else self.sync.to_reference(self.killed_at_s),
             "airborne_at_s": self.airborne_at_s,
             "start_s": None if self.control is None or not self.control.go.is_set() else self.control.start_s,
+            "timebase": self.timebase(),
             "landed": self.landed,
             "scheduling": self.scheduling,
             "process": self.usage,
@@ -422,7 +541,7 @@ class Onboard:
 
     async def fly(self) -> int:
         """The whole flight (module docstring); returns the exit code."""
-        reporter = None
+        reporter = syncing = None
         try:
             print(f"flightstack onboard: drone {self.drone_id}: {security_line(self.config.credentials)}", flush=True)
             self.control = ControlLink(
@@ -432,8 +551,10 @@ class Onboard:
                 self.config.lease_ms,
                 clock=self.clock.now,
                 credentials=self.config.credentials,
+                sync=self.sync,
             )
             reporter = asyncio.create_task(self._report_progress())
+            syncing = asyncio.create_task(self._synchronise())
             self.peers.start()
             self.phase = "connecting"
             if self.config.mavlink_key is not None:
@@ -444,6 +565,7 @@ class Onboard:
             await self.vehicle.takeoff(self.config.takeoff_altitude_m, timeout_s=TAKEOFF_TIMEOUT_S)
             self.airborne_at_s = self.clock.now()
             await self._wait_for_mesh()
+            await self._wait_for_clock()
             settle_heap()  # start-up is over: nothing of it is walked by the collector in flight
             self.phase = "ready"
             start_s = await self._wait_for_go()
@@ -463,9 +585,10 @@ class Onboard:
             await self._land_after_error()
             return 1
         finally:
-            if reporter is not None:
-                reporter.cancel()
-                await asyncio.gather(reporter, return_exceptions=True)
+            for task in (reporter, syncing):
+                if task is not None:
+                    task.cancel()
+                    await asyncio.gather(task, return_exceptions=True)
             self._publish_progress()
             self.log.close()
             self.peers.close()
@@ -487,6 +610,7 @@ class Onboard:
                     await self.loop.run(start_s=start_s, duration_s=self.config.duration_s)
                 finally:
                     self.usage = meter.result()
+                    self.log.write({"event": "timebase", "t_s": self.clock.now(), **self.timebase()})
         finally:
             if failure is not None and self.killed_at_s is not None:
                 # The kill began: let it see the disarm through (bounded by the link's own timeout), so the
@@ -502,8 +626,9 @@ class Onboard:
             raise VehicleError(f"the loop ended: {reason}")
 
     async def _fail_at(self, t_s: float) -> None:
-        """The scripted motor failure: cut the motors (the loop then sees the vehicle disarmed and ends)."""
-        await self.clock.sleep_until(t_s)
+        """The scripted motor failure at t_s on the timebase: cut the motors (the loop then sees the vehicle
+        disarmed and ends)."""
+        await self.clock.sleep_until(self.sync.to_local(t_s))
         self.killed_at_s = self.clock.now()
         self.log.write({"event": "motor_failure", "t_s": self.killed_at_s, "scripted": True})
         await self.vehicle.kill()
@@ -533,6 +658,26 @@ class Onboard:
                 missing = sorted(others - self.peers.alive_peers())
                 raise TimeoutError(f"peers {missing} not alive within {MESH_TIMEOUT_S:g} s")
             await asyncio.sleep(0.05)
+
+    async def _synchronise(self) -> None:
+        """Clock exchanges with the ground station: every SYNC_FAST_PERIOD_S until the estimate locks, then
+        every SYNC_PERIOD_S for the rest of the flight (the drift fit follows the clock)."""
+        assert self.control is not None
+        while True:
+            with contextlib.suppress(Exception):  # the ground station is not needed to fly on a locked estimate
+                self.control.exchange()
+            await asyncio.sleep(SYNC_PERIOD_S if self.sync.locked else SYNC_FAST_PERIOD_S)
+
+    async def _wait_for_clock(self) -> None:
+        """Until this drone's clock is measured against the timebase within SYNC_MAX_BOUND_S; then say so."""
+        deadline = self.clock.now() + SYNC_TIMEOUT_S
+        while not (self.sync.locked and self.sync.bound_s(self.clock.now()) <= SYNC_MAX_BOUND_S):
+            if self.clock.now() > deadline:
+                raise TimeoutError(f"clock not measured within {SYNC_MAX_BOUND_S * 1e3:g} ms in "
+                                   f"{SYNC_TIMEOUT_S:g} s ({self.timebase_line()})")  # fmt: skip
+            await asyncio.sleep(0.05)
+        print(f"flightstack onboard: drone {self.drone_id}: {self.timebase_line()}", flush=True)
+        self.log.write({"event": "timebase", "t_s": self.clock.now(), **self.timebase()})
 
     async def _wait_for_go(self) -> float:
         assert self.control is not None

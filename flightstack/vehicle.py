@@ -153,12 +153,26 @@ async def sleep_until_monotonic(t_s: float, precise: bool = False) -> None:
 
 
 class WallClock:
-    """time.monotonic and asyncio sleeps: real vehicles and real-time simulation."""
+    """time.monotonic and asyncio sleeps: real vehicles and real-time simulation.
+
+    offset_s and drift_ppm are a test aid: the clock then reads offset_s + (1 + drift_ppm * 1e-6) *
+    time.monotonic(), as a computer whose clock started elsewhere and runs at its own rate would, so that
+    processes of one machine can be flown as if each had a clock of its own (`OnboardConfig.clock_offset_s`,
+    `flightstack.timesync`)."""
+
+    def __init__(self, offset_s: float = 0.0, drift_ppm: float = 0.0) -> None:
+        self.offset_s, self.drift_ppm = float(offset_s), float(drift_ppm)
+        self._rate = 1.0 + self.drift_ppm * 1e-6
+        self._skewed = self.offset_s != 0.0 or self.drift_ppm != 0.0
 
     def now(self) -> float:
+        if self._skewed:
+            return self.offset_s + self._rate * time.monotonic()
         return time.monotonic()
 
     async def sleep_until(self, t_s: float, precise: bool = False) -> None:
+        if self._skewed:
+            t_s = (t_s - self.offset_s) / self._rate
         await sleep_until_monotonic(t_s, precise)
 
 

@@ -18,8 +18,10 @@ are public. Certificates are ECDSA P-256, valid `VALID_DAYS`; the common name sa
 
 The access rules (`access_rules`), deny by default: from any member, subscriptions and liveliness queries
 on the swarm's keys (reading); from drone k, puts only on its own state, progress and readiness keys and its
-own liveliness token; from the ground station, puts on the go, stop and emergency-stop keys. Every node may
-send anything on the swarm's keys (egress): what a receiver accepts is decided by its own ingress rules.
+own liveliness token, and queries on the time key (the clock exchange); from the ground station, puts on the
+go, stop and emergency-stop keys, and the time queryable and its replies, so that no other node can answer a
+drone's clock exchange (`flightstack.timesync`). Every node may send anything on the swarm's keys (egress):
+what a receiver accepts is decided by its own ingress rules.
 
 Revoking a drone (`revoke_drone`) removes its subject from the access rules and lists it as revoked; every
 node must get the new access.json (and restart its session, as Zenoh reads the rules once) for it to take
@@ -94,9 +96,14 @@ def access_rules(swarm: str, drones: list[int]) -> dict[str, Any]:
          "key_exprs": [f"{prefix}/**"]},
         {"id": "ground", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
          "key_exprs": [f"{prefix}/go", f"{prefix}/stop", f"{prefix}/estop"]},
+        # The timebase (flightstack.timesync): only the ground station answers the clock exchange.
+        {"id": "ground-time", "permission": "allow", "flows": ["ingress"], "messages": ["declare_queryable", "reply"],
+         "key_exprs": [f"{prefix}/time"]},
+        {"id": "ask-time", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": [f"{prefix}/time"]},
     ]  # fmt: skip
     subjects = [{"id": "ground", "cert_common_names": [ground_name(swarm)]}]
-    policies = [{"id": "ground", "rules": ["send", "read", "ground"], "subjects": ["ground"]}]
+    policies = [{"id": "ground", "rules": ["send", "read", "ground", "ground-time"], "subjects": ["ground"]}]
     for k in drones:
         own = [f"{prefix}/state/{k}", f"{prefix}/progress/{k}", f"{prefix}/ready/{k}"]
         rules.append({"id": f"drone-{k}", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
@@ -104,7 +111,7 @@ def access_rules(swarm: str, drones: list[int]) -> dict[str, Any]:
         rules.append({"id": f"drone-{k}-alive", "permission": "allow", "flows": ["ingress"],
                       "messages": ["liveliness_token"], "key_exprs": [f"{prefix}/alive/{k}"]})  # fmt: skip
         subjects.append({"id": f"drone-{k}", "cert_common_names": [drone_name(swarm, k)]})
-        policies.append({"id": f"drone-{k}", "rules": ["send", "read", f"drone-{k}", f"drone-{k}-alive"],
+        policies.append({"id": f"drone-{k}", "rules": ["send", "read", "ask-time", f"drone-{k}", f"drone-{k}-alive"],
                          "subjects": [f"drone-{k}"]})  # fmt: skip
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 

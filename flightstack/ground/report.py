@@ -35,7 +35,9 @@ def _read_json(path: Path) -> dict | None:
 
 
 def _drone_log(path: Path) -> dict[str, Any]:
-    """Ticks (t, x, y, role, leader, safety state) and events of one drone's flight log; empty if unreadable."""
+    """Ticks (t, x, y, role, leader, safety state) and events of one drone's flight log; empty if unreadable.
+    t is the tick's time on the swarm's timebase (the ground station's clock, `swarm_t_s`), so that drones
+    with clocks of their own line up with each other and with the ground station's events."""
     from ..flightlog import FlightLogError, read_log
 
     try:
@@ -43,7 +45,14 @@ def _drone_log(path: Path) -> dict[str, Any]:
     except (OSError, FlightLogError):
         return {"ticks": [], "events": []}
     ticks = [
-        (r["t_s"], r["position_m"][0], r["position_m"][1], r["role"], r["leader"], r["safety"]["state"])
+        (
+            r.get("swarm_t_s", r["t_s"]),
+            r["position_m"][0],
+            r["position_m"][1],
+            r["role"],
+            r["leader"],
+            r["safety"]["state"],
+        )
         for r in contents.ticks()
     ]
     return {"ticks": ticks, "events": [r for r in contents.records if "event" in r]}
@@ -208,7 +217,7 @@ def build_report(
     sitl = _read_json(out / "sitl" / "metrics.json")
     truth = _ground_truth(out, n, plan.alley_exit_x_m)
     failed = [i for i, s in summaries.items() if s and s.get("killed_at_s") is not None]
-    kill_s = summaries[failed[0]]["killed_at_s"] if failed else None
+    kill_s = summaries[failed[0]].get("killed_at_swarm_s", summaries[failed[0]]["killed_at_s"]) if failed else None
     flown = [i for i in range(n) if i not in failed]
     leaders = Counter(summaries[i]["leader"] for i in flown if summaries[i])
     acting = leaders.most_common(1)[0][0] if leaders else None

@@ -1,7 +1,9 @@
 """The ground station's side of mission control: one Zenoh session that hears every drone's readiness and
 progress and sends the go and the stop (messages and keys: `flightstack.control`).
 
-The session listens on the control endpoint that every drone's onboard process connects to. Zenoh runs the
+The session listens on the control endpoint that every drone's onboard process connects to, and answers
+each drone's clock exchange on the time queryable: this station's monotonic clock is the swarm's timebase
+(`flightstack.timesync`). Zenoh runs the
 subscriber callbacks on its own threads: they decode strictly, store the result or count the refusal under
 one lock, and never raise, so a malformed message from one drone costs that message and nothing else.
 """
@@ -11,21 +13,26 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
+from collections.abc import Callable
 
 import zenoh
 
 from ..control import (
+    MAX_START_IN_S,
     DropCounts,
     Go,
     Progress,
     Ready,
     Stop,
+    TimeReply,
+    TimeRequest,
     decode,
     encode,
     go_key,
     progress_selector,
     ready_selector,
     stop_key,
+    time_key,
 )
 from ..peer import zenoh_config
 
@@ -33,10 +40,19 @@ from ..peer import zenoh_config
 class GroundStation:
     """Readiness and progress in, go and stop out, for one swarm over one control endpoint."""
 
-    def __init__(self, endpoint: str, swarm: str, lease_ms: int = 500, credentials: str | None = None) -> None:
+    def __init__(
+        self,
+        endpoint: str,
+        swarm: str,
+        lease_ms: int = 500,
+        credentials: str | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         """credentials: the ground station's credentials folder (`flightstack keys init` makes ground/), for
-        mutual TLS and access control (`flightstack.peer.zenoh_config`); None: plain TCP."""
+        mutual TLS and access control (`flightstack.peer.zenoh_config`); None: plain TCP. clock: the swarm's
+        timebase, which the go's start is on and the time queryable answers with."""
         self.swarm = swarm
+        self._clock = clock
         self.drops = DropCounts()
         """Refused ready and progress messages, by reason."""
         self._lock = threading.Lock()
@@ -50,6 +66,7 @@ class GroundStation:
             self._go = self._session.declare_publisher(go_key(swarm))
             self._stop = self._session.declare_publisher(stop_key(swarm))
             self._declared += [self._go, self._stop]
+            self._declared.append(self._session.declare_queryable(time_key(swarm), self._on_time))
         except BaseException:
             self.close()
             raise
@@ -72,16 +89,28 @@ class GroundStation:
         with self._lock:
             self._progress[progress.drone_id] = progress
 
+    def _on_time(self, query: zenoh.Query) -> None:
+        received_s = self._clock()
+        try:
+            payload = query.payload
+            request = decode(b"" if payload is None else payload.to_bytes(), TimeRequest)
+            query.reply(query.key_expr, encode(TimeReply(request.nonce, received_s, self._clock())))
+        except Exception as exc:  # as in _on_ready
+            self.drops.count(exc)
+        finally:
+            query.drop()
+
     def snapshot(self) -> tuple[set[int], dict[int, Progress]]:
         """The drones that announced readiness, and every drone's latest progress."""
         with self._lock:
             return set(self._ready), dict(self._progress)
 
     def go(self, start_s: float, duration_s: float) -> None:
-        """Start at `start_s` on this station's monotonic clock: sent as the delay left until then (a drone
-        has a clock of its own), none once it has passed. A start further ahead than the schema allows
-        (`MAX_START_IN_S`) is refused here (ValueError), not sent early."""
-        self._go.put(encode(Go(start_in_s=max(start_s - time.monotonic(), 0.0), duration_s=duration_s)))
+        """Start at `start_s` on this station's clock, the swarm's timebase (each drone converts it to its own
+        clock). A start further ahead than `MAX_START_IN_S` is refused here (ValueError), not sent early."""
+        if start_s - self._clock() > MAX_START_IN_S:
+            raise ValueError(f"start {start_s - self._clock():.1f} s ahead, at most {MAX_START_IN_S:g} s")
+        self._go.put(encode(Go(start_at_s=start_s, duration_s=duration_s)))
 
     def stop(self, reason: str, emergency: bool = False) -> None:
         self._stop.put(encode(Stop(reason=reason, emergency=emergency)))

@@ -30,6 +30,8 @@ from flightstack.control import (
     Progress,
     Ready,
     Stop,
+    TimeReply,
+    TimeRequest,
     decode,
     encode,
     go_key,
@@ -38,11 +40,13 @@ from flightstack.control import (
     ready_key,
     ready_selector,
     stop_key,
+    time_key,
 )
 from flightstack.ground.station import GroundStation
 from flightstack.onboard import ControlLink
 from flightstack.peer import MAX_DRONE_ID, zenoh_config
 from flightstack.ports import free_ports
+from flightstack.vehicle import WallClock
 from tests.support import wait_for
 
 SWARM = "test"
@@ -74,13 +78,9 @@ def progress(**changes: Any) -> Progress:
     return Progress(**{**fields, **changes})
 
 
-DRONE_CLOCK_S = 1000.0
-"""A drone's own clock in the exchange tests, frozen, far from the ground station's."""
-
-
 def wire(kind: str = "go", **fields: Any) -> bytes:
     """A payload written by hand, bypassing the messages' checks, as a faulty sender might."""
-    body = {"v": CONTROL_VERSION, "type": kind, **({"start_in_s": 1.0, "duration_s": 30.0} | fields)}
+    body = {"v": CONTROL_VERSION, "type": kind, **({"start_at_s": 1.0, "duration_s": 30.0} | fields)}
     return json.dumps({k: v for k, v in body.items() if v is not ...}).encode()
 
 
@@ -90,9 +90,9 @@ def wire(kind: str = "go", **fields: Any) -> bytes:
     [
         Ready(drone_id=0),
         Ready(drone_id=MAX_DRONE_ID),
-        Go(start_in_s=0.678901234567, duration_s=34.0),
-        Go(start_in_s=0.0, duration_s=5e-324),
-        Go(start_in_s=MAX_START_IN_S, duration_s=1.0),
+        Go(start_at_s=0.678901234567, duration_s=34.0),
+        Go(start_at_s=0.0, duration_s=5e-324),
+        Go(start_at_s=MAX_START_IN_S, duration_s=1.0),
         Stop(reason="mission over"),
         Stop(reason="", emergency=True),
         Stop(reason='é ✈ " \\ \n' * (MAX_TEXT_CHARS // 9)),
@@ -105,7 +105,7 @@ def wire(kind: str = "go", **fields: Any) -> bytes:
 def test_every_message_round_trips_exactly(message):
     payload = encode(message)
     assert len(payload) <= MAX_MESSAGE_BYTES
-    assert payload.startswith(b'{"v":2,"type":"' + type(message).TYPE.encode() + b'"')
+    assert payload.startswith(b'{"v":3,"type":"' + type(message).TYPE.encode() + b'"')
     back = decode(payload, type(message))
     assert back == message and type(back) is type(message)
     assert encode(back) == payload
@@ -122,8 +122,8 @@ def test_numbers_are_stored_as_python_types():
     message = progress(drone_id=np.int64(4), leader=np.int32(4), waypoints_total=np.int64(3), t_s=np.float32(0.5))
     assert type(message.drone_id) is int and type(message.leader) is int and type(message.t_s) is float
     assert decode(encode(message), Progress) == message
-    go = Go(start_in_s=1, duration_s=3)
-    assert type(go.start_in_s) is float and encode(go) == b'{"v":2,"type":"go","start_in_s":1.0,"duration_s":3.0}'
+    go = Go(start_at_s=1, duration_s=3)
+    assert type(go.start_at_s) is float and encode(go) == b'{"v":3,"type":"go","start_at_s":1.0,"duration_s":3.0}'
 
 
 @pytest.mark.parametrize(
@@ -133,12 +133,12 @@ def test_numbers_are_stored_as_python_types():
         (lambda: Ready(drone_id=1.0), "drone_id"),
         (lambda: Ready(drone_id=-1), "drone_id"),
         (lambda: Ready(drone_id=MAX_DRONE_ID + 1), "drone_id"),
-        (lambda: Go(start_in_s=math.nan, duration_s=1.0), "start_in_s"),
-        (lambda: Go(start_in_s=-0.1, duration_s=1.0), "start_in_s"),
-        (lambda: Go(start_in_s=MAX_START_IN_S + 1, duration_s=1.0), "start_in_s"),
-        (lambda: Go(start_in_s=1.0, duration_s=0.0), "duration_s"),
-        (lambda: Go(start_in_s=1.0, duration_s=math.inf), "duration_s"),
-        (lambda: Go(start_in_s="1", duration_s=1.0), "start_in_s"),
+        (lambda: Go(start_at_s=math.nan, duration_s=1.0), "start_at_s"),
+        (lambda: Go(start_at_s=-0.1, duration_s=1.0), "start_at_s"),
+        (lambda: Go(start_at_s=math.inf, duration_s=1.0), "start_at_s"),
+        (lambda: Go(start_at_s=1.0, duration_s=0.0), "duration_s"),
+        (lambda: Go(start_at_s=1.0, duration_s=math.inf), "duration_s"),
+        (lambda: Go(start_at_s="1", duration_s=1.0), "start_at_s"),
         (lambda: Stop(reason="x" * (MAX_TEXT_CHARS + 1)), "reason"),
         (lambda: Stop(reason=None), "reason"),
         (lambda: Stop(reason="r", emergency=1), "emergency"),
@@ -162,9 +162,9 @@ MALFORMED = [
     (b"\xff\xfe garbage", ControlDropReason.NOT_JSON),
     (b"start now", ControlDropReason.NOT_JSON),
     (wire()[:-5], ControlDropReason.NOT_JSON),
-    (b'{"v":2,"type":"go","start_in_s":NaN,"duration_s":1.0}', ControlDropReason.NOT_JSON),
-    (b'{"v":2,"type":"go","start_in_s":1.0,"duration_s":Infinity}', ControlDropReason.NOT_JSON),
-    (b'{"v":2,"type":"go","start_in_s":1.0,"start_in_s":2.0,"duration_s":1.0}', ControlDropReason.NOT_JSON),
+    (b'{"v":3,"type":"go","start_at_s":NaN,"duration_s":1.0}', ControlDropReason.NOT_JSON),
+    (b'{"v":3,"type":"go","start_at_s":1.0,"duration_s":Infinity}', ControlDropReason.NOT_JSON),
+    (b'{"v":3,"type":"go","start_at_s":1.0,"start_at_s":2.0,"duration_s":1.0}', ControlDropReason.NOT_JSON),
     (b"[" * 1000, ControlDropReason.NOT_JSON),
     (b'["go", 1.0, 30.0]', ControlDropReason.NOT_AN_OBJECT),
     (b"12.5", ControlDropReason.NOT_AN_OBJECT),
@@ -178,13 +178,13 @@ MALFORMED = [
     (wire("stop"), ControlDropReason.WRONG_TYPE),
     (wire("GO"), ControlDropReason.WRONG_TYPE),
     (wire(duration_s=...), ControlDropReason.MISSING_FIELD),
-    (wire(start_in_s=..., duration_s=...), ControlDropReason.MISSING_FIELD),
+    (wire(start_at_s=..., duration_s=...), ControlDropReason.MISSING_FIELD),
     (wire(priority=1), ControlDropReason.UNKNOWN_FIELD),
-    (wire(start_in_s="10.0"), ControlDropReason.BAD_FIELD),
-    (wire(start_in_s=None), ControlDropReason.BAD_FIELD),
-    (wire(start_in_s=True), ControlDropReason.BAD_FIELD),
-    (wire(start_in_s=[10.0]), ControlDropReason.BAD_FIELD),
-    (wire(start_in_s=10**400), ControlDropReason.BAD_FIELD),
+    (wire(start_at_s="10.0"), ControlDropReason.BAD_FIELD),
+    (wire(start_at_s=None), ControlDropReason.BAD_FIELD),
+    (wire(start_at_s=True), ControlDropReason.BAD_FIELD),
+    (wire(start_at_s=[10.0]), ControlDropReason.BAD_FIELD),
+    (wire(start_at_s=10**400), ControlDropReason.BAD_FIELD),
     (wire(duration_s=-30.0), ControlDropReason.BAD_FIELD),
 ]
 
@@ -200,12 +200,12 @@ def test_every_malformed_go_is_refused_with_its_reason(payload, reason):
 @pytest.mark.parametrize(
     ("payload", "kind"),
     [
-        (b'{"v":2,"type":"ready","drone_id":1.5}', Ready),
-        (b'{"v":2,"type":"ready","drone_id":"1"}', Ready),
-        (b'{"v":2,"type":"ready","drone_id":false}', Ready),
-        (b'{"v":2,"type":"ready","drone_id":2147483648}', Ready),
-        (b'{"v":2,"type":"stop","reason":7,"emergency":false}', Stop),
-        (b'{"v":2,"type":"stop","reason":"over","emergency":"yes"}', Stop),
+        (b'{"v":3,"type":"ready","drone_id":1.5}', Ready),
+        (b'{"v":3,"type":"ready","drone_id":"1"}', Ready),
+        (b'{"v":3,"type":"ready","drone_id":false}', Ready),
+        (b'{"v":3,"type":"ready","drone_id":2147483648}', Ready),
+        (b'{"v":3,"type":"stop","reason":7,"emergency":false}', Stop),
+        (b'{"v":3,"type":"stop","reason":"over","emergency":"yes"}', Stop),
         (encode(progress()).replace(b'"airborne":true', b'"airborne":1'), Progress),
         (encode(progress()).replace(b'"phase":"flying"', b'"phase":"Flying"'), Progress),
         (encode(progress()).replace(b'"leader":0', b'"leader":null'), Progress),
@@ -219,8 +219,8 @@ def test_wrong_typed_fields_are_refused(payload, kind):
 
 
 def test_another_schema_version_is_refused_naming_both():
-    future = encode(Ready(drone_id=1)).replace(b'"v":2', b'"v":3')
-    with pytest.raises(ControlMessageError, match=r"schema version 3, this receiver reads 2"):
+    future = encode(Ready(drone_id=1)).replace(b'"v":3', b'"v":4')
+    with pytest.raises(ControlMessageError, match=r"schema version 4, this receiver reads 3"):
         decode(future, Ready)
 
 
@@ -275,9 +275,19 @@ def station(endpoint) -> Iterator[GroundStation]:
     ground.close()
 
 
+def drone_clock() -> WallClock:
+    """A clock of its own, unlike the ground's: 700 s behind it and 80 ppm fast."""
+    return WallClock(offset_s=-700.0, drift_ppm=80.0)
+
+
+def measure(drone: ControlLink) -> None:
+    """Clock exchanges until the drone's estimate locks."""
+    repeat_until(drone.exchange, lambda: drone.sync.locked)
+
+
 @pytest.fixture
 def link(station, endpoint) -> Iterator[ControlLink]:
-    drone = ControlLink(SWARM, 1, endpoint, clock=lambda: DRONE_CLOCK_S)  # a clock of its own, unlike the ground's
+    drone = ControlLink(SWARM, 1, endpoint, clock=drone_clock().now)
     yield drone
     drone.close()
 
@@ -290,13 +300,14 @@ def test_the_ground_station_and_a_drone_exchange_every_message(station, link):
     repeat_until(link.announce_ready, lambda: station.snapshot()[0] == {1})
     sent = progress(drone_id=1, phase="ready")
     repeat_until(lambda: link.publish_progress(sent), lambda: station.snapshot()[1].get(1) == sent)
-    start_s = time.monotonic() + 2.0  # on the ground station's clock
+    measure(link)
+    assert abs(link.sync.to_reference(link._clock()) - time.monotonic()) < 0.005  # the ground's clock, measured
+    start_s = time.monotonic() + 2.0  # on the ground station's clock, the swarm's timebase
     repeat_until(lambda: station.go(start_s, 34.0), link.go.is_set)
-    # the drone's start is on its own clock: 2 s after its first go, less the time the go took to come
-    assert DRONE_CLOCK_S + 1.0 < link.start_s <= DRONE_CLOCK_S + 2.0
+    assert link.start_s == start_s  # every drone reads the same start, whatever its own clock
     repeat_until(lambda: station.stop("mission over", emergency=True), link.stop.is_set)
     assert link.stop_reason == "mission over" and link.emergency
-    assert station.drops.total == 0 and link.drops.total == 0
+    assert station.drops.total == 0 and link.drops.total == 0 and link.sync.refused() == {}
 
 
 def test_garbage_from_a_drone_is_counted_and_dropped_by_the_ground_station(station, endpoint):
@@ -305,7 +316,7 @@ def test_garbage_from_a_drone_is_counted_and_dropped_by_the_ground_station(stati
         garbage = [
             (ready_key(SWARM, 5), b"\xff\xfe not json"),
             (ready_key(SWARM, 5), encode(Ready(drone_id=6))),  # speaks for another drone
-            (progress_key(SWARM, 5), encode(progress(drone_id=5)).replace(b'"v":2', b'"v":9')),
+            (progress_key(SWARM, 5), encode(progress(drone_id=5)).replace(b'"v":3', b'"v":9')),
             (progress_key(SWARM, 5), b"[" * 5000),
             (progress_key(SWARM, 5), encode(progress(drone_id=5)).replace(b"true", b"1")),
         ]
@@ -329,7 +340,8 @@ def test_garbage_from_a_drone_is_counted_and_dropped_by_the_ground_station(stati
 
 def test_garbage_from_the_ground_is_counted_and_a_garbled_stop_still_stops(endpoint):
     faulty_ground = raw_session(listen=(endpoint,))
-    drone = ControlLink(SWARM, 1, endpoint, clock=lambda: DRONE_CLOCK_S)
+    timebase = faulty_ground.declare_queryable(time_key(SWARM), answer_time)
+    drone = ControlLink(SWARM, 1, endpoint, clock=drone_clock().now)
     try:
         bad_go = [b"go!", wire(v=CONTROL_VERSION + 1), wire(duration_s=0.0), wire("stop")]
 
@@ -339,22 +351,35 @@ def test_garbage_from_the_ground_is_counted_and_a_garbled_stop_still_stops(endpo
 
         repeat_until(send_bad_go, lambda: drone.drops.counts().keys() >= {"not_json", "wrong_version", "bad_field"})
         assert not drone.go.is_set() and math.isnan(drone.start_s) and not drone.stop.is_set()
-        repeat_until(lambda: faulty_ground.put(go_key(SWARM), encode(Go(start_in_s=7.0, duration_s=3.0))),
-                     drone.go.is_set)  # fmt: skip
-        assert drone.start_s == DRONE_CLOCK_S + 7.0
-        faulty_ground.put(go_key(SWARM), encode(Go(start_in_s=1.0, duration_s=3.0)))  # a later go moves nothing
+        go = encode(Go(start_at_s=time.monotonic() + 7.0, duration_s=3.0))
+        faulty_ground.put(go_key(SWARM), go)  # before the drone's clock is measured: refused
+        wait_for(lambda: "a go before" in drone.drops.last().get("bad_field", ""))
+        measure(drone)
+        repeat_until(lambda: faulty_ground.put(go_key(SWARM), go), drone.go.is_set)
+        start_s = drone.start_s
+        faulty_ground.put(go_key(SWARM), encode(Go(start_at_s=1.0, duration_s=3.0)))  # a later go moves nothing
         faulty_ground.put(stop_key(SWARM), b"\x00 stop?")
         wait_for(drone.stop.is_set)
         assert drone.stop_reason == "stop (unreadable message: not_json)" and not drone.emergency
-        assert drone.start_s == DRONE_CLOCK_S + 7.0
+        assert drone.start_s == start_s
         assert drone.drops.counts()["not_json"] >= 2
     finally:
         drone.close()
+        timebase.undeclare()
         faulty_ground.close()
 
 
+def answer_time(query: zenoh.Query) -> None:
+    """The ground station's answer to a clock exchange, from a raw session."""
+    received_s = time.monotonic()
+    request = decode(query.payload.to_bytes(), TimeRequest)
+    query.reply(query.key_expr, encode(TimeReply(request.nonce, received_s, time.monotonic())))
+
+
 def test_a_go_whose_start_has_passed_starts_now_and_one_too_far_ahead_is_refused(station, link):
-    repeat_until(lambda: station.go(time.monotonic() - 5.0, 34.0), link.go.is_set)
-    assert link.start_s == DRONE_CLOCK_S  # the start is already due: now, on the drone's clock
-    with pytest.raises(ControlMessageError, match="start_in_s"):
+    measure(link)
+    passed_s = time.monotonic() - 5.0
+    repeat_until(lambda: station.go(passed_s, 34.0), link.go.is_set)
+    assert link.start_s == passed_s  # already due: the loop starts at once, on the grid of the same timebase
+    with pytest.raises(ValueError, match="ahead"):
         station.go(time.monotonic() + MAX_START_IN_S + 10.0, 34.0)
