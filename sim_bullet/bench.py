@@ -129,8 +129,10 @@ def _result_of(proc, queue) -> dict:
         return row
 
 
-def run_bench(quick: bool = False, sizes=SIZES, progress=None) -> dict:
-    seconds = 4.0 if quick else 20.0
+def run_bench(quick: bool = False, sizes=SIZES, progress=None, seconds: float | None = None) -> dict:
+    """Each of `sizes` (drones per area, areas) in its own process for `seconds` (default 4 s with quick,
+    else 20 s)."""
+    seconds = seconds if seconds is not None else (4.0 if quick else 20.0)
     progress = progress or sys.stderr
     ctx = mp.get_context("spawn")
     results = []

@@ -4,8 +4,9 @@ stable-baselines3), neither when its modules are imported nor when its commands 
 A drone (or a ground station) installs flightstack alone (`pip install .`); a module that pulled in
 sim_bullet would drag pybullet and torch onto it. Import time is checked for every module; run time for the
 two commands that matter, each recording `sys.modules` as its process exits (`RECORD_MODULES`):
-`flightstack onboard` flying a SITL vehicle (what a drone runs), here, and the ground-station process of
-`flightstack demo --short` (its SITL and onboard processes are children, started on purpose with the
+`flightstack onboard` of this full install flying a SITL vehicle (what a drone runs), at the same time as the
+drone-side venv's own flight (tests/integration/test_drone_side_install.py), and the ground-station process
+of `flightstack demo --short` (its SITL and onboard processes are children, started on purpose with the
 simulator), in the short demo's own test (tests/integration/test_demo.py), which flies it anyway. The ground
 station finds its simulator by entry point, which loads the registered backend object and nothing else of the
 simulator: that module (and its package) is the one allowed.
@@ -13,13 +14,9 @@ simulator: that module (and its package) is the one allowed.
 
 from __future__ import annotations
 
-import json
 import pkgutil
 import subprocess
 import sys
-from pathlib import Path
-
-import pytest
 
 import flightstack
 from flightstack.ground.backends import installed_backends
@@ -54,19 +51,6 @@ def test_importing_every_flightstack_module_loads_no_simulator_or_trainer() -> N
     )
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
-
-
-@pytest.mark.slow
-def test_flightstack_onboard_flying_loads_no_simulator_or_trainer(tmp_path: Path) -> None:
-    pytest.importorskip("mavsdk.asyncio")
-    from tests.one_drone_flight import fly_one_drone
-
-    record = tmp_path / "modules.json"
-    flight = fly_one_drone([sys.executable, "-c", RECORD_MODULES.format(path=str(record)), "onboard"], tmp_path)
-    assert flight.returncode == 0 and flight.summary["landed"], flight.output[-4000:]
-    modules = json.loads(record.read_text())
-    assert {"flightstack.onboard", "flightstack.mavsdk_link", "onnxruntime", "zenoh", "mavsdk"} <= set(modules)
-    assert forbidden_in(modules) == []
 
 
 def backend_modules() -> frozenset[str]:

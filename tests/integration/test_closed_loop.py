@@ -4,11 +4,13 @@ world in lockstep and reach the environment evaluation's metrics.
 Each case flies the same seed through the environment (`sim_bullet.eval.run_episodes`, the numbers
 `sim-bullet eval` reports) and through the loops, and compares them episode to episode. Lockstep makes the
 loops' flight repeat exactly, so each comparison is deterministic. Episodes are shortened to keep the file
-under a minute. The tolerances come from a full-length comparison run when they were set (20 paired
-episodes of each scenario, seeds EVAL_SEED + k): there the loops' episodes differed from the environment's
-by at most 0.0065 in the followers' good-region fraction, two ticks in the time to formation, 0.034 m in
-the mean spacing and one waypoint (a leader arriving at the last one around the episode's end), and the
-takeover came exactly when the environment's did; the tolerances below are those bounds with some room.
+under half a minute: long enough to form (about 1.3 s), reach a waypoint and, in the leader failure, for a
+follower to take over and lead for a few seconds. The tolerances come from a full-length comparison run when
+they were set (20 paired episodes of each scenario, seeds EVAL_SEED + k): there the loops' episodes differed
+from the environment's by at most 0.0065 in the followers' good-region fraction, two ticks in the time to
+formation, 0.034 m in the mean spacing and one waypoint (a leader arriving at the last one around the
+episode's end), and the takeover came exactly when the environment's did; the tolerances below are those
+bounds with some room.
 """
 
 from __future__ import annotations
@@ -25,8 +27,8 @@ from sim_bullet.eval import EVAL_SEED, policy_factory, run_episodes
 from sim_bullet.sim_vehicles import fly_swarm
 
 CASES = {
-    "waypoints": {"episode_s": 20.0},
-    "leader_failure": {"episode_s": 22.0, "events.leader_failure_s": [6.0, 9.0]},
+    "waypoints": {"episode_s": 12.0},
+    "leader_failure": {"episode_s": 14.0, "events.leader_failure_s": [6.0, 9.0]},
 }
 TICK_S = 1.0 / 48.0
 

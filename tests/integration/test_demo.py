@@ -2,10 +2,17 @@
 short demo mission with its leader failure; the exit code, the report files, the takeover and that nothing is
 left running; the second seed flies with a stranger on its mesh, whose garbage and forged states are refused,
 counted and reported. Also: each drone's config file reads back to the configs the plan derived, setup
-errors exit 2, and both Ctrl-C in the middle of a flight and the wall-clock limit end every process."""
+errors exit 2, and both Ctrl-C in the middle of a flight and the wall-clock limit end every process.
+
+The two short demos fly at the same time (`short_demos`): each run mostly waits on the wall clock (a 34 s
+mission flown at its real pace, using under one CPU), so the pair takes the time of one, and each must still
+succeed, and within SHORT_LIMIT_S, on a machine that the other keeps busy. So does the wall-clock limit's
+demo beside the interrupt test's (`limited_demo`). Each run's directory, ports and Zenoh mesh are its own (no
+scouting: a mesh is only the endpoints its configs name)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -13,6 +20,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -54,24 +62,118 @@ def assert_nothing_left(out: Path) -> None:
     assert not left, f"processes left behind: {left}"
 
 
-def test_short_demo_flies_the_mission_with_a_takeover_on_a_secured_mesh(tmp_path):
-    out = tmp_path / "demo"
-    started = time.monotonic()
+SECOND_SEED = "3"
+
+
+class Intruder(threading.Thread):
+    """A stranger's Zenoh session on the demo's mesh (no credentials are needed on a plain mesh): once drone
+    0's config names its endpoint, it joins there and sends, 20 times a second, garbage on a state key and
+    drone 1's state with a forged huge sequence number (which would silence drone 1 if it were stored)."""
+
+    def __init__(self, out: Path) -> None:
+        super().__init__(name="intruder", daemon=True)
+        self.out, self.stop, self.sent, self.error = out, threading.Event(), 0, ""
+
+    def run(self) -> None:
+        try:
+            path = self.out / "drone_0.json"
+            while not self.stop.is_set() and not path.exists():
+                self.stop.wait(0.1)
+            if self.stop.is_set():
+                return
+            self.stop.wait(0.5)  # written whole by then
+            config = json.loads(path.read_text())
+            session = zenoh.open(zenoh_config((), tuple(config["listen"]), lease_ms=500))
+            forged = encode(PeerState(1, 0.0, MAX_SEQ, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0), "leader"))
+            try:
+                while not self.stop.wait(0.05):
+                    session.put(state_key(config["swarm"], 1), forged)
+                    session.put(state_key(config["swarm"], 7), b"\x00not a state\xff")
+                    self.sent += 2
+            finally:
+                session.close()
+        except Exception as exc:  # reported by the test
+            self.error = repr(exc)
+
+
+@dataclasses.dataclass
+class DemoRun:
+    """One demo process in the background, its output written to files beside its run directory."""
+
+    out: Path
+    process: subprocess.Popen
+    started: float
+    intruder: Intruder | None = None
+    wall_s: float | None = None
+
+    @classmethod
+    def start(cls, out: Path, command: list[str], intruder: Intruder | None = None) -> DemoRun:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if intruder is not None:
+            intruder.start()
+        with (out.parent / "stdout.txt").open("w") as stdout, (out.parent / "stderr.txt").open("w") as stderr:
+            process = subprocess.Popen(command, stdout=stdout, stderr=stderr, text=True)
+        return cls(out, process, time.monotonic(), intruder)
+
+    def ended(self) -> bool:
+        """Whether the process has exited; the first time it is seen so, its wall time is taken and its
+        intruder (if any) stopped."""
+        if self.wall_s is None and self.process.poll() is not None:
+            self.wall_s = time.monotonic() - self.started
+            self.stop_intruder()
+        return self.wall_s is not None
+
+    def stop_intruder(self) -> None:
+        if self.intruder is not None:
+            self.intruder.stop.set()
+            self.intruder.join(timeout=10)
+
+    def result(self) -> subprocess.CompletedProcess[str]:
+        stdout, stderr = ((self.out.parent / name).read_text() for name in ("stdout.txt", "stderr.txt"))
+        return subprocess.CompletedProcess(self.process.args, self.process.returncode, stdout, stderr)
+
+
+@pytest.fixture(scope="module")
+def short_demos(tmp_path_factory: pytest.TempPathFactory) -> dict[str, DemoRun]:
+    """Both short demos, flown at the same time: "secured" (the default seed, the loops at a real-time
+    priority, --secure, the ground station recording its modules) and "intruded" (SECOND_SEED, the loops at
+    normal priority, a stranger on its plain mesh). Every process is ended, whatever happens."""
+    secured = tmp_path_factory.mktemp("secured")
     # The onboard loops at a real-time priority, as on companion computers (where the system refuses it,
     # they fly at normal priority and their summaries say so). --secure: credentials made into the run
     # directory, every Zenoh session mutual TLS with access control.
-    # Run through the layering test's recorder: the ground-station process's modules at exit (below).
-    record = tmp_path / "modules.json"
-    command = [sys.executable, "-c", RECORD_MODULES.format(path=str(record)), *demo_command(out)[3:]]
-    command += ["--realtime-priority", "20", "--secure"]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=SHORT_LIMIT_S + 60)
-    wall_s = time.monotonic() - started
+    # Run through the layering test's recorder: the ground-station process's modules at exit.
+    record = RECORD_MODULES.format(path=str(secured / "modules.json"))
+    secured_command = [sys.executable, "-c", record, *demo_command(secured / "demo")[3:]]
+    intruded = tmp_path_factory.mktemp("intruded") / "demo"
+    intruded_command = [*demo_command(intruded), "--seed", SECOND_SEED, "--normal-priority"]
+    runs = {
+        "secured": DemoRun.start(secured / "demo", [*secured_command, "--realtime-priority", "20", "--secure"]),
+        "intruded": DemoRun.start(intruded, intruded_command, Intruder(intruded)),
+    }
+    deadline = time.monotonic() + SHORT_LIMIT_S + 60
+    try:
+        while not all([run.ended() for run in runs.values()]) and time.monotonic() < deadline:
+            time.sleep(0.2)
+    finally:
+        for run in runs.values():
+            if run.process.poll() is None:
+                run.process.kill()
+                run.process.wait()
+            run.ended()
+            run.stop_intruder()
+    return runs
+
+
+def test_short_demo_flies_the_mission_with_a_takeover_on_a_secured_mesh(short_demos):
+    run = short_demos["secured"]
+    out, result = run.out, run.result()
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    assert wall_s < SHORT_LIMIT_S, f"the short demo took {wall_s:.0f} s"
+    assert run.wall_s is not None and run.wall_s < SHORT_LIMIT_S, f"the short demo took {run.wall_s:.0f} s"
     assert "report" in result.stdout and "SUCCESS" in result.stdout
     # The ground station (its SITL and onboard processes are children, started with the simulator on
     # purpose) loads no simulator or trainer module but the registered backend's own.
-    modules = json.loads(record.read_text())
+    modules = json.loads((out.parent / "modules.json").read_text())
     assert {"flightstack.ground.demo", "flightstack.ground.station", "zenoh"} <= set(modules)
     assert forbidden_in(modules, allowed=backend_modules()) == []
     assert "mission " in result.stdout and "leader" in result.stdout  # progress lines
@@ -109,56 +211,16 @@ def test_short_demo_flies_the_mission_with_a_takeover_on_a_secured_mesh(tmp_path
     assert_nothing_left(out)
 
 
-SECOND_SEED = "3"
-
-
-class Intruder(threading.Thread):
-    """A stranger's Zenoh session on the demo's mesh (no credentials are needed on a plain mesh): once drone
-    0's config names its endpoint, it joins there and sends, 20 times a second, garbage on a state key and
-    drone 1's state with a forged huge sequence number (which would silence drone 1 if it were stored)."""
-
-    def __init__(self, out: Path) -> None:
-        super().__init__(name="intruder", daemon=True)
-        self.out, self.stop, self.sent, self.error = out, threading.Event(), 0, ""
-
-    def run(self) -> None:
-        try:
-            path = self.out / "drone_0.json"
-            while not self.stop.is_set() and not path.exists():
-                self.stop.wait(0.1)
-            if self.stop.is_set():
-                return
-            self.stop.wait(0.5)  # written whole by then
-            config = json.loads(path.read_text())
-            session = zenoh.open(zenoh_config((), tuple(config["listen"]), lease_ms=500))
-            forged = encode(PeerState(1, 0.0, MAX_SEQ, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0), "leader"))
-            try:
-                while not self.stop.wait(0.05):
-                    session.put(state_key(config["swarm"], 1), forged)
-                    session.put(state_key(config["swarm"], 7), b"\x00not a state\xff")
-                    self.sent += 2
-            finally:
-                session.close()
-        except Exception as exc:  # reported by the test
-            self.error = repr(exc)
-
-
-def test_short_demo_succeeds_on_a_second_seed_at_normal_priority_with_an_intruder(tmp_path):
+def test_short_demo_succeeds_on_a_second_seed_at_normal_priority_with_an_intruder(short_demos):
     # Another draw of the spawn points and the failure time, the loops at normal priority: the mission must not
     # hang on one lucky seed, and the report states every process's CPU share and threads either way. A stranger
     # on the mesh sends garbage and a seq-poisoning forgery throughout: both are refused, and counted where the
     # operator looks (the drones' summaries, the report, the progress lines).
-    out = tmp_path / "demo"
-    command = [*demo_command(out), "--seed", SECOND_SEED, "--normal-priority"]
-    intruder = Intruder(out)
-    intruder.start()
-    try:
-        result = subprocess.run(command, capture_output=True, text=True, timeout=SHORT_LIMIT_S + 60)
-    finally:
-        intruder.stop.set()
-        intruder.join(timeout=10)
-    assert intruder.error == "" and intruder.sent > 100, (intruder.error, intruder.sent)
+    run = short_demos["intruded"]
+    out, result, intruder = run.out, run.result(), run.intruder
+    assert intruder is not None and intruder.error == "" and intruder.sent > 100, (intruder.error, intruder.sent)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert run.wall_s is not None and run.wall_s < SHORT_LIMIT_S, f"the short demo took {run.wall_s:.0f} s"
     assert "loops at normal priority (asked for)" in result.stdout
     report = json.loads((out / "report.json").read_text())
     assert report["success"] and report["seed"] == int(SECOND_SEED)
@@ -235,6 +297,20 @@ def test_setup_errors_exit_2(tmp_path):
     assert bad.returncode == 2 and "nope.json" in bad.stderr
 
 
+@pytest.fixture(scope="module")
+def limited_demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DemoRun]:
+    """A demo with an 8 s wall-clock limit, started in the background: it runs out while the interrupt test
+    flies its own demo beside it (both mostly wait on their processes' start), and the limit's test reads
+    how it ended."""
+    out = tmp_path_factory.mktemp("limited") / "demo"
+    run = DemoRun.start(out, demo_command(out, "--limit-s", "8"))
+    yield run
+    if run.process.poll() is None:
+        run.process.kill()
+        run.process.wait()
+
+
+@pytest.mark.usefixtures("limited_demo")
 def test_interrupt_mid_flight_ends_every_process(tmp_path):
     out = tmp_path / "demo"
     demo = subprocess.Popen(demo_command(out), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -255,9 +331,10 @@ def test_interrupt_mid_flight_ends_every_process(tmp_path):
             demo.wait()
 
 
-def test_wall_clock_limit_ends_every_process(tmp_path):
-    out = tmp_path / "demo"
-    result = subprocess.run(demo_command(out, "--limit-s", "8"), capture_output=True, text=True, timeout=60)
+def test_wall_clock_limit_ends_every_process(limited_demo):
+    out = limited_demo.out
+    limited_demo.process.wait(timeout=max(1.0, limited_demo.started + 60 - time.monotonic()))
+    result = limited_demo.result()
     assert result.returncode == 1, result.stdout + result.stderr
     assert "wall-clock limit of 8 s reached" in result.stdout
     assert_nothing_left(out)

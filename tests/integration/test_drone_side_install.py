@@ -3,7 +3,10 @@ versions, gives a companion computer everything `flightstack onboard` needs and 
 the trainer. In that venv: the commands run, every drone-side module imports, the simulator's and trainer's
 packages are absent, the shipped policy loads and acts as it does with the full install, and one onboard
 process flies a SITL vehicle served from the full install (this venv): takeoff, a few seconds of the
-mission with the shipped policy, landing.
+mission with the shipped policy, landing. At the same time (`flights`: each flight mostly waits on the wall
+clock) the full install's own onboard process flies another SITL vehicle and records its modules at exit:
+though the simulator and the trainer are installed there, flying loads none of them (the layering rule of
+tests/flightstack/test_layering.py, at run time).
 
 Why copy the sources before installing: a build in the working tree writes build/ and *.egg-info there,
 which would race with another run and leave files behind; a copy also proves that the installed wheel, not
@@ -17,6 +20,7 @@ import os
 import shutil
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +29,8 @@ import pytest
 pytest.importorskip("mavsdk.asyncio")
 
 from flightstack.policy_runtime import SHIPPED_POLICY
-from tests.one_drone_flight import fly_one_drone
+from tests.flightstack.test_layering import RECORD_MODULES, forbidden_in
+from tests.one_drone_flight import Flight, fly_one_drone
 from tests.support import REPO
 
 pytestmark = pytest.mark.slow
@@ -35,6 +40,7 @@ NOT_ON_A_DRONE = ("pybullet", "torch", "stable_baselines3", "pymavlink", "numba"
 """The extras' packages (sim, train): none of them is installed by `pip install .`."""
 BUILD_INPUTS = ("pyproject.toml", "README.md", "flightstack", "sim_bullet", "calibration")
 INSTALL_TIMEOUT_S = 600
+FLIGHT_S = 3.0
 
 
 class DroneVenv:
@@ -65,13 +71,32 @@ def drone_venv(tmp_path_factory: pytest.TempPathFactory) -> DroneVenv:
             shutil.copy2(REPO / name, source / name)
     venv = DroneVenv(root)
     venv.work.mkdir()
-    subprocess.run([sys.executable, "-m", "venv", str(root / "venv")], check=True, timeout=120)
+    # The venv without a pip of its own (bootstrapping one is a quarter of the fixture's time): this
+    # interpreter's pip installs into it (`pip --python`), so the venv holds only what `pip install .` brings.
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(root / "venv")], check=True, timeout=120)
     # --no-compile: no bytecode for the whole of every dependency (half the install's time here); what the
     # tests import is compiled when first imported, as on a drone whose installer skips it
-    install = venv.run(str(venv.bin / "pip"), "install", "-q", "--disable-pip-version-check", "--no-compile",
-                       "-c", str(REPO / "requirements.lock"), str(source), timeout_s=INSTALL_TIMEOUT_S)  # fmt: skip
+    install = venv.run(sys.executable, "-m", "pip", "--python", str(venv.bin / "python"), "install", "-q",
+                       "--disable-pip-version-check", "--no-compile", "-c", str(REPO / "requirements.lock"),
+                       str(source), timeout_s=INSTALL_TIMEOUT_S)  # fmt: skip
     assert install.returncode == 0, install.stdout[-3000:] + install.stderr[-3000:]
     return venv
+
+
+@pytest.fixture(scope="module")
+def flights(drone_venv: DroneVenv, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Flight]:
+    """Two onboard processes flying one SITL vehicle each, at the same time: "drone side", the drone venv's
+    `flightstack onboard`, and "full install", this interpreter's, through the layering test's recorder
+    (modules.json beside its drone_0.json)."""
+    drone_side, full = tmp_path_factory.mktemp("drone-side-flight"), tmp_path_factory.mktemp("full-install-flight")
+    recorder = [sys.executable, "-c", RECORD_MODULES.format(path=str(full / "modules.json")), "onboard"]
+    with ThreadPoolExecutor(2) as pool:
+        started = {
+            "drone side": pool.submit(fly_one_drone, [str(drone_venv.bin / "flightstack"), "onboard"], drone_side,
+                                      FLIGHT_S, cwd=drone_venv.work, env=drone_venv.env),
+            "full install": pool.submit(fly_one_drone, recorder, full, FLIGHT_S),
+        }  # fmt: skip
+        return {name: future.result() for name, future in started.items()}
 
 
 def test_the_drone_side_installs_without_the_simulator_or_the_trainer(drone_venv: DroneVenv) -> None:
@@ -136,10 +161,8 @@ def test_the_shipped_policy_loads_and_acts_as_in_the_full_install(drone_venv: Dr
     np.testing.assert_array_equal(actions, np.array(expected["actions"]))  # the lock's onnxruntime in both
 
 
-def test_an_onboard_process_of_the_drone_side_flies_a_sitl_vehicle(drone_venv: DroneVenv, tmp_path: Path) -> None:
-    duration_s = 3.0
-    flight = fly_one_drone([str(drone_venv.bin / "flightstack"), "onboard"], tmp_path, duration_s,
-                           cwd=drone_venv.work, env=drone_venv.env)  # fmt: skip
+def test_an_onboard_process_of_the_drone_side_flies_a_sitl_vehicle(flights: dict[str, Flight]) -> None:
+    flight = flights["drone side"]
     assert flight.returncode == 0, flight.output[-4000:]
     summary = flight.summary
     assert summary["phase"] == "landed" and summary["landed"] and summary["exit_code"] == 0, summary
@@ -147,7 +170,7 @@ def test_an_onboard_process_of_the_drone_side_flies_a_sitl_vehicle(drone_venv: D
     stats = summary["stats"]
     assert stats["stop_reason"] == "duration reached"
     config = json.loads(flight.config_path.read_text())
-    assert stats["ticks"] >= 0.8 * duration_s * config["loop"]["rate_hz"], stats
+    assert stats["ticks"] >= 0.8 * FLIGHT_S * config["loop"]["rate_hz"], stats
     lines = [json.loads(line) for line in Path(config["log_path"]).read_text().splitlines()]
     assert lines[0]["policy"] == str(SHIPPED_POLICY) and lines[0]["swarm_size"] == 1
     ticks = [line for line in lines if "tick" in line]
@@ -156,3 +179,11 @@ def test_an_onboard_process_of_the_drone_side_flies_a_sitl_vehicle(drone_venv: D
     first, last = np.array(ticks[0]["position_m"]), np.array(ticks[-1]["position_m"])
     assert first[2] > 0.5, first  # airborne when the mission began
     assert np.linalg.norm(last[:2] - first[:2]) > 0.3, (first, last)  # and the policy moved it
+
+
+def test_the_full_installs_onboard_process_flying_loads_no_simulator_or_trainer(flights: dict[str, Flight]) -> None:
+    flight = flights["full install"]
+    assert flight.returncode == 0 and flight.summary["landed"], flight.output[-4000:]
+    modules = json.loads((flight.config_path.parent / "modules.json").read_text())
+    assert {"flightstack.onboard", "flightstack.mavsdk_link", "onnxruntime", "zenoh", "mavsdk"} <= set(modules)
+    assert forbidden_in(modules) == []

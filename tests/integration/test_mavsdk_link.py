@@ -215,7 +215,8 @@ def test_a_flight_through_the_link():
     )
 
 
-def test_velocity_with_altitude_hold():
+def test_velocity_with_altitude_hold_then_a_close_in_offboard_leaves_the_vehicle_holding():
+    # One flight for both: the link is closed in offboard, right after the altitude-holding velocity setpoints.
     (port,) = free_udp_ports(1)
     out: dict = {}
 
@@ -228,26 +229,6 @@ def test_velocity_with_altitude_hold():
             await fly_for(link, Setpoint.velocity((0.0, 0.4, -0.3), altitude_m=1.0), 2.5)  # z ignored: hold 1 m
             out["moved"] = link.telemetry().position_m - start
             out["z"] = link.telemetry().position_m[2]
-            await link.land(timeout_s=15.0)
-        finally:
-            await link.close()
-
-    with SitlServer(SitlConfig(offboard_ports=(port,), gcs_port=None, scenario_overrides=QUIET_ARENA)) as server:
-        server.start()
-        asyncio.run(asyncio.wait_for(run(MavsdkLink(0, f"udpin://127.0.0.1:{port}")), 30.0))
-    assert out["z"] == pytest.approx(1.0, abs=0.1)
-    assert out["moved"][1] == pytest.approx(1.0, abs=0.25)  # north: +y
-
-
-def test_close_in_offboard_leaves_the_vehicle_holding():
-    (port,) = free_udp_ports(1)
-
-    async def run(link: MavsdkLink) -> None:
-        try:
-            await link.connect(timeout_s=10.0)
-            await link.arm()
-            await link.takeoff(0.5, timeout_s=10.0)
-            await fly_for(link, Setpoint.velocity((0.0, 0.0, 0.0)), 0.5)
         finally:
             await link.close()
         await link.close()
@@ -261,6 +242,8 @@ def test_close_in_offboard_leaves_the_vehicle_holding():
         commander = server.vehicles[0].commander
         assert commander.mode.name == "AUTO_LOITER" and commander.armed and not commander.landed
         assert commander.failsafe is None
+    assert out["z"] == pytest.approx(1.0, abs=0.1)
+    assert out["moved"][1] == pytest.approx(1.0, abs=0.25)  # north: +y
 
 
 def test_two_vehicles_two_links():

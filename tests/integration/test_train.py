@@ -180,7 +180,7 @@ def test_resume_continues_from_the_checkpoint(
 
 
 # -- curriculum promotion ---------------------------------------------------------------------------------
-def promotion_config(folder: Path, every_steps: int, total_steps: int) -> Path:
+def tiny_curriculum(folder: Path) -> Path:
     """Two tiny phases (formation, waypoints) whose threshold always holds (drones_lost_fraction <= 1)."""
     curriculum = {
         "name": "tiny",
@@ -194,12 +194,16 @@ def promotion_config(folder: Path, every_steps: int, total_steps: int) -> Path:
             for name in ("formation", "waypoints")
         ],
     }
-    curriculum_file = write_yaml(folder / "curriculum.yaml", curriculum)
+    return write_yaml(folder / "curriculum.yaml", curriculum)
+
+
+def promotion_config(folder: Path, every_steps: int, total_steps: int) -> Path:
+    """A run through the tiny curriculum that evaluates every `every_steps`."""
     return write_yaml(
         folder / "train.yaml",
         tiny_config(
             folder,
-            curriculum=str(curriculum_file),
+            curriculum=str(tiny_curriculum(folder)),
             scenario=None,
             total_steps=total_steps,
             eval={"every_steps": every_steps, "episodes": 2},
@@ -327,8 +331,10 @@ def test_the_config_hash_ignores_the_file_but_not_the_settings(tmp_path: Path) -
 
 
 def test_a_mixed_run_trains_and_evaluates_every_scenario_at_once(tmp_path: Path) -> None:
-    data = tiny_config(tmp_path, curriculum="default", scenario=None, phases=["formation", "waypoints"], mixed=True,
-                       areas=1, total_steps=600, eval={"every_steps": 300, "episodes": 1})  # fmt: skip
+    # The tiny curriculum: its 2 s episodes, not the shipped phases' 30 s and 40 s ones, are what each evaluation flies
+    data = tiny_config(tmp_path, curriculum=str(tiny_curriculum(tmp_path)), scenario=None,
+                       phases=["formation", "waypoints"], mixed=True, areas=1, total_steps=600,
+                       eval={"every_steps": 300, "episodes": 1})  # fmt: skip
     run = train(load_train_config(write_yaml(tmp_path / "train.yaml", data)), tmp_path / "run", progress=io.StringIO())
     evals = read_lines(run / "evals.jsonl")
     assert evals and all(e["phase"] == "mixed" for e in evals)

@@ -3,9 +3,11 @@ tiny swarms, and the command line's wiring. No speed targets here: those belong 
 
 from __future__ import annotations
 
+import io
 import json
 from dataclasses import asdict, fields
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -34,10 +36,10 @@ def test_one_configuration_reports_consistent_numbers() -> None:
 
 @pytest.mark.slow
 def test_run_bench_runs_each_configuration_in_its_own_process() -> None:
-    """About 10 s: two 4 s configurations (quick) plus a process start each."""
-    result = run_bench(quick=True, sizes=((2, 1), (2, 2)))
+    """About 5 s: two 1 s configurations plus a process start each."""
+    result = run_bench(quick=True, sizes=((2, 1), (2, 2)), seconds=1.0)
     assert result["benchmark"] == "sim_bullet.step"
-    assert result["quick"] is True and result["seconds_per_config"] == 4.0
+    assert result["quick"] is True and result["seconds_per_config"] == 1.0
     rows = result["configs"]
     assert [(r["drones_per_area"], r["areas"], r["drones"]) for r in rows] == [(2, 1, 2), (2, 2, 4)]
     assert all(set(r) == {f.name for f in fields(BenchResult)} for r in rows)
@@ -65,6 +67,27 @@ FAKE_ROW = asdict(
         peak_rss_mb=200.0,
     )
 )
+
+
+@pytest.mark.parametrize(("quick", "seconds"), [(True, 4.0), (False, 20.0)])
+def test_each_configuration_runs_4_s_when_quick_and_20_s_otherwise(
+    monkeypatch: pytest.MonkeyPatch, quick: bool, seconds: float
+) -> None:
+    started: list[tuple] = []
+
+    class Context:  # the spawn context, recording what each worker would be given instead of starting it
+        @staticmethod
+        def Queue() -> None:
+            return None
+
+        @staticmethod
+        def Process(target, args: tuple) -> SimpleNamespace:
+            return SimpleNamespace(start=lambda: started.append(args[0]))  # (drones, areas, seconds)
+
+    monkeypatch.setattr(bench.mp, "get_context", lambda method: Context)
+    monkeypatch.setattr(bench, "_result_of", lambda proc, queue: FAKE_ROW)
+    result = run_bench(quick=quick, sizes=((8, 1),), progress=io.StringIO())
+    assert started == [(8, 1, seconds)] and result["seconds_per_config"] == seconds
 
 
 @pytest.fixture
