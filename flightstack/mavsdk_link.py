@@ -49,7 +49,17 @@ from mavsdk.plugins.telemetry import Telemetry as TelemetryPlugin
 
 from . import frames
 from .profile import load_profile
-from .vehicle import Clock, CommandDenied, Setpoint, SetpointKind, Telemetry, VehicleError, VehicleTimeout, WallClock
+from .vehicle import (
+    Clock,
+    CommandDenied,
+    Setpoint,
+    SetpointKind,
+    Telemetry,
+    VehicleError,
+    VehicleLinkLost,
+    VehicleTimeout,
+    WallClock,
+)
 
 DEFAULT_ADDRESS = "udpin://0.0.0.0:14540"  # PX4 SITL vehicle 0's offboard/API link
 COMMAND_TIMEOUT_S = 5.0  # one command and its ack (MAVSDK retries three times at 0.5 s before it gives up)
@@ -57,6 +67,7 @@ TELEMETRY_RATE_HZ = 50.0  # position, attitude and IMU streams; the onboard loop
 TAKEOFF_TOLERANCE_M = 0.1
 TAKEOFF_SETTLED_M_S = 0.05  # takeoff returns with the climb settled, so the first setpoint starts from a hover
 MIN_TAKEOFF_HEIGHT_M = 0.1  # PX4's MIS_TAKEOFF_ALT lower bound
+LINK_SILENT_S = 1.0  # no telemetry at all for this long: an unanswered command means the link is lost
 OFFBOARD_ENTRY_GRACE_S = 1.5  # after start(), a heartbeat from before the switch may still say "not offboard"
 YAW_LEAD_MAX_RAD = 0.5  # an integrated yaw-rate target runs at most this far ahead of the measured yaw
 YAW_STEP_MAX_S = 0.5  # a longer gap between setpoints integrates the yaw rate over this long only
@@ -563,6 +574,7 @@ class MavsdkLink:
         """Poll the telemetry snapshot until done(); VehicleTimeout with why() at the deadline."""
         while not done():
             if self.clock.now() >= deadline:
+                self._raise_if_link_lost(why())
                 raise VehicleTimeout(f"{self.name}: {why()}")
             await asyncio.sleep(POLL_S)
 
@@ -574,16 +586,25 @@ class MavsdkLink:
         await self._answered(what, call, OffboardError, _NO_ANSWER_OFFBOARD)
 
     async def _answered(self, what: str, call: Awaitable[Any], error: type[Any], no_answer: tuple) -> None:
-        """Await a plugin call: refusal -> CommandDenied with the vehicle's reason, no answer -> VehicleTimeout."""
+        """Await a plugin call: refusal -> CommandDenied with the vehicle's reason, no answer -> VehicleTimeout,
+        or VehicleLinkLost when no telemetry came either for LINK_SILENT_S (the link is gone, not the command)."""
         sent_s = self.clock.now()
         try:
             await asyncio.wait_for(call, self.command_timeout_s)
         except TimeoutError as exc:
+            self._raise_if_link_lost(what)
             raise VehicleTimeout(f"{self.name}: no answer to {what} within {self.command_timeout_s:g} s") from exc
         except error as exc:
             if exc.result in no_answer:
+                self._raise_if_link_lost(what)
                 raise VehicleTimeout(f"{self.name}: {what} not answered: {exc.result.name}") from exc
             raise CommandDenied(f"{self.name}: {what} denied: {exc.result.name}{await self._reason(sent_s)}") from exc
+
+    def _raise_if_link_lost(self, what: str) -> None:
+        silent_s = self.clock.now() - self._stamp_s
+        if silent_s > LINK_SILENT_S:
+            heard = "never heard" if math.isinf(silent_s) else f"silent for {silent_s:.1f} s"
+            raise VehicleLinkLost(f"{self.name}: vehicle link lost ({heard}): {what} not answered")
 
     async def _reason(self, since_s: float) -> str:
         """The vehicle's STATUSTEXT sent since since_s (it follows the refusing ack), as ' (text; text)'."""

@@ -28,6 +28,11 @@ class VehicleTimeout(VehicleError):
     """No answer (connection, health, ack, reaching altitude) within the allowed time."""
 
 
+class VehicleLinkLost(VehicleTimeout):
+    """No answer because the vehicle's link is silent (no telemetry either): the link is lost, not the
+    command; a ground station can still reach the vehicle over its own link."""
+
+
 class CommandDenied(VehicleError):
     """The vehicle answered and refused (pre-arm checks failed, mode change rejected, ...)."""
 
@@ -187,6 +192,7 @@ __all__ = [
     "Telemetry",
     "VehicleError",
     "VehicleLink",
+    "VehicleLinkLost",
     "VehicleTimeout",
     "WallClock",
     "sleep_until_monotonic",

@@ -320,3 +320,30 @@ def test_rays_from_obstacle_distance():
     np.testing.assert_array_equal(turned, [3.0, np.nan, 2.0, 1.0])
     assert rays_from_obstacle_distance({**fields, "frame": 0}) is None  # north-aligned: not body rays
     assert rays_from_obstacle_distance({**fields, "increment_f": 0.0, "increment": 0}) is None
+
+
+def test_a_command_to_a_vehicle_gone_silent_says_the_link_is_lost():
+    """A vehicle (or its radio) that goes silent is not a command timeout: the error says the link is lost."""
+    from flightstack.vehicle import VehicleLinkLost
+
+    (port,) = free_udp_ports(1)
+    server = SitlServer(SitlConfig(offboard_ports=(port,), gcs_port=None, scenario_overrides=QUIET_ARENA))
+    server.start()
+
+    async def run() -> None:
+        link = MavsdkLink(0, f"udpin://127.0.0.1:{port}", command_timeout_s=2.0)
+        try:
+            await link.connect(timeout_s=10.0)
+            await link.arm()
+            await link.takeoff(0.5, timeout_s=15.0)
+            server.close()  # the vehicle goes silent in the air
+            await asyncio.sleep(1.5)
+            with pytest.raises(VehicleLinkLost, match=r"vehicle link lost \(silent for [0-9.]+ s\): land"):
+                await link.land(timeout_s=3.0)
+        finally:
+            await link.close()
+
+    try:
+        asyncio.run(run())
+    finally:
+        server.close()
