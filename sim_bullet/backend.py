@@ -53,12 +53,14 @@ def sitl_command(
     signing_keys: Path | None = None,
     spawn_m: tuple[tuple[float, float], ...] | None = None,
     params: dict[str, float] | None = None,
+    gcs_port: int | None = None,
 ) -> list[str]:
-    """`sim-bullet sitl` serving the scenario's vehicles on the wall clock, with no GCS link (the demo's
-    drones are the only ones talking to them); on SIGTERM it writes its ground truth into out_dir.
+    """`sim-bullet sitl` serving the scenario's vehicles on the wall clock; on SIGTERM it writes its ground
+    truth into out_dir.
     signing_keys: a swarm's credentials folder: MAVLink 2 signing on, vehicle i with drone_<i>/mavlink.key.
     spawn_m: vehicle i starts at spawn_m[i] (east, north) instead of the scenario's spawn point; params: PX4
-    parameter defaults of every vehicle (a fleet's rehearsal)."""
+    parameter defaults of every vehicle (a fleet's rehearsal); gcs_port: every vehicle's ground-station link
+    sends there (the ground station's supervisor), None: no such link."""
     extra = [] if signing_keys is None else ["--signing-keys", str(signing_keys)]
     extra += [f"--spawn={east!r},{north!r}" for east, north in spawn_m or ()]
     for name, value in (params or {}).items():
@@ -69,7 +71,7 @@ def sitl_command(
         "--scenario", str(scenario_path),
         "--seed", str(seed),
         "--offboard-port", str(offboard_port),
-        "--gcs-port", "0",
+        "--gcs-port", str(gcs_port or 0),
         "--out", str(out_dir),
         *extra,
     ]  # fmt: skip

@@ -41,7 +41,8 @@ class Backend:
     `signing_keys=` (a swarm's credentials folder, `flightstack demo --secure`) its vehicles sign MAVLink 2
     with drone_<i>/mavlink.key and refuse unsigned frames. With `spawn_m=` (one (east, north) per vehicle) and
     `params=` (PX4 parameter defaults), a fleet's rehearsal places its vehicles where the fleet file declares
-    them and sets what it names."""
+    them and sets what it names. With `gcs_port=`, every vehicle's ground-station link sends to that UDP port
+    (the ground station's own link, `flightstack.ground.supervisor`)."""
 
 
 class BackendError(RuntimeError):

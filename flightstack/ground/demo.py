@@ -20,6 +20,11 @@ backend's SITL (`flightstack.ground.backends`) and the N onboard processes, each
    (flight.npz, metrics.json, trajectories.png, flight.gif) under `sitl/`;
 5. report: report.md and report.json from the SITL's ground truth and the drones' logs and summaries.
 
+Supervision: the ground station also listens on the vehicles' own ground-station link
+(`flightstack.ground.supervisor`); a drone whose onboard process ends during the mission has its vehicle
+landed through it at once (report.json `orphans`), instead of hovering armed in PX4's offboard-loss
+failsafe. Not with `--secure` yet: that link is signed with the vehicles' keys.
+
 Success (stated in the report too, `flightstack.ground.report`): the mission is flown to its end after the
 takeover (the acting leader reached every waypoint, and a follower took over when a leader failure was
 scripted), no follower was lost (every drone but the failed leader landed by itself, none crashed), and no
@@ -59,6 +64,7 @@ from .backends import Backend, BackendError, load_backend
 from .processes import Child
 from .report import build_report
 from .station import GroundStation
+from .supervisor import VehicleSupervisor
 
 DEMO_SCENARIO = "demo"
 DEFAULT_OUT = "runs/demo"
@@ -282,6 +288,8 @@ class Demo:
         self.backend: Backend | None = None
         self.plan: DemoPlan | None = None
         self.events: dict[str, float] = {}
+        self.supervisor: VehicleSupervisor | None = None
+        self.orphans: dict[int, dict[str, Any]] = {}  # drone -> its process's end and the landing asked for
         self.timed_out = False
         self.usage: dict[str, dict] = {}
         """CPU share and threads over the mission of the processes this one runs on this computer."""
@@ -376,6 +384,13 @@ class Demo:
             signing["spawn_m"] = self.options.spawn_m
         if self.options.sitl_params:
             signing["params"] = self.options.sitl_params
+        gcs_port = None
+        if not self.options.secure:  # a signed GCS link would need the vehicles' keys at the ground station too
+            try:
+                gcs_port = free_udp_range(1)
+            except OSError as exc:
+                raise SetupError(str(exc)) from exc
+            signing["gcs_port"] = gcs_port
         sitl_command = self.backend.sitl_command(
             vehicles=plan.drones,
             scenario_path=plan.scenario_path,
@@ -386,6 +401,9 @@ class Demo:
         )
         self.sitl = Child("sitl", sitl_command, out / "sitl.log", parent_death_signal=signal.SIGTERM)
         self.children.append(self.sitl)
+        if gcs_port is not None:
+            sysids = list(range(1, plan.drones + 1))
+            self.supervisor = VehicleSupervisor(f"udpin://127.0.0.1:{gcs_port}", sysids).start()
 
     def _start_drones(self, plan: DemoPlan) -> None:
         out = self.options.out
@@ -464,6 +482,7 @@ class Demo:
                 if not any(child.running for child in self.drones):
                     reason = "every onboard process ended"
                     break
+                self._land_orphans()
                 if now >= next_line:
                     self.say(_status_line(self.elapsed(), "mission", progress, plan.drones, plan.waypoints_total))
                     for warning in _refusal_bursts(progress, refused, DROP_BURST):
@@ -477,6 +496,21 @@ class Demo:
         self.events["stop_s"] = time.monotonic()
         self.say(f"[{self.elapsed():6.1f} s] landing  {reason}")
         return reason
+
+    def _land_orphans(self) -> None:
+        """A drone whose onboard process ended in the mission: land its vehicle through our own link (PX4
+        would otherwise hover it armed in its offboard-loss failsafe)."""
+        for i, child in enumerate(self.drones):
+            if child.running or i in self.orphans:
+                continue
+            self.orphans[i] = {"exit_code": child.returncode, "ended_s": time.monotonic()}
+            if self.supervisor is None:
+                self.say(f"[{self.elapsed():6.1f} s] warning  drone {i}'s onboard process ended ({child.returncode}); "
+                         "no ground-station link to land its vehicle")  # fmt: skip
+                continue
+            self.supervisor.land(i + 1)
+            self.say(f"[{self.elapsed():6.1f} s] warning  drone {i}'s onboard process ended ({child.returncode}): "
+                     "landing its vehicle through the ground station's link")  # fmt: skip
 
     def _land(self, plan: DemoPlan) -> None:
         assert self.station is not None
@@ -507,6 +541,9 @@ class Demo:
         sitl.end(signal.SIGTERM)
 
     def _end_all(self) -> None:
+        if self.supervisor is not None:
+            supervisor, self.supervisor = self.supervisor, None
+            supervisor.stop()
         for child in self.children:
             child.send_signal(signal.SIGTERM)
         for child in self.children:
@@ -518,9 +555,26 @@ class Demo:
             except Exception:  # the run is over: a Zenoh shutdown error changes nothing
                 pass
 
+    def _orphan_report(self) -> dict[str, Any]:
+        """Each orphaned drone: its exit code and how long after its process ended its landing was asked for
+        and accepted (seconds)."""
+        landings = self.supervisor.landings if self.supervisor is not None else {}
+        out = {}
+        for i, orphan in sorted(self.orphans.items()):
+            landing = landings.get(i + 1, {})
+            asked, accepted = landing.get("asked_s"), landing.get("accepted_s")
+            out[str(i)] = {
+                "exit_code": orphan["exit_code"],
+                "land_asked_after_s": None if asked is None else round(asked - orphan["ended_s"], 3),
+                "land_accepted_after_s": None if accepted is None else round(accepted - orphan["ended_s"], 3),
+                "result": landing.get("result", "no ground-station link"),
+            }
+        return out
+
     def _report(self, plan: DemoPlan, outcome: str) -> int:
         report = build_report(self.options.out, plan, self.events, outcome, self.timed_out, self.elapsed(), self.usage)
         report["wall_s"] = round(self.elapsed(), 1)
+        report["orphans"] = self._orphan_report()
         if self.station is not None:
             report["control_drops"] = self.station.drops.counts()
         (self.options.out / "report.json").write_text(json.dumps(report, indent=2))
