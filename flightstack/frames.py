@@ -15,6 +15,7 @@ never imports the simulator. Vector functions take and return arrays of shape (.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -100,6 +101,43 @@ def world_accel_enu(specific_force_frd: np.ndarray, rotation_enu_flu: np.ndarray
     return accel
 
 
+EARTH_RADIUS_M = 6_378_137.0  # WGS-84 equatorial radius
+
+
+@dataclass
+class GeoOrigin:
+    """Where the shared world origin (0, 0, 0) ENU lies on Earth; flat-Earth (equirectangular) conversion
+    around it, exact to millimetres over an arena."""
+
+    latitude_deg: float = 47.397742  # PX4 SITL's default home (Zurich)
+    longitude_deg: float = 8.545594
+    altitude_m: float = 488.0
+
+    def to_global(self, enu: np.ndarray) -> tuple[float, float, float]:
+        lat = self.latitude_deg + math.degrees(enu[1] / EARTH_RADIUS_M)
+        lon = self.longitude_deg + math.degrees(enu[0] / (EARTH_RADIUS_M * math.cos(math.radians(self.latitude_deg))))
+        return lat, lon, self.altitude_m + float(enu[2])
+
+    def to_enu(self, lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
+        north = math.radians(lat_deg - self.latitude_deg) * EARTH_RADIUS_M
+        east = math.radians(lon_deg - self.longitude_deg) * EARTH_RADIUS_M * math.cos(math.radians(self.latitude_deg))
+        return np.array([east, north, alt_m - self.altitude_m])
+
+
+def inside_polygon(point, vertices) -> bool:
+    """Whether the horizontal `point` (x, y) lies inside the polygon of `vertices` ((n, 2), in order), by the
+    even-odd rule: the geofences of the fleet file and of the SITL vehicles."""
+    x, y = float(point[0]), float(point[1])
+    inside = False
+    n = len(vertices)
+    for i in range(n):
+        x1, y1 = vertices[i]
+        x2, y2 = vertices[(i + 1) % n]
+        if (y1 > y) != (y2 > y) and x < (x2 - x1) * (y - y1) / (y2 - y1) + x1:
+            inside = not inside
+    return inside
+
+
 def rays_cw_to_ccw(distances_cw: np.ndarray) -> np.ndarray:
     """Rays counted clockwise from forward (OBSTACLE_DISTANCE) -> counter-clockwise from forward (the project's
     order): ray k of the result looks at k increments to the left, the wire's ray (n - k) mod n."""
@@ -108,9 +146,12 @@ def rays_cw_to_ccw(distances_cw: np.ndarray) -> np.ndarray:
 
 
 __all__ = [
+    "EARTH_RADIUS_M",
+    "GeoOrigin",
     "enu_to_ned",
     "flu_to_frd",
     "frd_to_flu",
+    "inside_polygon",
     "ned_to_enu",
     "rays_cw_to_ccw",
     "rotation_enu_flu",

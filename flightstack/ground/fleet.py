@@ -25,6 +25,7 @@ from typing import Any
 
 from ..baseline import FLOCKING_VARIANTS
 from ..config import ConfigError, Section, check_vector, load_yaml_mapping
+from ..frames import GeoOrigin, inside_polygon
 from ..profile import load_profile
 from ..scenario import Scenario, load_scenario
 
@@ -146,19 +147,12 @@ class GroundStationLost:
 
 
 @dataclass(frozen=True)
-class Origin:
-    latitude_deg: float
-    longitude_deg: float
-    altitude_m: float
-
-
-@dataclass(frozen=True)
 class Fleet:
     source: str
     sha256: str  # of the file's bytes: a rehearsal is recorded against it
     swarm: str
     credentials: str | None  # a folder made by `flightstack keys init`; None: plain links
-    origin: Origin
+    origin: GeoOrigin
     scenario: Scenario
     waypoints_m: tuple[tuple[float, float, float], ...]
     geofence: Geofence
@@ -290,8 +284,8 @@ def _point(s: Section, key: str, value: Any) -> tuple[float, float, float]:
     return check_vector(value, 3, s.source, s.key(key))
 
 
-def _origin(s: Section) -> Origin:
-    origin = Origin(
+def _origin(s: Section) -> GeoOrigin:
+    origin = GeoOrigin(
         s.number("latitude_deg", lo=-90, hi=90),
         s.number("longitude_deg", lo=-180, hi=180),
         s.number("altitude_m", lo=-500, hi=9000),
@@ -431,7 +425,7 @@ def _check_fleet(fleet: Fleet, top: Section) -> None:
         raise top.error("min_vehicles", f"{fleet.min_vehicles} needed but only {len(enabled)} vehicles are enabled")
     spacing = fleet.scenario.swarm.spawn.min_separation_m
     for a_index, a in enumerate(enabled):
-        if not _inside(a.start_m[:2], fleet.geofence.polygon_m):
+        if not inside_polygon(a.start_m[:2], fleet.geofence.polygon_m):
             raise top.error(f"vehicles[{fleet.vehicles.index(a)}].start_m", f"{a.start_m} is outside the geofence")
         for b in enabled[a_index + 1 :]:
             if math.dist(a.start_m[:2], b.start_m[:2]) < spacing:
@@ -440,22 +434,12 @@ def _check_fleet(fleet: Fleet, top: Section) -> None:
                     f"{b.start_m} is within the scenario's {spacing:g} m spawn separation of vehicle {a.id}'s start",
                 )
     for i, w in enumerate(fleet.waypoints_m):
-        if not _inside(w[:2], fleet.geofence.polygon_m):
+        if not inside_polygon(w[:2], fleet.geofence.polygon_m):
             raise top.error(f"mission.waypoints_m[{i}]", f"{w} is outside the geofence")
         if fleet.geofence.max_altitude_m is not None and w[2] > fleet.geofence.max_altitude_m:
             raise top.error(
                 f"mission.waypoints_m[{i}]", f"{w} is above the geofence's {fleet.geofence.max_altitude_m} m"
             )
-
-
-def _inside(point: tuple[float, ...], polygon: tuple[tuple[float, float], ...]) -> bool:
-    x, y = point[0], point[1]
-    inside = False
-    for i in range(len(polygon)):
-        (x1, y1), (x2, y2) = polygon[i], polygon[(i + 1) % len(polygon)]
-        if (y1 > y) != (y2 > y) and x < (x2 - x1) * (y - y1) / (y2 - y1) + x1:
-            inside = not inside
-    return inside
 
 
 __all__ = [

@@ -27,7 +27,7 @@ from ..config import ConfigError
 from ..frames import ned_to_enu
 from ..policy_runtime import load_policy
 from ..profile import load_profile
-from .fleet import Fleet, FleetVehicle, Origin
+from .fleet import Fleet, FleetVehicle
 from .fleet_ops import connected
 
 SAMPLE_S = 2.2  # how long link rate, position spread and pose are sampled: three beats of a 1 Hz heartbeat
@@ -81,16 +81,13 @@ class PreflightReport:
 def geofence_points(fleet: Fleet) -> tuple[list[tuple[float, float]], list[tuple[float, float, float]]]:
     """The fleet's geofence in latitude and longitude: the polygon's vertices and the exclusion circles
     (lat, lon, radius m), as PX4 is given them."""
-    polygon = [_to_global(fleet.origin, east, north) for east, north in fleet.geofence.polygon_m]
-    circles = [(*_to_global(fleet.origin, e, n), r) for e, n, r in fleet.geofence.exclusion_circles_m]
+    polygon = [_to_global(fleet, east, north) for east, north in fleet.geofence.polygon_m]
+    circles = [(*_to_global(fleet, e, n), r) for e, n, r in fleet.geofence.exclusion_circles_m]
     return polygon, circles
 
 
-def _to_global(origin: Origin, east: float, north: float) -> tuple[float, float]:
-    """Flat-Earth around the origin, as the vehicles and the simulator convert (WGS-84 equatorial radius)."""
-    radius = 6_378_137.0
-    lat = origin.latitude_deg + math.degrees(north / radius)
-    lon = origin.longitude_deg + math.degrees(east / (radius * math.cos(math.radians(origin.latitude_deg))))
+def _to_global(fleet: Fleet, east: float, north: float) -> tuple[float, float]:
+    lat, lon, _ = fleet.origin.to_global(np.array([east, north, 0.0]))
     return lat, lon
 
 

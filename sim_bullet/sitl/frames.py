@@ -1,7 +1,7 @@
 """The simulator's side of the MAVLink edge, where the project's ENU/FLU meets NED/FRD (docs/architecture.md,
 Frames and units).
-The vector and yaw maps are `flightstack.frames`' (re-exported here); this module adds what only the
-simulator needs: its [x, y, z, w] quaternions, body-frame setpoints and geodetic positions.
+The vector and yaw maps and the geodetic origin are `flightstack.frames`' (re-exported here); this module
+adds what only the simulator needs: its [x, y, z, w] quaternions and body-frame setpoints.
 
 World: ENU (x east, y north, z up) inside the project, NED (x north, y east, z down) on the wire.
 Body: FLU (x forward, y left, z up) inside, FRD (x forward, y right, z down) on the wire.
@@ -9,30 +9,31 @@ Yaw: ENU yaw is counter-clockwise from east, NED yaw (heading) clockwise from no
 Quaternions: the simulator's are [x, y, z, w] body FLU to world ENU; MAVLink's are [w, x, y, z] body FRD to
 world NED. Every function takes and returns arrays of shape (..., 3) or (..., 4), so it works per vehicle or
 batched. Geodetic: `GeoOrigin` places the world origin at a latitude, longitude and altitude
-(GLOBAL_POSITION_INT, HOME_POSITION, DO_REPOSITION, DO_SET_HOME).
+(GLOBAL_POSITION_INT, HOME_POSITION, DO_REPOSITION, DO_SET_HOME, mission items); a fleet's ground station
+converts with the same one.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from flightstack.frames import (
+    EARTH_RADIUS_M,
     SWAP_ENU_NED,
     SWAP_FLU_FRD,
+    GeoOrigin,
     enu_to_ned,
     flu_to_frd,
     frd_to_flu,
+    inside_polygon,
     ned_to_enu,
     wrap_pi,
     yaw_enu_to_ned,
     yaw_ned_to_enu,
     yaw_rate_ned_to_enu,
 )
-
-EARTH_RADIUS_M = 6_378_137.0  # WGS-84 equatorial radius
 
 # The vector and yaw maps are flightstack's (the drone side of the same MAVLink edge): one definition.
 _NED_FROM_ENU = SWAP_ENU_NED
@@ -105,26 +106,6 @@ def body_yaw_velocity_to_enu(v_body_frd: np.ndarray, yaw_enu: float) -> np.ndarr
     return np.array([c * v_flu[0] - s * v_flu[1], s * v_flu[0] + c * v_flu[1], v_flu[2]])
 
 
-@dataclass
-class GeoOrigin:
-    """Where the shared world origin (0, 0, 0) ENU lies on Earth; flat-Earth (equirectangular) conversion
-    around it, exact to millimetres over an arena."""
-
-    latitude_deg: float = 47.397742  # PX4 SITL's default home (Zurich)
-    longitude_deg: float = 8.545594
-    altitude_m: float = 488.0
-
-    def to_global(self, enu: np.ndarray) -> tuple[float, float, float]:
-        lat = self.latitude_deg + math.degrees(enu[1] / EARTH_RADIUS_M)
-        lon = self.longitude_deg + math.degrees(enu[0] / (EARTH_RADIUS_M * math.cos(math.radians(self.latitude_deg))))
-        return lat, lon, self.altitude_m + float(enu[2])
-
-    def to_enu(self, lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
-        north = math.radians(lat_deg - self.latitude_deg) * EARTH_RADIUS_M
-        east = math.radians(lon_deg - self.longitude_deg) * EARTH_RADIUS_M * math.cos(math.radians(self.latitude_deg))
-        return np.array([east, north, alt_m - self.altitude_m])
-
-
 __all__ = [
     "EARTH_RADIUS_M",
     "GeoOrigin",
@@ -133,6 +114,7 @@ __all__ = [
     "euler_from_wxyz",
     "flu_to_frd",
     "frd_to_flu",
+    "inside_polygon",
     "ned_to_enu",
     "quat_enu_flu_to_ned_frd",
     "quat_ned_frd_to_enu_flu",

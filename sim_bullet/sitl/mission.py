@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from .frames import GeoOrigin
+from .frames import GeoOrigin, inside_polygon
 
 MISSION = mavlink2.MAV_MISSION_TYPE_MISSION
 FENCE = mavlink2.MAV_MISSION_TYPE_FENCE
@@ -537,7 +537,7 @@ class Geofence:
         inclusions = 0
         inside_one = False
         for inclusion, vertices in self.polygons:
-            inside = _inside_polygon(xy, vertices)
+            inside = inside_polygon(xy, vertices)
             if inclusion:
                 inclusions += 1
                 inside_one = inside_one or inside
@@ -553,19 +553,6 @@ class Geofence:
         if inclusions and not inside_one:
             return "outside the inclusion zones"
         return None
-
-
-def _inside_polygon(point: np.ndarray, vertices: np.ndarray) -> bool:
-    """Even-odd ray casting."""
-    x, y = float(point[0]), float(point[1])
-    inside = False
-    n = len(vertices)
-    for i in range(n):
-        x1, y1 = vertices[i]
-        x2, y2 = vertices[(i + 1) % n]
-        if (y1 > y) != (y2 > y) and x < (x2 - x1) * (y - y1) / (y2 - y1) + x1:
-            inside = not inside
-    return inside
 
 
 def rally_points(items: list[MissionItem], origin: GeoOrigin) -> list[NavItem]:
