@@ -11,11 +11,15 @@ checkpoints (`checkpoints/latest.zip` with its reward normaliser and `state.json
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import io
 import json
+import signal
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -237,15 +241,38 @@ def train(config: TrainConfig, run_dir: Path | None = None, resume: bool = False
             (run_dir / "pretrain.json").write_text(json.dumps(summary, indent=2))
             model.save(checkpoints / "pretrained.zip")
     callback = _TrainingCallback(config, phases, state, run_dir, env, venv, spec, progress)
-    try:
-        model.learn(
-            config.total_steps - state["steps"], callback=callback, reset_num_timesteps=not resume,
-            tb_log_name="ppo",
-        )  # fmt: skip
-    finally:
-        callback.save(model, final=True)
-        callback.venv.close()
+    with _stop_on_signals() as stop:
+        callback.stop = stop
+        try:
+            model.learn(
+                config.total_steps - state["steps"], callback=callback, reset_num_timesteps=not resume,
+                tb_log_name="ppo",
+            )  # fmt: skip
+        finally:
+            callback.save(model, final=True)
+            callback.venv.close()
+    if stop.is_set():
+        raise KeyboardInterrupt  # asked to stop: the run is saved; the command line's interrupted path
     return run_dir
+
+
+@contextlib.contextmanager
+def _stop_on_signals() -> Iterator[threading.Event]:
+    """While PPO learns, SIGINT and SIGTERM only ask it to stop (the callback ends `learn` at the next step):
+    an exception raised wherever the signal lands (inside numba loading a compiled function, in a torch
+    call) could leave the run unsaved or crash the interpreter. Only from the main thread, where signal
+    handlers live; the previous handlers come back afterwards."""
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    numbers = (signal.SIGINT, signal.SIGTERM)
+    previous = {number: signal.signal(number, lambda *_: stop.set()) for number in numbers}
+    try:
+        yield stop
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
 
 
 def _score(means: dict[str, float]) -> float:
@@ -273,6 +300,7 @@ def _make_callback_class():
             self.critic_warmup = state["steps"] < config.pretrain.critic_warmup_steps
             self.pull = None
             self.flown: np.ndarray | None = None  # the last rollout's observations, for the teacher's pull
+            self.stop: threading.Event | None = None  # set by SIGINT or SIGTERM (`_stop_on_signals`)
 
         def _on_training_start(self) -> None:
             pre = self.config.pretrain
@@ -286,6 +314,8 @@ def _make_callback_class():
 
         def _on_step(self) -> bool:
             steps = self.state["steps"] = self.num_timesteps  # continues across --resume
+            if self.stop is not None and self.stop.is_set():
+                return False
             for name, values in self.env.last_reward_components.items():
                 self.component_sums[name] = self.component_sums.get(name, 0.0) + float(values.mean())
             self.component_count += 1
