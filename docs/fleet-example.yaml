@@ -30,19 +30,33 @@ types:                        # what vehicles share; `all` is every type's defau
   spare:                      # a second type: another battery threshold
     battery: {min_cell_v: 3.9}
 
-vehicles:                     # per vehicle: its id in the swarm, its MAVLink link and system id, its start
-  - {id: 0, link: "udpin://0.0.0.0:14540", sysid: 1, start_m: [-4.2, -0.9, 0.0]}
-  - {id: 1, link: "udpin://0.0.0.0:14541", sysid: 2, start_m: [-4.2, 0.0, 0.0]}
-  - {id: 2, link: "udpin://0.0.0.0:14542", sysid: 3, start_m: [-4.2, 0.9, 0.0]}
-  - {id: 3, link: "udpin://0.0.0.0:14543", sysid: 4, start_m: [-3.0, -0.9, 0.0]}
-  - {id: 4, link: "udpin://0.0.0.0:14544", sysid: 5, start_m: [-3.0, 0.0, 0.0], type: spare}
+vehicles:                     # per vehicle: its id in the swarm, its two MAVLink links, system id and start
+  # link: the ground station's own link to the flight controller (preflight, status, land, e-stop);
+  # onboard_link: the onboard process's link to it (the launcher's MAVSDK for `local`, the companion's for
+  # `remote`); zenoh: the vehicle's mesh endpoints (needed by all once one vehicle is remote)
+  - {id: 0, link: "udpin://0.0.0.0:14550", onboard_link: "udpin://0.0.0.0:14540", sysid: 1, start_m: [-4.2, -0.9, 0.0],
+     zenoh: {listen: ["tcp/10.0.0.1:7450"]}}
+  - {id: 1, link: "udpin://0.0.0.0:14551", onboard_link: "udpin://0.0.0.0:14541", sysid: 2, start_m: [-4.2, 0.0, 0.0],
+     zenoh: {listen: ["tcp/10.0.0.1:7451"], connect: ["tcp/10.0.0.1:7450"]}}
+  - {id: 2, link: "udpin://0.0.0.0:14552", onboard_link: "udpin://0.0.0.0:14542", sysid: 3, start_m: [-4.2, 0.9, 0.0],
+     zenoh: {listen: ["tcp/10.0.0.1:7452"], connect: ["tcp/10.0.0.1:7450"]}}
+  - {id: 3, link: "udpin://0.0.0.0:14553", onboard_link: "udpin://0.0.0.0:14543", sysid: 4, start_m: [-3.0, -0.9, 0.0],
+     zenoh: {listen: ["tcp/10.0.0.1:7453"], connect: ["tcp/10.0.0.1:7450"]}}
+  - {id: 4, link: "udpin://0.0.0.0:14554", onboard_link: "udpin://0.0.0.0:14544", sysid: 5, start_m: [-3.0, 0.0, 0.0],
+     zenoh: {listen: ["tcp/10.0.0.1:7454"], connect: ["tcp/10.0.0.1:7450"]}, type: spare}
   - id: 5
-    link: "serial:///dev/ttyACM0:921600"   # a USB or radio link to the flight controller
+    link: "serial:///dev/ttyUSB0:57600"          # a telemetry radio to the flight controller
+    onboard_link: "serial:///dev/ttyAMA0:921600"  # the companion computer's UART to it (TELEM2)
     sysid: 6
     start_m: [-3.0, 0.9, 0.0]
     onboard: remote           # its onboard process runs on its companion computer, supervised over Zenoh
-    zenoh: {listen: ["tcp/0.0.0.0:7447"], connect: []}
+    zenoh: {listen: ["tcp/0.0.0.0:7447"], connect: ["tcp/10.0.0.1:7450"]}
     enabled: true             # false: listed but left on the ground
+
+ground_station:               # where its control session listens and how the drones reach it
+  listen: ["tcp/0.0.0.0:7446"]   # (both left out: loopback, when every onboard process runs on this computer)
+  address: "tcp/10.0.0.1:7446"
+takeoff: {stage_size: 2, stage_interval_s: 2.0}   # the staged take-off: 2 vehicles at a time, 2 s apart
 
 preflight:                    # each check's threshold; a vehicle failing one is excluded or aborts all
   heartbeat_min_hz: 0.8

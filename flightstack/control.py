@@ -2,11 +2,12 @@
 expressions, defined here once for every sender and receiver (`flightstack.onboard` on a drone,
 `flightstack.ground.station` at the ground station).
 
-Ground to drone: `Go` (the common start on the swarm's timebase and the mission's length) and `Stop` (land
-now; `emergency` also asks the drone to relay the swarm's emergency stop to its peers). Drone to ground:
-`Ready` (airborne, meshed, its clock measured, waiting for the go) and `Progress` (where its flight stands,
-twice a second). The clock exchange (`TimeRequest` as a query's payload, `TimeReply` as its reply) measures
-each drone's clock against the ground station's (`flightstack.timesync`).
+Ground to drone: `Launch` (who flies, who leads first and when each drone takes off: a fleet's staged
+take-off, `flightstack fleet fly`), `Go` (the common start on the swarm's timebase and the mission's length)
+and `Stop` (land now; `emergency` also asks the drone to relay the swarm's emergency stop to its peers).
+Drone to ground: `Ready` (airborne, meshed, its clock measured, waiting for the go) and `Progress` (where its
+flight stands, twice a second). The clock exchange (`TimeRequest` as a query's payload, `TimeReply` as its
+reply) measures each drone's clock against the ground station's (`flightstack.timesync`).
 
 Wire format: one JSON object in UTF-8, the schema version first, then the message's type and its fields,
 e.g. `{"v":3,"type":"go","start_at_s":5012.8,"duration_s":34.0}`. Why JSON here when the peer state is packed
@@ -26,9 +27,9 @@ The swarm's emergency stop is not a message here: it lives on the peer mesh (`fl
 latches, readable or not. `Stop.emergency` is how the ground station asks for it.
 
 Keys, under the swarm's prefix beside the peer state: `swarm/v1/<swarm>/ready/<id>`, `.../progress/<id>`,
-`.../go`, `.../stop` and `.../time` (the ground station's queryable). A ready or progress message names its
-drone twice, in the key and in the body; the two must agree (`decode(..., key=...)`), so a drone cannot speak
-for another by mistake.
+`.../launch`, `.../go`, `.../stop` and `.../time` (the ground station's queryable). A ready or progress
+message names its drone twice, in the key and in the body; the two must agree (`decode(..., key=...)`), so a
+drone cannot speak for another by mistake.
 """
 
 from __future__ import annotations
@@ -56,8 +57,15 @@ MAX_START_IN_S = 60.0
 timebase), not a mission."""
 MAX_TEXT_CHARS = 160
 """The longest free text (a stop's reason); with JSON escapes it still fits MAX_MESSAGE_BYTES."""
-PHASES = ("starting", "connecting", "taking_off", "ready", "flying", "landing", "landed", "failed", "error")
-"""Where a drone's flight stands, in the order it passes them (the last three end it)."""
+PHASES = (
+    "starting", "connecting", "standby", "taking_off", "ready", "flying", "landing", "landed", "failed", "error",
+    "stood_down",
+)  # fmt: skip
+"""Where a drone's flight stands, in the order it passes them (the last four end it). `standby`: connected to
+its vehicle, its clock measured, waiting for the ground station's launch (a fleet's drones only);
+`stood_down`: the launch left it out, and it never armed."""
+MAX_MEMBERS = 64
+"""The most drones a launch names (64 ids of ten digits still fit MAX_MESSAGE_BYTES)."""
 SAFETY_STATES = tuple(state.value for state in SafetyState)
 
 
@@ -167,6 +175,52 @@ class Go:
         _check_float(self, "duration_s", 0.0, low_open=True)
 
 
+def _check_members(message: object, name: str) -> None:
+    value = getattr(message, name)
+    if not isinstance(value, list | tuple) or not 1 <= len(value) <= MAX_MEMBERS:
+        raise _bad(message, name, f"a list of 1..{MAX_MEMBERS} drone ids", value)
+    ids = []
+    for item in value:
+        try:
+            number = None if isinstance(item, bool) else operator.index(item)
+        except TypeError:
+            number = None
+        if number is None or not 0 <= number <= MAX_DRONE_ID:
+            raise _bad(message, name, f"drone ids in 0..{MAX_DRONE_ID}", value)
+        ids.append(number)
+    if ids != sorted(set(ids)):
+        raise _bad(message, name, "ascending drone ids without repeats", value)
+    object.__setattr__(message, name, tuple(ids))
+
+
+@dataclass(frozen=True)
+class Launch:
+    """The ground station's take-off order for a fleet (`flightstack fleet fly`): the drones that fly (the
+    others stand down without arming), the first leader among them, and the staged take-off on the swarm's
+    timebase: the drone of rank r in `members` takes off at `takeoff_at_s + (r // stage_size) *
+    stage_interval_s`. Repeated until every member takes off; a drone acts on the first it accepts."""
+
+    TYPE: ClassVar[str] = "launch"
+    members: tuple[int, ...]
+    leader: int
+    takeoff_at_s: float
+    stage_size: int
+    stage_interval_s: float
+
+    def __post_init__(self) -> None:
+        _check_members(self, "members")
+        _check_int(self, "leader", 0, MAX_DRONE_ID)
+        if self.leader not in self.members:
+            raise _bad(self, "leader", f"one of the members {list(self.members)}", self.leader)
+        _check_float(self, "takeoff_at_s", 0.0)
+        _check_int(self, "stage_size", 1, MAX_MEMBERS)
+        _check_float(self, "stage_interval_s", 0.0)
+
+    def takeoff_s(self, drone_id: int) -> float:
+        """When `drone_id` (a member) takes off, on the timebase."""
+        return self.takeoff_at_s + (self.members.index(drone_id) // self.stage_size) * self.stage_interval_s
+
+
 @dataclass(frozen=True)
 class TimeRequest:
     """A drone's query for the timebase (`flightstack.timesync`): the nonce names the exchange."""
@@ -248,14 +302,14 @@ class Progress:
         return dataclasses.asdict(self)
 
 
-ControlMessage = Ready | Go | Stop | Progress | TimeRequest | TimeReply
-M = TypeVar("M", Ready, Go, Stop, Progress, TimeRequest, TimeReply)
+ControlMessage = Ready | Launch | Go | Stop | Progress | TimeRequest | TimeReply
+M = TypeVar("M", Ready, Launch, Go, Stop, Progress, TimeRequest, TimeReply)
 
 
 # -- the codec ----------------------------------------------------------------------------------------------
 def encode(message: ControlMessage) -> bytes:
     """The message's wire form (module docstring); its fields were checked when it was built."""
-    if not isinstance(message, Ready | Go | Stop | Progress | TimeRequest | TimeReply):
+    if not isinstance(message, Ready | Launch | Go | Stop | Progress | TimeRequest | TimeReply):
         raise TypeError(f"not a control message: {type(message).__name__}")
     body = {"v": CONTROL_VERSION, "type": message.TYPE, **dataclasses.asdict(message)}
     payload = json.dumps(body, separators=(",", ":"), ensure_ascii=False, allow_nan=False).encode("utf-8")
@@ -357,6 +411,10 @@ def progress_selector(swarm: str) -> str:
     return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/progress/*"
 
 
+def launch_key(swarm: str) -> str:
+    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/launch"
+
+
 def go_key(swarm: str) -> str:
     return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/go"
 
@@ -372,6 +430,7 @@ def time_key(swarm: str) -> str:
 
 __all__ = [
     "CONTROL_VERSION",
+    "MAX_MEMBERS",
     "MAX_MESSAGE_BYTES",
     "MAX_TEXT_CHARS",
     "NO_LEADER",
@@ -382,6 +441,7 @@ __all__ = [
     "ControlMessageError",
     "DropCounts",
     "Go",
+    "Launch",
     "Progress",
     "Ready",
     "Stop",
@@ -390,6 +450,7 @@ __all__ = [
     "decode",
     "encode",
     "go_key",
+    "launch_key",
     "progress_key",
     "progress_selector",
     "ready_key",

@@ -393,6 +393,10 @@ class DroneLoop:
         self._pending: PeerState | None = None
         self._tick = 0
         self._stop_reason: str | None = None
+        self._hold_reason: str | None = None
+        self._hold_at: np.ndarray | None = None
+        self.members = frozenset(range(config.swarm_size))
+        """The drones that fly (`set_roster`): states from any other id are ignored."""
         self.running = False
         self.last_tick: TickStages | None = None
         """What the newest completed tick spent in each stage; None before the first."""
@@ -435,6 +439,24 @@ class DroneLoop:
         """Ask the loop to end after the current tick (the first reason given is kept)."""
         if self._stop_reason is None:
             self._stop_reason = reason
+
+    def hold(self, reason: str) -> None:
+        """Hover where the drone is from the next tick on, until the loop ends (the safety monitor still
+        overrides it: a landing it asks for is flown)."""
+        if self._hold_reason is None:
+            self._hold_reason = reason
+
+    def set_roster(self, members, leader: int) -> None:
+        """Before the flight: the drones that fly (a fleet's launch; the others never will) and the first
+        leader among them."""
+        members = frozenset(int(m) for m in members)
+        n = self.config.swarm_size
+        if self.drone_id not in members or leader not in members or not all(0 <= m < n for m in members):
+            raise ValueError(f"a roster of drones in 0..{n - 1} that holds drone {self.drone_id} and leader "
+                             f"{leader}, got {sorted(members)}")  # fmt: skip
+        self.members = members
+        if self.config.mission is not None:
+            self.leader_id = leader
 
     # -- running -----------------------------------------------------------------------------------
     async def run(self, *, start_s: float | None = None, duration_s: float | None = None) -> LoopStats:
@@ -558,11 +580,18 @@ class DroneLoop:
             estimator_diverged=self.estimator.diverged(),
             pose_age_s=self.estimator.pose_age_s(now),
             peers_heard=int(present.sum()) - 1,
-            peers_expected=cfg.swarm_size - 1,
+            peers_expected=len(self.members) - 1,
             position=position,
             policy_ok=policy_ok,
             estop=self.peers.estop_requested,
         )
+        if self._hold_reason is not None and finite:
+            if self._hold_at is None:
+                self._hold_at = position.copy()
+                if self.log is not None:
+                    self.log.write({"event": "hold", "t_s": now, "reason": self._hold_reason,
+                                    "position_m": [round(float(v), 3) for v in position]})  # fmt: skip
+            candidate = Setpoint.hold(self._hold_at)
         setpoint = self._command(decision, candidate)
         try:
             await self.vehicle.send(setpoint)
@@ -676,7 +705,7 @@ class DroneLoop:
         claims: list[int] = []
         messages = []
         for i, state in fresh.items():
-            if not 0 <= i < n or i not in alive or self._last_seq.get(i) == state.seq:
+            if i not in self.members or i not in alive or self._last_seq.get(i) == state.seq:
                 continue
             self._last_seq[i] = state.seq
             heard[i] = True

@@ -62,6 +62,7 @@ from .control import (
     ControlMessageError,
     DropCounts,
     Go,
+    Launch,
     Progress,
     Ready,
     Stop,
@@ -70,6 +71,7 @@ from .control import (
     decode,
     encode,
     go_key,
+    launch_key,
     progress_key,
     ready_key,
     stop_key,
@@ -104,8 +106,12 @@ LAND_TIMEOUT_S = 20.0
 SYNC_FAST_PERIOD_S = 0.05
 SYNC_PERIOD_S = 0.5
 SYNC_TIMEOUT_S = 10.0
+FINISH_SETTLE_S = 3.0
+"""Without the ground station (`ground_lost_action: finish`), a drone lands this long after the mission's
+end, as the ground station would have had it."""
 SYNC_MAX_BOUND_S = 0.005
 """A drone announces itself ready only once its clock is known to the timebase within this much."""
+GROUND_LOST_ACTIONS = ("finish", "hold", "land")
 
 
 # -- the config file ---------------------------------------------------------------------------------------
@@ -201,9 +207,29 @@ class OnboardConfig:
     clock_drift_ppm: float = 0.0
     """Test aid: this process's clock runs this many parts per million fast (negative: slow), within
     +-1000. 0 on a real drone."""
+    await_launch: bool = False
+    """A fleet's drone (`flightstack fleet fly`): once connected to its vehicle and its clock measured, it
+    waits in `standby` for the ground station's launch, which says whether it flies, who leads first and when
+    it takes off (a staged take-off); it arms only then. False: it takes off as soon as it is connected."""
+    launch_timeout_s: float = 600.0
+    """How long a drone in standby waits for the launch before it gives up (exit 1, never armed)."""
+    ground_lost_action: str = "land"
+    """What the drone does when the ground station is gone in flight (its parent process gone, for a drone
+    started by it; no clock reply for `ground_lost_timeout_s`, for any drone): `land`, `hold` (hover where
+    it is until the episode ends, then land) or `finish` (fly the mission to its end, then land)."""
+    ground_lost_timeout_s: float = 5.0
+    """How long without any answer from the ground station before it counts as gone."""
 
     def __post_init__(self) -> None:
         check_realtime_priority(self.realtime_priority)
+        if self.ground_lost_action not in GROUND_LOST_ACTIONS:
+            raise ValueError(
+                f"ground_lost_action: must be one of {GROUND_LOST_ACTIONS}, got {self.ground_lost_action!r}"
+            )
+        for name in ("launch_timeout_s", "ground_lost_timeout_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf:
+                raise ValueError(f"{name}: must be a positive number of seconds, got {value!r}")
         if not math.isfinite(self.clock_offset_s) or abs(self.clock_offset_s) > 1e6:
             raise ValueError(f"clock_offset_s: must be finite and within +-1e6 s, got {self.clock_offset_s!r}")
         if not math.isfinite(self.clock_drift_ppm) or abs(self.clock_drift_ppm) > 1000.0:
@@ -295,6 +321,11 @@ class ControlLink:
         self.stop = threading.Event()
         self.start_s = math.nan
         """The common start on the swarm's timebase (`Go.start_at_s`); NaN before the go."""
+        self.launch = threading.Event()
+        self.launch_order: Launch | None = None
+        """The first accepted launch (`flightstack.control.Launch`); None before it."""
+        self.last_reply_s = math.nan
+        """When the ground station last answered a clock exchange, on this drone's clock."""
         self.stop_reason = ""
         self.emergency = False
         """The stop asked for the swarm's emergency stop (`flightstack.control.Stop.emergency`)."""
@@ -306,6 +337,7 @@ class ControlLink:
         self._nonces = itertools.count(secrets.randbits(62))
         self._session = zenoh.open(zenoh_config((), (endpoint,), lease_ms=lease_ms, credentials=credentials))
         self._declared = [
+            self._session.declare_subscriber(launch_key(self.swarm), self._on_launch),
             self._session.declare_subscriber(go_key(self.swarm), self._on_go),
             self._session.declare_subscriber(stop_key(self.swarm), self._on_stop),
         ]
@@ -341,6 +373,8 @@ class ControlLink:
                 round_[1].append((arrived_s, answer))
         if round_ is None:
             self.sync.refuse("unknown_nonce")
+        else:
+            self.last_reply_s = arrived_s
 
     def _end_round(self, nonce: int) -> None:
         """The query is over: fit its fastest reply, unless two replies of it disagree (a second replier)."""
@@ -355,6 +389,25 @@ class ControlLink:
             self.sync.refuse("conflict")
             return
         self.sync.add(min(samples, key=lambda s: s.round_trip_s))
+
+    def _on_launch(self, sample) -> None:
+        try:
+            launch = decode(sample.payload.to_bytes(), Launch)
+            if not self.sync.locked:
+                raise ControlMessageError(ControlDropReason.BAD_FIELD, "a launch before this drone's clock is measured")
+            ahead_s = launch.takeoff_s(launch.members[-1]) - self.sync.to_reference(self._clock())
+            if ahead_s > MAX_START_IN_S:
+                raise ControlMessageError(ControlDropReason.BAD_FIELD, f"a take-off {ahead_s:.1f} s ahead")
+        except Exception as exc:  # a Zenoh callback never raises: the refusal is counted
+            self.drops.count(exc)
+            return
+        if not self.launch.is_set():
+            self.launch_order = launch
+            self.launch.set()
+
+    def ground_silent_s(self, now_s: float) -> float:
+        """Seconds since the ground station last answered a clock exchange (inf: never)."""
+        return math.inf if math.isnan(self.last_reply_s) else now_s - self.last_reply_s
 
     def _on_go(self, sample) -> None:
         try:
@@ -560,12 +613,22 @@ class Onboard:
             if self.config.mavlink_key is not None:
                 await self._start_relay()
             await self.vehicle.connect(timeout_s=CONNECT_TIMEOUT_S)
+            if self.config.await_launch:
+                await self._wait_for_clock()
+                self.phase = "standby"
+                launch = await self._wait_for_launch()
+                if launch is None or self.drone_id not in launch.members:
+                    self.phase = "stood_down"
+                    return 0
+                self.loop.set_roster(launch.members, launch.leader)
+                await self._wait_for_slot(launch)
             await self.vehicle.arm()
             self.phase = "taking_off"
             await self.vehicle.takeoff(self.config.takeoff_altitude_m, timeout_s=TAKEOFF_TIMEOUT_S)
             self.airborne_at_s = self.clock.now()
             await self._wait_for_mesh()
-            await self._wait_for_clock()
+            if not self.config.await_launch:
+                await self._wait_for_clock()
             settle_heap()  # start-up is over: nothing of it is walked by the collector in flight
             self.phase = "ready"
             start_s = await self._wait_for_go()
@@ -635,10 +698,21 @@ class Onboard:
 
     async def _stop_when_told(self) -> None:
         assert self.control is not None
+        settled_at: float | None = None
+        lost = ""
         while not self.control.stop.is_set():
-            if self._orphaned():
-                self.loop.stop("the process that started this one is gone")
-                return
+            now = self.clock.now()
+            if not lost:
+                lost = self._ground_lost(now)
+                if lost:
+                    self._on_ground_lost(lost)
+                    if self.config.ground_lost_action == "land":
+                        return
+            if lost and self.config.ground_lost_action == "finish" and self.loop.mission_finished:
+                settled_at = now if settled_at is None else settled_at
+                if now - settled_at >= FINISH_SETTLE_S:
+                    self.loop.stop(f"mission finished without the ground station ({lost})")
+                    return
             await asyncio.sleep(0.05)
         if self.control.emergency:
             # Relayed on the mesh: every drone's safety monitor lands it, whatever its control link does.
@@ -647,11 +721,32 @@ class Onboard:
         self.loop.stop(f"ground station: {self.control.stop_reason}")
 
     def _orphaned(self) -> bool:
-        """The starting process (the ground station) died without a stop: land rather than fly on alone."""
+        """The starting process (the ground station) died without a stop."""
         return os.getppid() != self._parent_pid
 
+    def _ground_lost(self, now_s: float) -> str:
+        """Why the ground station counts as gone ("" while it is not): the process that started this one
+        ended, or no clock exchange has been answered for `ground_lost_timeout_s`."""
+        if self._orphaned():
+            return "the process that started this one is gone"
+        assert self.control is not None
+        silent_s = self.control.ground_silent_s(now_s)
+        if silent_s > self.config.ground_lost_timeout_s:
+            return f"no answer from the ground station for {silent_s:.1f} s"
+        return ""
+
+    def _on_ground_lost(self, why: str) -> None:
+        """Act as the config says: land now, hold where the drone is, or finish the mission first."""
+        action = self.config.ground_lost_action
+        self.log.write({"event": "ground_station_lost", "t_s": self.clock.now(), "why": why, "action": action})
+        print(f"flightstack onboard: drone {self.drone_id}: ground station lost ({why}): {action}", flush=True)
+        if action == "land":
+            self.loop.stop(f"ground station lost: {why}")
+        elif action == "hold":
+            self.loop.hold(f"ground station lost: {why}")
+
     async def _wait_for_mesh(self) -> None:
-        others = set(range(self.config.loop.swarm_size)) - {self.drone_id}
+        others = set(self.loop.members) - {self.drone_id}
         deadline = self.clock.now() + MESH_TIMEOUT_S
         while not self.peers.alive_peers() >= others:
             if self.clock.now() > deadline:
@@ -678,6 +773,34 @@ class Onboard:
             await asyncio.sleep(0.05)
         print(f"flightstack onboard: drone {self.drone_id}: {self.timebase_line()}", flush=True)
         self.log.write({"event": "timebase", "t_s": self.clock.now(), **self.timebase()})
+
+    async def _wait_for_launch(self) -> Launch | None:
+        """The ground station's launch; None when it stood this drone down with a stop instead."""
+        assert self.control is not None
+        deadline = self.clock.now() + self.config.launch_timeout_s
+        while not self.control.launch.is_set():
+            if self.control.stop.is_set():
+                return None
+            if self._orphaned():
+                raise TimeoutError("the process that started this one is gone, no launch will come")
+            if self.clock.now() > deadline:
+                raise TimeoutError(f"no launch from the ground station within {self.config.launch_timeout_s:g} s")
+            await asyncio.sleep(0.05)
+        launch = self.control.launch_order
+        assert launch is not None
+        self.log.write({"event": "launch", "t_s": self.clock.now(), "members": list(launch.members),
+                        "leader": launch.leader, "takeoff_s": launch.takeoff_s(self.drone_id)
+                        if self.drone_id in launch.members else None})  # fmt: skip
+        return launch
+
+    async def _wait_for_slot(self, launch: Launch) -> None:
+        """Until this drone's take-off time in the staged take-off (a stop meanwhile: TimeoutError)."""
+        assert self.control is not None
+        at_s = self.sync.to_local(launch.takeoff_s(self.drone_id))
+        while self.clock.now() < at_s:
+            if self.control.stop.is_set():
+                raise TimeoutError(f"stopped before take-off: {self.control.stop_reason}")
+            await asyncio.sleep(min(0.05, max(at_s - self.clock.now(), 0.0)))
 
     async def _wait_for_go(self) -> float:
         assert self.control is not None

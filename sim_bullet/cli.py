@@ -258,6 +258,26 @@ def _spawn(points: list[str] | None, vehicles: int, scenario) -> tuple[tuple[flo
     return tuple(starts)
 
 
+def _gcs_ports(args: argparse.Namespace) -> tuple[int, ...]:
+    _check_port_range("--gcs-port-base", args.gcs_port_base, args.vehicles)
+    return tuple(args.gcs_port_base + i for i in range(args.vehicles))
+
+
+def _battery_soc(text: str | None, vehicles: int) -> tuple[float, ...] | None:
+    """`--battery-soc 1.0,0.1,...`: each vehicle's starting charge (one value: every vehicle's)."""
+    if text is None:
+        return None
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise UsageError("--battery-soc", f"{text!r} is not a comma-separated list of fractions") from None
+    if len(values) == 1:
+        values *= vehicles
+    if len(values) != vehicles or not all(0.0 <= v <= 1.0 for v in values):
+        raise UsageError("--battery-soc", f"needs one fraction in [0, 1] per vehicle ({vehicles}), got {text!r}")
+    return tuple(values)
+
+
 def _cmd_sitl(args: argparse.Namespace) -> int:
     _check_home(args.home)
     if args.px4_sim:
@@ -288,15 +308,19 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
         speed=args.speed or 1.0,
         host=args.host,
         offboard_port_base=args.offboard_port,
-        gcs_port=args.gcs_port or None,
+        gcs_port=None if args.gcs_port_base else args.gcs_port or None,
+        gcs_ports=_gcs_ports(args) if args.gcs_port_base else None,
         origin=GeoOrigin(args.home[0], args.home[1], args.home[2]),
         params=params,
         seed=args.seed,
         signing_keys=_signing_keys(args.signing_keys, args.vehicles) if args.signing_keys else None,
         spawn_m=_spawn(args.spawn, args.vehicles, scenario),
+        battery_soc=_battery_soc(args.battery_soc, args.vehicles),
     )
     if not args.json:
         gcs = f", GCS link to {config.gcs_port}" if config.gcs_port else ""
+        if config.gcs_ports:
+            gcs = f", GCS links to {config.gcs_ports[0]}..{config.gcs_ports[-1]}"
         print(
             f"sitl: {config.vehicles} vehicle(s), sysid 1..{config.vehicles}, offboard links to "
             f"{config.host}:{config.offboard_port_base}..{config.offboard_port_base + config.vehicles - 1}{gcs}, "
@@ -409,6 +433,16 @@ def build_parser() -> argparse.ArgumentParser:
     sitl.add_argument("--host", type=a.host, default="127.0.0.1", help="address the vehicles send to")
     sitl.add_argument("--offboard-port", type=a.port, default=14540, help="vehicle i sends its offboard link here + i")
     sitl.add_argument("--gcs-port", type=a.port_or_zero, default=14550, help="every vehicle's GCS link (0: none)")
+    sitl.add_argument(
+        "--gcs-port-base",
+        type=a.port_or_zero,
+        default=0,
+        metavar="PORT",
+        help="instead: vehicle i's GCS link to PORT + i, a link per vehicle as a telemetry radio each gives",
+    )
+    sitl.add_argument(
+        "--battery-soc", metavar="SOC[,SOC...]", help="each vehicle's starting charge, 0..1 (one value: all)"
+    )
     sitl.add_argument(
         "--signing-keys",
         type=a.existing_dir,

@@ -34,7 +34,7 @@ PAGES = (README, *sorted((REPO / "docs").rglob("*.md")))
 RUN_LANGUAGES = ("bash", "python")
 SNIPPET_TIMEOUT_S = 300
 DEMO_STEP = ".venv/bin/flightstack demo"
-TEST_STEP = ".venv/bin/python -m pytest -q"
+TEST_STEP = ".venv/bin/python -m pytest -q -n 2 --dist loadgroup"
 
 _FENCE = re.compile(r"^```([\w-]*)[ \t]*\n(.*?)^```[ \t]*$", re.MULTILINE | re.DOTALL)
 _LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")

@@ -109,11 +109,29 @@ class FleetVehicle:
     id: int
     type: VehicleType
     enabled: bool
-    link: Link
+    link: Link  # the ground station's own link to the flight controller (preflight, status, land, e-stop)
     sysid: int
     start_m: tuple[float, float, float]  # declared start position, world ENU
     onboard: str  # "local": the launcher starts its onboard process; "remote": it runs on the drone
     zenoh: ZenohEndpoints
+    onboard_link: Link | None = None  # the onboard process's link to the flight controller (its MAVSDK)
+
+
+@dataclass(frozen=True)
+class GroundStationEndpoints:
+    """Where the ground station's control session listens, and how the drones reach it; both empty: on
+    loopback, at a port chosen when the fleet flies (every onboard process then runs on this computer)."""
+
+    listen: tuple[str, ...]
+    address: str | None
+
+
+@dataclass(frozen=True)
+class Takeoff:
+    """The staged take-off: `stage_size` vehicles at a time, `stage_interval_s` apart, in the file's order."""
+
+    stage_size: int
+    stage_interval_s: float
 
 
 @dataclass(frozen=True)
@@ -163,6 +181,8 @@ class Fleet:
     min_vehicles: int
     ground_station_lost: GroundStationLost
     notes: dict[str, Any] = field(default_factory=dict)
+    ground_station: GroundStationEndpoints = GroundStationEndpoints((), None)
+    takeoff: Takeoff = Takeoff(2, 2.0)
 
     @property
     def enabled(self) -> tuple[FleetVehicle, ...]:
@@ -225,13 +245,28 @@ def parse_fleet(data: dict[str, Any], source: str | Path, sha256: str = "") -> F
         lost.string("action", "land", choices=GROUND_LOST_ACTIONS), lost.number("timeout_s", 5.0, lo=0.5, hi=600)
     )
     lost.finish()
+    station = top.section("ground_station", {})
+    ground_station = GroundStationEndpoints(_endpoints(station, "listen"), station.raw("address", None))
+    if ground_station.address is not None:
+        _endpoint(station, "address", ground_station.address)
+    if bool(ground_station.listen) != (ground_station.address is not None):
+        raise station.error(
+            "address" if ground_station.listen else "listen", "give both listen and address, or neither"
+        )
+    station.finish()
+    staging = top.section("takeoff", {})
+    takeoff = Takeoff(
+        staging.number("stage_size", 2, lo=1, hi=64, integer=True),
+        staging.number("stage_interval_s", 2.0, lo=0, hi=30),
+    )
+    staging.finish()
     notes = top.raw("notes", {})
     if not isinstance(notes, dict):
         raise top.error("notes", f"must be a mapping (free text for people), got {type(notes).__name__}")
     top.finish()
     fleet = Fleet(
         source, sha256, swarm, credentials, origin, scenario, waypoints_m, geofence, types, vehicles, preflight,
-        on_failure, min_vehicles, ground_lost, notes,
+        on_failure, min_vehicles, ground_lost, notes, ground_station, takeoff,
     )  # fmt: skip
     _check_fleet(fleet, top)
     return fleet
@@ -261,6 +296,7 @@ def fleet_summary(fleet: Fleet) -> dict[str, Any]:
                 "sysid": v.sysid,
                 "start_m": list(v.start_m),
                 "onboard": v.onboard,
+                "onboard_link": None if v.onboard_link is None else v.onboard_link.mavsdk_url,
                 "profile": v.type.profile,
                 "policy": v.type.policy,
             }
@@ -272,6 +308,8 @@ def fleet_summary(fleet: Fleet) -> dict[str, Any]:
             "action": fleet.ground_station_lost.action,
             "timeout_s": fleet.ground_station_lost.timeout_s,
         },
+        "ground_station": {"listen": list(fleet.ground_station.listen), "address": fleet.ground_station.address},
+        "takeoff": {"stage_size": fleet.takeoff.stage_size, "stage_interval_s": fleet.takeoff.stage_interval_s},
     }
 
 
@@ -384,6 +422,9 @@ def _vehicle(s: Section, types: dict[str, VehicleType]) -> FleetVehicle:
         start_m=s.vector("start_m", 3),
         onboard=s.string("onboard", "local", choices=("local", "remote")),
         zenoh=endpoints,
+        onboard_link=None
+        if not s.has("onboard_link")
+        else parse_link(s.raw("onboard_link"), s.source, s.key("onboard_link")),
     )
     s.finish()
     return vehicle
@@ -394,9 +435,13 @@ def _endpoints(s: Section, name: str) -> tuple[str, ...]:
     if not isinstance(value, list) or any(not isinstance(e, str) for e in value):
         raise s.error(name, f"must be a list of Zenoh endpoints such as tcp/10.0.0.2:7447, got {value!r}")
     for i, endpoint in enumerate(value):
-        if not re.match(r"^(tcp|udp|tls|quic)/[^\s/]+:\d+$", endpoint):
-            raise s.error(f"{name}[{i}]", f"not a Zenoh endpoint (tcp/HOST:PORT, tls/HOST:PORT, ...): {endpoint!r}")
+        _endpoint(s, f"{name}[{i}]", endpoint)
     return tuple(value)
+
+
+def _endpoint(s: Section, key: str, endpoint: Any) -> None:
+    if not isinstance(endpoint, str) or not re.match(r"^(tcp|udp|tls|quic)/[^\s/]+:\d+$", endpoint):
+        raise s.error(key, f"not a Zenoh endpoint (tcp/HOST:PORT, tls/HOST:PORT, ...): {endpoint!r}")
 
 
 def _preflight(s: Section) -> Preflight:
@@ -421,6 +466,19 @@ def _check_fleet(fleet: Fleet, top: Section) -> None:
                 raise top.error(f"vehicles[{k}].{what}", f"{value!r} is also vehicles[{seen[what][value]}]'s")
             seen[what][value] = k
     enabled = fleet.enabled
+    remote = [k for k, v in enumerate(fleet.vehicles) if v.enabled and v.onboard == "remote"]
+    if remote and fleet.ground_station.address is None:
+        raise top.error(
+            "ground_station", f"vehicles[{remote[0]}] runs its onboard process remotely: give the ground station's "
+            "listen endpoints and the address the drones reach it at"
+        )  # fmt: skip
+    for k, v in enumerate(fleet.vehicles):
+        if v.enabled and remote and not (v.zenoh.listen or v.zenoh.connect):
+            raise top.error(
+                f"vehicles[{k}].zenoh", "with remote onboard processes every vehicle names its mesh endpoints"
+            )
+        if v.onboard_link is not None and v.onboard_link.mavsdk_url == v.link.mavsdk_url:
+            raise top.error(f"vehicles[{k}].onboard_link", "must differ from link: a link has one MAVSDK instance")
     if len(enabled) < fleet.min_vehicles:
         raise top.error("min_vehicles", f"{fleet.min_vehicles} needed but only {len(enabled)} vehicles are enabled")
     spacing = fleet.scenario.swarm.spawn.min_separation_m

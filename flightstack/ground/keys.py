@@ -19,7 +19,7 @@ are public. Certificates are ECDSA P-256, valid `VALID_DAYS`; the common name sa
 The access rules (`access_rules`), deny by default: from any member, subscriptions and liveliness queries
 on the swarm's keys (reading); from drone k, puts only on its own state, progress and readiness keys and its
 own liveliness token, and queries on the time key (the clock exchange); from the ground station, puts on the
-go, stop and emergency-stop keys, and the time queryable and its replies, so that no other node can answer a
+launch, go, stop and emergency-stop keys, and the time queryable and its replies, so that no other node can answer a
 drone's clock exchange (`flightstack.timesync`). Every node may send anything on the swarm's keys (egress):
 what a receiver accepts is decided by its own ingress rules.
 
@@ -95,7 +95,7 @@ def access_rules(swarm: str, drones: list[int]) -> dict[str, Any]:
         {"id": "read", "permission": "allow", "flows": ["ingress"], "messages": list(ACL_MESSAGES_READ),
          "key_exprs": [f"{prefix}/**"]},
         {"id": "ground", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
-         "key_exprs": [f"{prefix}/go", f"{prefix}/stop", f"{prefix}/estop"]},
+         "key_exprs": [f"{prefix}/launch", f"{prefix}/go", f"{prefix}/stop", f"{prefix}/estop"]},
         # The timebase (flightstack.timesync): only the ground station answers the clock exchange.
         {"id": "ground-time", "permission": "allow", "flows": ["ingress"], "messages": ["declare_queryable", "reply"],
          "key_exprs": [f"{prefix}/time"]},

@@ -21,6 +21,7 @@ from ..control import (
     MAX_START_IN_S,
     DropCounts,
     Go,
+    Launch,
     Progress,
     Ready,
     Stop,
@@ -29,6 +30,7 @@ from ..control import (
     decode,
     encode,
     go_key,
+    launch_key,
     progress_selector,
     ready_selector,
     stop_key,
@@ -63,9 +65,10 @@ class GroundStation:
         try:
             self._declared.append(self._session.declare_subscriber(ready_selector(swarm), self._on_ready))
             self._declared.append(self._session.declare_subscriber(progress_selector(swarm), self._on_progress))
+            self._launch = self._session.declare_publisher(launch_key(swarm))
             self._go = self._session.declare_publisher(go_key(swarm))
             self._stop = self._session.declare_publisher(stop_key(swarm))
-            self._declared += [self._go, self._stop]
+            self._declared += [self._launch, self._go, self._stop]
             self._declared.append(self._session.declare_queryable(time_key(swarm), self._on_time))
         except BaseException:
             self.close()
@@ -104,6 +107,12 @@ class GroundStation:
         """The drones that announced readiness, and every drone's latest progress."""
         with self._lock:
             return set(self._ready), dict(self._progress)
+
+    def launch(self, launch: Launch) -> None:
+        """A fleet's take-off order (`flightstack.control.Launch`), its times on this station's clock."""
+        if launch.takeoff_s(launch.members[-1]) - self._clock() > MAX_START_IN_S:
+            raise ValueError(f"the last take-off lies more than {MAX_START_IN_S:g} s ahead")
+        self._launch.put(encode(launch))
 
     def go(self, start_s: float, duration_s: float) -> None:
         """Start at `start_s` on this station's clock, the swarm's timebase (each drone converts it to its own

@@ -65,6 +65,7 @@ class SitlConfig:
     offboard_port_base: int = 14540  # vehicle i sends its offboard/API link to base + i ...
     offboard_ports: tuple[int, ...] | None = None  # ... or to these ports, one per vehicle
     gcs_port: int | None = 14550  # every vehicle's GCS link; None: no GCS link
+    gcs_ports: tuple[int, ...] | None = None  # ... or one port per vehicle (a telemetry radio each) instead
     bind_host: str = "127.0.0.1"  # the vehicles' own sockets (ephemeral ports)
     origin: GeoOrigin = field(default_factory=GeoOrigin)
     params: dict[str, float] = field(default_factory=dict)  # PX4 parameter overrides for every vehicle
@@ -85,7 +86,10 @@ class SitlServer:
         if config.offboard_ports is not None and len(config.offboard_ports) != config.vehicles:
             raise ValueError(f"offboard_ports names {len(config.offboard_ports)} ports for {config.vehicles} vehicles")
         ports = config.offboard_ports or range(config.offboard_port_base, config.offboard_port_base + config.vehicles)
-        for port in [*ports, *([] if config.gcs_port is None else [config.gcs_port])]:
+        if config.gcs_ports is not None and len(config.gcs_ports) != config.vehicles:
+            raise ValueError(f"gcs_ports names {len(config.gcs_ports)} ports for {config.vehicles} vehicles")
+        gcs = list(config.gcs_ports or ()) + ([] if config.gcs_port is None else [config.gcs_port])
+        for port in [*ports, *gcs]:
             if not 1 <= port <= 65535:
                 raise ValueError(f"UDP port {port} is outside [1, 65535]")
         for what, values in (("spawn_m", config.spawn_m), ("battery_soc", config.battery_soc)):
@@ -163,8 +167,9 @@ class SitlServer:
         commander = Commander(params, self.sim.state.pos[i].copy(), yaw, self.sim.profile.controller.max_rate_yaw_rad_s)
         offboard_port = c.offboard_ports[i] if c.offboard_ports is not None else c.offboard_port_base + i
         links = [Link("offboard", sysid, (c.bind_host, 0), (c.host, offboard_port))]
-        if c.gcs_port is not None:
-            links.append(Link("gcs", sysid, (c.bind_host, 0), (c.host, c.gcs_port)))
+        gcs_port = c.gcs_ports[i] if c.gcs_ports is not None else c.gcs_port
+        if gcs_port is not None:
+            links.append(Link("gcs", sysid, (c.bind_host, 0), (c.host, gcs_port)))
         key = (c.signing_keys or {}).get(i)
         if c.signing_keys is not None and key is None:
             raise ValueError(f"signing is on but vehicle {i} has no key (keys for {sorted(c.signing_keys)})")

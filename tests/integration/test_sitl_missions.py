@@ -18,7 +18,7 @@ mavsdk = pytest.importorskip("mavsdk.asyncio")
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.component_metadata import ComponentMetadataAsync, MetadataType  # noqa: E402
+from mavsdk.asyncio.plugins.component_metadata import ComponentMetadataAsync, ComponentMetadataError, MetadataType  # noqa: E402
 from mavsdk.asyncio.plugins.ftp import FilesystemEntry, FtpAsync  # noqa: E402
 from mavsdk.asyncio.plugins.geofence import Circle, FenceType, GeofenceAsync, GeofenceData, Point, Polygon  # noqa: E402
 from mavsdk.asyncio.plugins.mission import MissionAsync, MissionItem, MissionPlan  # noqa: E402
@@ -67,9 +67,12 @@ async def _mission_flight(port: int, server: SitlServer) -> dict:
         await wait_until(mission.mission_progress, lambda p: p.current >= 2, 20.0, "second waypoint")
         await mission.pause_mission()
         await wait_until(telemetry.flight_mode, lambda m: m == FlightMode.HOLD, 3.0, "paused: hold")
-        await asyncio.sleep(0.5)  # the vehicle stops where it is
-        paused_at = vehicle.view.position_m.copy()
-        await asyncio.sleep(1.0)
+        await wait_until(  # the vehicle stops where it is ...
+            lambda: asyncio.sleep(0, float(np.linalg.norm(vehicle.view.velocity_m_s))), lambda v: v < 0.02, 5.0, "stop"
+        )
+        paused_at, paused_s = vehicle.view.position_m.copy(), server.sim_time_s
+        # ... and stays there for a second of simulated time (a busy host steps the world slower than the wall)
+        await wait_until(lambda: asyncio.sleep(0, server.sim_time_s), lambda t: t >= paused_s + 1.0, 10.0, "1 s held")
         out["paused_drift_m"] = float(np.linalg.norm(vehicle.view.position_m - paused_at))
         out["paused_progress"] = await mission.mission_progress()
         await mission.start_mission()
@@ -135,10 +138,15 @@ async def _files(port: int, server: SitlServer, local_dir: str) -> dict:
         out["ftp_s"] = time.monotonic() - t0
         metadata = ComponentMetadataAsync(system)
         await metadata.request_autopilot_component()
-        async for available in metadata.subscribe_metadata_available():
-            if available.type == MetadataType.PARAMETER:
-                out["parameters"] = json.loads(available.json_metadata)
-                break
+        # polled, not subscribed: MAVSDK fetches the metadata on discovery too, and a subscription made after
+        # that fetch completed never fires
+        while "parameters" not in out:
+            try:
+                found = await metadata.get_metadata(1, MetadataType.PARAMETER)
+            except ComponentMetadataError:
+                await asyncio.sleep(0.1)
+                continue
+            out["parameters"] = json.loads(found.json_metadata)
     return out
 
 

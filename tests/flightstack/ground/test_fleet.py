@@ -26,8 +26,10 @@ def test_the_documented_example_loads_as_documented():
     assert spare.policy == base.policy and Path(base.policy).is_file()  # inherited, resolved from the file
     assert base.px4_params == {"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 4.0}
     remote = fleet.vehicles[5]
-    assert remote.onboard == "remote" and remote.link.scheme == "serial" and remote.link.port == 921600
+    assert remote.onboard == "remote" and remote.link.scheme == "serial" and remote.link.port == 57600
+    assert remote.onboard_link is not None and remote.onboard_link.port == 921600  # the companion's own UART
     assert remote.zenoh.listen == ("tcp/0.0.0.0:7447",)
+    assert fleet.ground_station.address == "tcp/10.0.0.1:7446" and fleet.takeoff.stage_size == 2
     assert fleet.waypoints_m == fleet.scenario.mission.waypoints_m  # the scenario's, by default
     fence = fleet.geofence
     assert fence.polygon_m[0] == (-4.9, -2.4) and fence.max_altitude_m == 2.5 and fence.gf_action == 5
@@ -116,8 +118,15 @@ MALFORMED = [
     (_vehicle(2, type="heavy"), "vehicles[2].type", "unknown vehicle type"),
     (_vehicle(3, sysid=1), "vehicles[3].sysid", "vehicles[0]"),
     (_vehicle(3, id=0), "vehicles[3].id", "vehicles[0]"),
-    (_vehicle(1, link="udpin://0.0.0.0:14540"), "vehicles[1].link", "vehicles[0]"),
-    (_vehicle(1, link="udp://0.0.0.0:14540"), "vehicles[1].link", "vehicles[0]"),  # the same port, spelt udp://
+    (_vehicle(1, link="udpin://0.0.0.0:14550"), "vehicles[1].link", "vehicles[0]"),
+    (_vehicle(1, link="udp://0.0.0.0:14550"), "vehicles[1].link", "vehicles[0]"),  # the same port, spelt udp://
+    (_vehicle(1, onboard_link="udpin://0.0.0.0:14551"), "vehicles[1].onboard_link", "must differ from link"),
+    (_vehicle(1, onboard_link="radio://0/80"), "vehicles[1].onboard_link", "must be"),
+    (_vehicle(1, zenoh={}), "vehicles[1].zenoh", "every vehicle names its mesh endpoints"),
+    (_drop("ground_station"), "ground_station", "runs its onboard process remotely"),
+    (_drop("ground_station", "address"), "ground_station.address", "give both"),
+    (_set("ground_station", "address", value="10.0.0.1"), "ground_station.address", "Zenoh endpoint"),
+    (_set("takeoff", "stage_size", value=0), "takeoff.stage_size", ">= 1"),
     (_vehicle(0, link="bluetooth://cf"), "vehicles[0].link", "must be"),
     (_vehicle(0, start_m=[20.0, 0.0, 0.0]), "vehicles[0].start_m", "outside the geofence"),
     (_vehicle(1, start_m=[-4.2, -0.8, 0.0]), "vehicles[1].start_m", "spawn separation"),
@@ -160,7 +169,8 @@ def test_the_command_line_shows_the_resolved_fleet_and_refuses_a_bad_file(tmp_pa
 
     assert main(["fleet", "validate", str(EXAMPLE), "--json"]) == 0
     shown = json.loads(capsys.readouterr().out)
-    assert [v["link"] for v in shown["vehicles"]][:2] == ["udpin://0.0.0.0:14540", "udpin://0.0.0.0:14541"]
+    assert [v["link"] for v in shown["vehicles"]][:2] == ["udpin://0.0.0.0:14550", "udpin://0.0.0.0:14551"]
+    assert shown["vehicles"][5]["onboard_link"] == "serial:///dev/ttyAMA0:921600"
     assert shown["sha256"] == load_fleet(EXAMPLE).sha256
     data = _example()
     data["vehicles"][3]["sysid"] = 1

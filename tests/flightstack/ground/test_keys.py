@@ -82,7 +82,9 @@ def test_the_access_rules_deny_by_default_and_give_each_drone_its_own_keys_only(
         "swarm/v1/demo/ready/4",
     ]
     assert by_id["drone-4"]["flows"] == ["ingress"] and by_id["drone-4"]["messages"] == ["put"]
-    assert by_id["ground"]["key_exprs"] == ["swarm/v1/demo/go", "swarm/v1/demo/stop", "swarm/v1/demo/estop"]
+    assert by_id["ground"]["key_exprs"] == [
+        "swarm/v1/demo/launch", "swarm/v1/demo/go", "swarm/v1/demo/stop", "swarm/v1/demo/estop"
+    ]  # fmt: skip
     subjects = {s["id"]: s["cert_common_names"] for s in rules["subjects"]}
     assert subjects == {"ground": ["ground.demo"], "drone-0": ["drone-0.demo"], "drone-4": ["drone-4.demo"]}
     ingress_puts = [
