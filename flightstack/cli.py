@@ -206,6 +206,10 @@ def _cmd_fleet(args: argparse.Namespace) -> int:
         from .ground.rehearsal import rehearse
 
         return rehearse(fleet, args.out, limit_s=args.limit_s)
+    if args.action == "fly":
+        return _fleet_fly(args, fleet)
+    if args.action == "configs":
+        return _fleet_configs(args, fleet)
     summary = fleet_summary(fleet)
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -238,6 +242,54 @@ def _fleet_check(args: argparse.Namespace, fleet) -> int:
         args.out.write_text(json.dumps(data, indent=2))
     print(json.dumps(data, indent=2) if args.json else format_report(report))
     return 0 if report.go else 1
+
+
+def _fleet_fly(args: argparse.Namespace, fleet) -> int:
+    """Fly: refused (1) without a passed rehearsal of exactly this file, unless --no-rehearsal is confirmed."""
+    from .arguments import UsageError
+    from .ground.flight import FlyOptions, fly
+    from .ground.rehearsal import passed_rehearsal, record_path
+
+    record = passed_rehearsal(fleet)
+    if record is None and not args.no_rehearsal:
+        print(f"flightstack fleet fly: {args.file} (sha256 {fleet.sha256[:16]}) has no passed rehearsal in "
+              f"{record_path(fleet)}: run `flightstack fleet rehearse {args.file}` first, or fly unrehearsed with "
+              "--no-rehearsal", file=sys.stderr)  # fmt: skip
+        return 1
+    if record is None and not args.yes:
+        if not sys.stdin.isatty():
+            raise UsageError("--no-rehearsal", "flies an unrehearsed file: confirm with --yes when not at a terminal")
+        answer = input(
+            f"Fly {len(fleet.enabled)} vehicles on an unrehearsed file? Type the swarm's name ({fleet.swarm}): "
+        )
+        if answer.strip() != fleet.swarm:
+            print("not confirmed: nothing flies", file=sys.stderr)
+            return 1
+    if record is not None:
+        print(f"flightstack fleet fly: rehearsed and passed in {record['run']} ({record['duration_s']} s)")
+    options = FlyOptions(out=args.out, set_params=args.set_params, limit_s=args.limit_s,
+                         realtime_priority=None if args.normal_priority else 50)  # fmt: skip
+    return fly(fleet, options)
+
+
+def _fleet_configs(args: argparse.Namespace, fleet) -> int:
+    """Write every enabled vehicle's onboard config, for the companion computers of `remote` vehicles."""
+    from .arguments import UsageError
+    from .ground.flight import onboard_configs
+
+    if fleet.ground_station.address is None:
+        raise UsageError(args.file.name, "the fleet file gives no ground_station address for the drones to reach")
+    configs = onboard_configs(
+        fleet, control=fleet.ground_station.address, mesh=[(v.zenoh.listen, v.zenoh.connect) for v in fleet.enabled],
+        log_dir=args.log_dir,
+    )  # fmt: skip
+    args.out.mkdir(parents=True, exist_ok=True)
+    for k, (vehicle, config) in enumerate(zip(fleet.enabled, configs, strict=True)):
+        path = args.out / f"drone_{k}.json"
+        config.write(path)
+        print(f"vehicle {vehicle.id} ({vehicle.onboard}): drone {k}, {path}")
+    print(f"  on each companion computer: flightstack onboard --config drone_<k>.json (logs into {args.log_dir})")
+    return 0
 
 
 def _fleet_command(args: argparse.Namespace, fleet) -> int:
@@ -403,6 +455,26 @@ def build_parser() -> argparse.ArgumentParser:
     rehearse.add_argument("file", type=a.existing_file, help="the fleet file (YAML)")
     rehearse.add_argument("--out", type=Path, default=Path("runs/rehearsal"), help="run directory (replaced)")
     rehearse.add_argument("--limit-s", type=a.number(1.0), default=170.0, help="wall-clock limit of the rehearsal")
+    fly = fleet_actions.add_parser(
+        "fly", help="preflight, geofence upload, staged take-off, the mission, the landing (a passed rehearsal first)"
+    )
+    fly.add_argument("file", type=a.existing_file, help="the fleet file (YAML)")
+    fly.add_argument("--out", type=Path, default=Path("runs/fleet"), help="run directory (its earlier run replaced)")
+    fly.add_argument("--set-params", action="store_true", help="set the file's PX4 parameters in preflight")
+    fly.add_argument("--no-rehearsal", action="store_true", help="fly a file without a passed rehearsal (asks)")
+    fly.add_argument("--yes", action="store_true", help="with --no-rehearsal: confirmed, do not ask")
+    fly.add_argument("--limit-s", type=a.number(1.0), default=600.0, help="wall-clock limit of the whole flight")
+    fly.add_argument(
+        "--normal-priority", action="store_true", help="local onboard loops at normal priority (default: SCHED_FIFO 50)"
+    )
+    configs = fleet_actions.add_parser(
+        "configs", help="write every enabled vehicle's onboard config (for the companion computers of remote ones)"
+    )
+    configs.add_argument("file", type=a.existing_file, help="the fleet file (YAML)")
+    configs.add_argument("--out", type=a.output_dir, default=Path("fleet-configs"), help="where drone_<k>.json go")
+    configs.add_argument(
+        "--log-dir", type=Path, default=Path("/var/log/flightstack"), help="where the drones write their flight logs"
+    )
     status = fleet_actions.add_parser("status", help="every vehicle's mode, arming, landed state, battery, position")
     land = fleet_actions.add_parser("land", help="land every vehicle now (through PX4, not the onboard processes)")
     estop = fleet_actions.add_parser("estop", help="land-now to every vehicle, repeated until each confirms")

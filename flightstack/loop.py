@@ -73,7 +73,7 @@ from .peer import PeerLink, PeerMessageError, PeerState
 from .safety import Command, SafetyDecision, SafetyMonitor, SafetyState
 from .shield import shield_velocity
 from .timesync import SHARED, Timebase
-from .vehicle import HOVER, LAND, Clock, Setpoint, VehicleError, VehicleLink, WallClock
+from .vehicle import HOVER, LAND, Clock, Setpoint, VehicleError, VehicleLanding, VehicleLink, WallClock
 
 HEALTH_OF_STATE = {
     SafetyState.NOMINAL: "ok",
@@ -580,7 +580,9 @@ class DroneLoop:
             estimator_diverged=self.estimator.diverged(),
             pose_age_s=self.estimator.pose_age_s(now),
             peers_heard=int(present.sum()) - 1,
-            peers_expected=len(self.members) - 1,
+            # A leader flies its waypoints, not the policy: with nobody left to hear (a lone survivor), it
+            # finishes the mission rather than holding where the policy would have had no neighbours.
+            peers_expected=0 if self.is_leader else len(self.members) - 1,
             position=position,
             policy_ok=policy_ok,
             estop=self.peers.estop_requested,
@@ -595,6 +597,8 @@ class DroneLoop:
         setpoint = self._command(decision, candidate)
         try:
             await self.vehicle.send(setpoint)
+        except VehicleLanding as exc:
+            self.stop(f"vehicle landing: {exc}")
         except VehicleError as exc:
             self.stop(f"vehicle refused the setpoint: {exc}")
             return

@@ -22,8 +22,10 @@ Errors: a command the vehicle refuses raises `CommandDenied` (MAVSDK's result na
 reason when it sent one as STATUSTEXT), no answer or a condition not reached in time raises `VehicleTimeout`;
 every await is bounded, so a silent vehicle cannot hang the loop. Offboard: the first VELOCITY / POSITION /
 HOVER setpoint is set before `offboard.start()`, as PX4 requires; MAVSDK then repeats the newest one at
-20 Hz. When the vehicle leaves offboard on its own (a failsafe, an operator's mode switch), the next setpoint
-enters it again. LAND commands PX4's land mode once; after that only a new `takeoff()` accepts setpoints again.
+20 Hz. When the vehicle leaves offboard for Hold (PX4's offboard-loss failsafe, an operator's pause), the
+next setpoint enters it again; when it leaves for Land or Return (an operator's land or e-stop, a failsafe
+that lands), the next setpoint raises `VehicleLanding` instead: nobody's landing is taken back. LAND commands
+PX4's land mode once; after that only a new `takeoff()` accepts setpoints again.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ from .vehicle import (
     SetpointKind,
     Telemetry,
     VehicleError,
+    VehicleLanding,
     VehicleLinkLost,
     VehicleTimeout,
     WallClock,
@@ -81,6 +84,7 @@ BODY_FRD = 12  # MAV_FRAME_BODY_FRD: OBSTACLE_DISTANCE angles relative to the ve
 
 _NO_ANSWER_ACTION = (ActionResult.TIMEOUT, ActionResult.NO_SYSTEM, ActionResult.CONNECTION_ERROR)
 _NO_ANSWER_OFFBOARD = (OffboardResult.TIMEOUT, OffboardResult.NO_SYSTEM, OffboardResult.CONNECTION_ERROR)
+_LANDING_MODES = (FlightMode.LAND, FlightMode.RETURN_TO_LAUNCH)  # someone else lands it: not taken back
 _log = logging.getLogger(__name__)
 
 
@@ -437,6 +441,11 @@ class MavsdkLink:
             return
         if self._landing:
             raise CommandDenied(f"{self.name}: {setpoint.kind.value} setpoint refused, landing was commanded")
+        if self._offboard_started_s is not None and self._flight_mode in _LANDING_MODES:
+            self._landing = True  # PX4 lands it now: offboard is not taken back
+            self._offboard_started_s = None
+            raise VehicleLanding(f"{self.name}: PX4 switched to {self._flight_mode.name} (an operator's land or "
+                                 "e-stop, or a failsafe); offboard control not taken back")  # fmt: skip
         setpoints = self._offboard
         assert setpoints is not None
         now = self.clock.now()

@@ -103,6 +103,8 @@ TAKEOFF_TIMEOUT_S = 30.0
 MESH_TIMEOUT_S = 20.0
 GO_TIMEOUT_S = 60.0
 LAND_TIMEOUT_S = 20.0
+PX4_LANDING_TIMEOUT_S = 120.0
+"""A landing PX4 flies on someone else's word may be a return first: it is waited for this long."""
 SYNC_FAST_PERIOD_S = 0.05
 SYNC_PERIOD_S = 0.5
 SYNC_TIMEOUT_S = 10.0
@@ -466,6 +468,8 @@ class Onboard:
         self.killed_at_s: float | None = None
         self.airborne_at_s: float | None = None
         self.landed = False
+        self.landed_by = ""
+        """Set when PX4 landed the vehicle on someone else's word (the operator, a failsafe), not this drone."""
         self.scheduling = "not flown"
         """What the control loop's thread ran at (`flightstack.loop.realtime`)."""
         self.usage: dict[str, Any] = {}
@@ -581,6 +585,7 @@ class Onboard:
             "start_s": None if self.control is None or not self.control.go.is_set() else self.control.start_s,
             "timebase": self.timebase(),
             "landed": self.landed,
+            "landed_by": self.landed_by,
             "scheduling": self.scheduling,
             "process": self.usage,
             "stats": self.loop.stats.summary(),
@@ -613,8 +618,8 @@ class Onboard:
             if self.config.mavlink_key is not None:
                 await self._start_relay()
             await self.vehicle.connect(timeout_s=CONNECT_TIMEOUT_S)
-            if self.config.await_launch:
-                await self._wait_for_clock()
+            if self.config.await_launch:  # a fleet's drone may start long before its ground station
+                await self._wait_for_clock(self.config.launch_timeout_s)
                 self.phase = "standby"
                 launch = await self._wait_for_launch()
                 if launch is None or self.drone_id not in launch.members:
@@ -638,7 +643,7 @@ class Onboard:
                 self.phase = "failed"
                 return 0
             self.phase = "landing"
-            await self.vehicle.land(timeout_s=LAND_TIMEOUT_S)
+            await self.vehicle.land(timeout_s=PX4_LANDING_TIMEOUT_S if self.landed_by else LAND_TIMEOUT_S)
             self.landed = True
             self.phase = "landed"
             return 0
@@ -685,7 +690,9 @@ class Onboard:
                 helper.cancel()
             await asyncio.gather(*helpers, return_exceptions=True)
         reason = self.loop.stats.stop_reason
-        if reason.startswith("vehicle") and self.killed_at_s is None:
+        if reason.startswith("vehicle landing"):
+            self.landed_by = reason  # an operator's land or e-stop, or PX4's failsafe: seen to the ground below
+        elif reason.startswith("vehicle") and self.killed_at_s is None:
             raise VehicleError(f"the loop ended: {reason}")
 
     async def _fail_at(self, t_s: float) -> None:
@@ -763,13 +770,13 @@ class Onboard:
                 self.control.exchange()
             await asyncio.sleep(SYNC_PERIOD_S if self.sync.locked else SYNC_FAST_PERIOD_S)
 
-    async def _wait_for_clock(self) -> None:
+    async def _wait_for_clock(self, timeout_s: float = SYNC_TIMEOUT_S) -> None:
         """Until this drone's clock is measured against the timebase within SYNC_MAX_BOUND_S; then say so."""
-        deadline = self.clock.now() + SYNC_TIMEOUT_S
+        deadline = self.clock.now() + timeout_s
         while not (self.sync.locked and self.sync.bound_s(self.clock.now()) <= SYNC_MAX_BOUND_S):
             if self.clock.now() > deadline:
                 raise TimeoutError(f"clock not measured within {SYNC_MAX_BOUND_S * 1e3:g} ms in "
-                                   f"{SYNC_TIMEOUT_S:g} s ({self.timebase_line()})")  # fmt: skip
+                                   f"{timeout_s:g} s ({self.timebase_line()})")  # fmt: skip
             await asyncio.sleep(0.05)
         print(f"flightstack onboard: drone {self.drone_id}: {self.timebase_line()}", flush=True)
         self.log.write({"event": "timebase", "t_s": self.clock.now(), **self.timebase()})

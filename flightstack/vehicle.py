@@ -37,6 +37,12 @@ class CommandDenied(VehicleError):
     """The vehicle answered and refused (pre-arm checks failed, mode change rejected, ...)."""
 
 
+class VehicleLanding(VehicleError):
+    """The vehicle is landing (or returning) on someone else's word: an operator's land or e-stop through the
+    ground station's link, or a failsafe of the autopilot. The drone side does not take it back into offboard
+    control; its flight ends with the vehicle's landing."""
+
+
 class SetpointKind(Enum):
     VELOCITY = "velocity"  # track velocity_m_s (+ yaw rate); hold altitude_m when given
     POSITION = "position"  # go to and hold position_m

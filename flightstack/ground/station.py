@@ -60,6 +60,7 @@ class GroundStation:
         self._lock = threading.Lock()
         self._ready: set[int] = set()
         self._progress: dict[int, Progress] = {}
+        self._heard_s: dict[int, float] = {}
         self._session = zenoh.open(zenoh_config((endpoint,), (), lease_ms=lease_ms, credentials=credentials))
         self._declared: list = []
         try:
@@ -91,6 +92,7 @@ class GroundStation:
             return
         with self._lock:
             self._progress[progress.drone_id] = progress
+            self._heard_s[progress.drone_id] = self._clock()
 
     def _on_time(self, query: zenoh.Query) -> None:
         received_s = self._clock()
@@ -107,6 +109,16 @@ class GroundStation:
         """The drones that announced readiness, and every drone's latest progress."""
         with self._lock:
             return set(self._ready), dict(self._progress)
+
+    def now(self) -> float:
+        """This station's clock: the swarm's timebase."""
+        return self._clock()
+
+    def silent_s(self, drone_id: int) -> float:
+        """Seconds since drone_id's last progress (inf: never heard)."""
+        with self._lock:
+            heard = self._heard_s.get(drone_id)
+        return float("inf") if heard is None else self._clock() - heard
 
     def launch(self, launch: Launch) -> None:
         """A fleet's take-off order (`flightstack.control.Launch`), its times on this station's clock."""

@@ -309,6 +309,27 @@ def test_silent_peers_hold_position_after_the_timeout():
     assert vehicle.sent[-1].kind is SetpointKind.POSITION
 
 
+def test_a_follower_left_alone_takes_the_lead_and_finishes_the_mission_instead_of_holding():
+    loop, clock, vehicle, _ = make_loop(make_config(drone_id=1, mission=MISSION))
+    asyncio.run(fly_ticks(loop, clock, 3, NEIGHBOURS))
+    assert not loop.is_leader
+    timeout = max(loop.safety.config.peers_lost_timeout_s, MISSION.leader_timeout_s)
+    asyncio.run(fly_ticks(loop, clock, round(3 * timeout / PERIOD_S)))  # everyone else gone for good
+    assert loop.is_leader and loop.safety.state.value == "nominal"
+    setpoint = vehicle.sent[-1]
+    assert setpoint.kind is SetpointKind.VELOCITY and setpoint.velocity_m_s[0] > 0.2  # on towards (2, 0)
+
+
+def test_a_roster_leaves_out_the_drones_that_never_fly():
+    loop, clock, _, _ = make_loop(make_config(drone_id=1, swarm_size=4, mission=MISSION))
+    loop.set_roster([1, 3], leader=3)
+    assert loop.leader_id == 3 and loop.members == {1, 3}
+    asyncio.run(fly_ticks(loop, clock, 3, {0: (0.5, 0.0, ALTITUDE_M), 3: (0.0, 0.5, ALTITUDE_M)}))
+    assert loop.sensed_neighbours == 1  # drone 3; drone 0, outside the roster, is not taken as a neighbour
+    with pytest.raises(ValueError, match="roster"):
+        loop.set_roster([0, 2], leader=0)  # without this drone
+
+
 MISSION = MissionConfig(
     waypoints_m=((2.0, 0.0, ALTITUDE_M), (2.0, 2.0, ALTITUDE_M)),
     guidance=GuidanceConfig(speed_m_s=0.3, accept_radius_m=0.3),

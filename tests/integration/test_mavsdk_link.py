@@ -1,8 +1,9 @@
 """`flightstack.mavsdk_link.MavsdkLink` (real MAVSDK 4.x) flying a SITL vehicle on free UDP ports: connect and
 health, typed refusals (takeoff while disarmed, arming with a failing pre-arm check), arm, take off, offboard
-velocity moving the vehicle the commanded ENU way, yaw rate sign, offboard re-entry after an operator's mode
-switch, position hold, land and disarm, telemetry in ENU against the simulator's own state, timeouts, and a
-clean, idempotent close. The operator's ground station is a raw pymavlink socket on the SITL's GCS link."""
+velocity moving the vehicle the commanded ENU way, yaw rate sign, offboard re-entry after an operator's Hold,
+position hold, an operator's land never taken back, land and disarm, telemetry in ENU against the simulator's
+own state, timeouts, and a clean, idempotent close. The operator's ground station is a raw pymavlink socket on
+the SITL's GCS link."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from flightstack.frames import wrap_pi
 from flightstack.mavsdk_link import MavsdkLink, missing_health, rays_from_obstacle_distance
-from flightstack.vehicle import HOVER, LAND, CommandDenied, Setpoint, VehicleError, VehicleTimeout
+from flightstack.vehicle import HOVER, LAND, CommandDenied, Setpoint, VehicleError, VehicleLanding, VehicleTimeout
 from sim_bullet.sitl import SitlConfig, SitlServer
 from tests.support import free_udp_ports
 
@@ -137,8 +138,17 @@ async def _flight(server: SitlServer, link: MavsdkLink, operator: Operator, out:
     out["hold"] = (np.array(target), link.telemetry().position_m, server.vehicles[0].view.position_m.copy())
     out["yaw_vs_truth"] = wrap_pi(link.telemetry().yaw_rad - sim_yaw(server))  # steady now
 
+    # the operator lands it (an e-stop through the ground station's link): the link does not take it back
+    operator.set_mode(AUTO, LAND_SUB)
+    await until(lambda: link.telemetry().extra["flight_mode"] == 6.0, 3.0, "operator's LAND in offboard")
+    with pytest.raises(VehicleLanding, match="LAND"):
+        await link.send(HOVER)
+    with pytest.raises(CommandDenied):
+        await link.send(HOVER)  # and the ticks after it are refused, never a re-entry
+    await asyncio.sleep(0.5)
+    out["mode_after_operators_land"] = link.telemetry().extra["flight_mode"]
     t0 = time.monotonic()
-    await link.land(timeout_s=15.0)
+    await link.land(timeout_s=15.0)  # PX4's landing, seen to the ground
     out["land_s"] = time.monotonic() - t0
     out["landed"] = link.telemetry()
     with pytest.raises(CommandDenied):
@@ -203,6 +213,7 @@ def test_a_flight_through_the_link():
     assert np.linalg.norm(held - target) < 0.05, held - target
     assert held == pytest.approx(truth, abs=0.02)
 
+    assert out["mode_after_operators_land"] == 6.0  # still PX4's LAND: offboard was not entered again
     landed = out["landed"]
     assert not landed.armed and not landed.in_air and landed.position_m[2] < 0.1
     print(
