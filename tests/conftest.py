@@ -74,6 +74,7 @@ WALL_CLOCK_MODULES = {
     "integration/test_closed_loop.py",
     "integration/test_demo.py",
     "integration/test_drone_side_install.py",
+    "integration/test_fleet_failsafes.py",
     "integration/test_fleet_fly.py",
     "integration/test_fleet_rehearsal.py",
     "integration/test_mavproxy.py",
