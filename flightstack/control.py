@@ -66,6 +66,8 @@ its vehicle, its clock measured, waiting for the ground station's launch (a flee
 `stood_down`: the launch left it out, and it never armed."""
 MAX_MEMBERS = 64
 """The most drones a launch names (64 ids of ten digits still fit MAX_MESSAGE_BYTES)."""
+PROGRESS_PEERS_MAX = 48
+"""The most peers a progress message lists (48 ids of ten digits beside its other fields still fit)."""
 SAFETY_STATES = tuple(state.value for state in SafetyState)
 
 
@@ -175,10 +177,10 @@ class Go:
         _check_float(self, "duration_s", 0.0, low_open=True)
 
 
-def _check_members(message: object, name: str) -> None:
+def _check_members(message: object, name: str, most: int = MAX_MEMBERS) -> None:
     value = getattr(message, name)
-    if not isinstance(value, list | tuple) or not 1 <= len(value) <= MAX_MEMBERS:
-        raise _bad(message, name, f"a list of 1..{MAX_MEMBERS} drone ids", value)
+    if not isinstance(value, list | tuple) or not 1 <= len(value) <= most:
+        raise _bad(message, name, f"a list of 1..{most} drone ids", value)
     ids = []
     for item in value:
         try:
@@ -285,10 +287,22 @@ class Progress:
     """The safety monitor's state (SAFETY_STATES)."""
     refused: int = 0
     """Messages this drone has refused so far (peer states and control messages, every reason together)."""
+    clock_bound_ms: float = -1.0
+    """How well this drone's clock is known against the timebase now (ms); -1 before it is measured."""
+    peers: tuple[int, ...] = ()
+    """The drones whose liveliness this drone sees on the mesh, ascending (at most PROGRESS_PEERS_MAX)."""
 
     def __post_init__(self) -> None:
         _check_int(self, "drone_id", 0, MAX_DRONE_ID)
         _check_int(self, "refused", 0, 2**63 - 1)
+        if self.clock_bound_ms != -1.0:
+            _check_float(self, "clock_bound_ms", 0.0)
+        else:
+            object.__setattr__(self, "clock_bound_ms", -1.0)
+        if self.peers or not isinstance(self.peers, list | tuple):
+            _check_members(self, "peers", PROGRESS_PEERS_MAX)
+        else:
+            object.__setattr__(self, "peers", ())
         _check_text(self, "phase", PHASES)
         _check_float(self, "t_s")
         _check_bool(self, "airborne")
@@ -435,6 +449,7 @@ __all__ = [
     "MAX_TEXT_CHARS",
     "NO_LEADER",
     "PHASES",
+    "PROGRESS_PEERS_MAX",
     "SAFETY_STATES",
     "ControlDropReason",
     "ControlMessage",

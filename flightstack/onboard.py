@@ -58,6 +58,7 @@ from .action import ActionSpec
 from .control import (
     MAX_START_IN_S,
     PHASES,
+    PROGRESS_PEERS_MAX,
     ControlDropReason,
     ControlMessageError,
     DropCounts,
@@ -539,7 +540,13 @@ class Onboard:
             mission_finished=loop.mission_finished,
             safety=loop.safety.state.value,
             refused=sum(self.refused().values()),
+            clock_bound_ms=self._clock_bound_ms(),
+            peers=tuple(sorted(self.peers.alive_peers() - {self.drone_id}))[:PROGRESS_PEERS_MAX],
         )
+
+    def _clock_bound_ms(self) -> float:
+        bound_ms = self.sync.bound_s(self.clock.now()) * 1e3 if self.sync.locked else -1.0
+        return bound_ms if math.isfinite(bound_ms) else -1.0
 
     def refused(self) -> dict[str, int]:
         """Messages refused so far by reason: the peer link's ("peer.<reason>") and the control link's

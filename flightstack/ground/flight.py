@@ -198,6 +198,7 @@ class FleetFlight:
         self.events: dict[str, float] = {}
         self.launched = False
         self.outcome = ""
+        self.standby: dict[str, Any] = {}  # each member's clock bound and mesh view when it was launched
 
     def elapsed(self) -> float:
         return time.monotonic() - self.started
@@ -317,24 +318,59 @@ class FleetFlight:
         if time.monotonic() > self.deadline:
             raise FlightAborted(f"wall-clock limit of {self.options.limit_s:g} s reached")
 
+    def _standby_checks(self, progress: dict[int, Progress]) -> dict[int, str]:
+        """What keeps each member from the launch ("" when nothing does): standby itself, its clock against
+        the ground station within `preflight.clock_offset_max_ms`, and the mesh (it sees every other member)."""
+        limit_ms = self.fleet.preflight.clock_offset_max_ms
+        out = {}
+        for k in self.members:
+            p = progress.get(k)
+            if p is None or p.phase != "standby":
+                out[k] = f"not in standby ({p.phase if p else 'no word'})"
+            elif not 0.0 <= p.clock_bound_ms <= limit_ms:
+                out[k] = f"clock offset known within {p.clock_bound_ms:.2f} ms (needs <= {limit_ms:g} ms)"
+            elif missing := sorted(set(self.members) - {k} - set(p.peers)):
+                out[k] = f"does not hear drones {missing} on the mesh"
+            else:
+                out[k] = ""
+        return out
+
+    def _mesh_culprits(self, progress: dict[int, Progress]) -> dict[int, str]:
+        """Who to exclude for an incomplete mesh: the member the fewest others hear, until every remaining
+        member hears every other (a drone nobody hears is the fault, not everyone who misses it)."""
+        members = set(self.members)
+        out: dict[int, str] = {}
+        while len(members) > 1:
+            heard_by = {k: sum(1 for j in members - {k} if j in progress and k in progress[j].peers) for k in members}
+            if all(n == len(members) - 1 for n in heard_by.values()):
+                break
+            worst = min(sorted(members), key=lambda k: heard_by[k])
+            out[worst] = f"heard by {heard_by[worst]} of the {len(members) - 1} other drones on the mesh"
+            members.discard(worst)
+        return out
+
     def _wait_standby(self) -> None:
-        """Every member in standby, or excluded (or all aborted) by the file's failure policy."""
+        """Every member in standby with its clock and mesh checked, or excluded (or all aborted) by the file's
+        failure policy; the checks go to standby.json."""
         deadline = time.monotonic() + STANDBY_TIMEOUT_S
         next_line = time.monotonic()
         while True:
             progress = self._phases()
-            waiting = [k for k in self.members if k not in progress or progress[k].phase != "standby"]
+            checks = self._standby_checks(progress)
+            waiting = [k for k, why in checks.items() if why]
             failed = {m.drone: m.lost for m in self._check_processes()}
             for k in waiting:
                 if k in progress and progress[k].phase in ENDED:
                     failed.setdefault(k, f"its onboard process ended in {progress[k].phase}")
-            if time.monotonic() > deadline:
-                failed.update({k: f"not in standby within {STANDBY_TIMEOUT_S:g} s" for k in waiting if k not in failed})
+            if time.monotonic() > deadline and not failed:
+                failed = {k: why for k, why in checks.items() if why and "mesh" not in why}
+                failed = failed or self._mesh_culprits(progress)
+                failed = {k: f"{why}, {STANDBY_TIMEOUT_S:g} s after the start" for k, why in failed.items()}
             if failed:
                 self._exclude_before_launch(failed)
                 continue
             if not waiting:
-                self.line("standby", f"{len(self.members)} drones connected, clocks measured")
+                self._record_standby(progress)
                 return
             if time.monotonic() >= next_line:
                 phases = Counter(progress[k].phase if k in progress else "no word" for k in self.members)
@@ -343,6 +379,19 @@ class FleetFlight:
                 next_line += PROGRESS_EVERY_S
             self._check_deadline()
             time.sleep(0.05)
+
+    def _record_standby(self, progress: dict[int, Progress]) -> None:
+        limit_ms = self.fleet.preflight.clock_offset_max_ms
+        rows = {
+            str(k): {"vehicle_id": self.members[k].vehicle.id, "clock_bound_ms": round(progress[k].clock_bound_ms, 3),
+                     "clock_limit_ms": limit_ms, "hears": list(progress[k].peers)}
+            for k in sorted(self.members)
+        }  # fmt: skip
+        self.standby = rows
+        (self.options.out / "standby.json").write_text(json.dumps(rows, indent=2))
+        worst = max(progress[k].clock_bound_ms for k in self.members)
+        self.line("standby", f"{len(rows)} drones connected; clocks within {worst:.2f} ms of the ground station's "
+                             f"(needs <= {limit_ms:g} ms); mesh complete, every drone hears every other")  # fmt: skip
 
     def _exclude_before_launch(self, failed: dict[int, str]) -> None:
         for k, why in sorted(failed.items()):
@@ -562,6 +611,7 @@ class FleetFlight:
                 "stage_size": self.launch.stage_size,
                 "stage_interval_s": self.launch.stage_interval_s,
             },
+            "standby": self.standby,
             "preflight_s": None if self.preflight is None else round(self.preflight.elapsed_s, 2),
             "wall_s": round(self.elapsed(), 1),
         }

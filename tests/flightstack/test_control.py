@@ -18,15 +18,18 @@ import zenoh
 
 from flightstack.control import (
     CONTROL_VERSION,
+    MAX_MEMBERS,
     MAX_MESSAGE_BYTES,
     MAX_START_IN_S,
     MAX_TEXT_CHARS,
     PHASES,
+    PROGRESS_PEERS_MAX,
     SAFETY_STATES,
     ControlDropReason,
     ControlMessageError,
     DropCounts,
     Go,
+    Launch,
     Progress,
     Ready,
     Stop,
@@ -100,6 +103,15 @@ def wire(kind: str = "go", **fields: Any) -> bytes:
         progress(),
         progress(leader=-1, waypoints_reached=0, waypoints_total=0, airborne=False, phase="starting"),
         progress(drone_id=MAX_DRONE_ID, leader=MAX_DRONE_ID, t_s=1.0 / 3.0, mission_finished=True),
+        progress(phase="standby", clock_bound_ms=0.42, peers=tuple(range(PROGRESS_PEERS_MAX))),
+        Launch(members=(0, 2, 5), leader=2, takeoff_at_s=812.5, stage_size=2, stage_interval_s=2.0),
+        Launch(
+            members=tuple(MAX_DRONE_ID - k for k in range(MAX_MEMBERS))[::-1],
+            leader=MAX_DRONE_ID,
+            takeoff_at_s=0.0,
+            stage_size=MAX_MEMBERS,
+            stage_interval_s=0.0,
+        ),
     ],
 )
 def test_every_message_round_trips_exactly(message):
@@ -147,6 +159,28 @@ def test_numbers_are_stored_as_python_types():
         (lambda: progress(leader=-2), "leader"),
         (lambda: progress(waypoints_reached=4), "waypoints_reached"),
         (lambda: progress(airborne="yes"), "airborne"),
+        (lambda: progress(clock_bound_ms=math.inf), "clock_bound_ms"),
+        (lambda: progress(clock_bound_ms=-0.5), "clock_bound_ms"),
+        (lambda: progress(peers=[2, 1]), "peers"),
+        (lambda: progress(peers=[1, 1]), "peers"),
+        (lambda: progress(peers="123"), "peers"),
+        (lambda: progress(peers=[True]), "peers"),
+        (lambda: Launch(members=(), leader=0, takeoff_at_s=1.0, stage_size=1, stage_interval_s=1.0), "members"),
+        (lambda: Launch(members=(0, 1), leader=3, takeoff_at_s=1.0, stage_size=1, stage_interval_s=1.0), "leader"),
+        (
+            lambda: Launch(members=(0, 1), leader=0, takeoff_at_s=1.0, stage_size=0, stage_interval_s=1.0),
+            "stage_size",
+        ),
+        (
+            lambda: Launch(members=(0, 1), leader=0, takeoff_at_s=1.0, stage_size=1, stage_interval_s=-1.0),
+            "stage_interval_s",
+        ),
+        (
+            lambda: Launch(
+                members=tuple(range(MAX_MEMBERS + 1)), leader=0, takeoff_at_s=1.0, stage_size=1, stage_interval_s=1.0
+            ),
+            "members",
+        ),
     ],
 )
 def test_building_an_invalid_message_names_the_field(build, field):

@@ -131,6 +131,12 @@ def test_four_vehicles_fly_the_mission_with_a_staged_takeoff_and_land(fleet, cap
     assert report["launch"] == {"members": [0, 1, 2, 4], "leader": 0, "stage_size": 2, "stage_interval_s": 2.0}
     assert all(d["phase"] == "landed" for d in report["drones"].values())
     assert report["drones"]["4"]["onboard"] == "remote"
+    # at the launch every drone's clock was known within the file's bound and each heard the three others
+    standby = report["standby"]
+    assert set(standby) == {"0", "1", "2", "4"}
+    for k, row in standby.items():
+        assert 0.0 <= row["clock_bound_ms"] <= 20.0
+        assert {0, 1, 2, 4} - {int(k)} <= set(row["hears"])
     # the staged take-off: drones 2 and 4 left the ground the interval after 0 and 1 (the SITL's own record)
     journal = read_journal(folder / "sitl" / "flight.jsonl")
     up = journal["pos_m"][:, :, 2] > 0.2
