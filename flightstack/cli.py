@@ -205,7 +205,7 @@ def _cmd_fleet(args: argparse.Namespace) -> int:
     if args.action == "rehearse":
         from .ground.rehearsal import rehearse
 
-        return rehearse(fleet, args.out, limit_s=args.limit_s)
+        return rehearse(fleet, args.out, limit_s=args.limit_s, realtime_priority=None if args.normal_priority else 50)
     if args.action == "fly":
         return _fleet_fly(args, fleet)
     if args.action == "configs":
@@ -455,6 +455,9 @@ def build_parser() -> argparse.ArgumentParser:
     rehearse.add_argument("file", type=a.existing_file, help="the fleet file (YAML)")
     rehearse.add_argument("--out", type=Path, default=Path("runs/rehearsal"), help="run directory (replaced)")
     rehearse.add_argument("--limit-s", type=a.number(1.0), default=170.0, help="wall-clock limit of the rehearsal")
+    rehearse.add_argument(
+        "--normal-priority", action="store_true", help="the onboard loops at normal priority (default: SCHED_FIFO 50)"
+    )
     fly = fleet_actions.add_parser(
         "fly", help="preflight, geofence upload, staged take-off, the mission, the landing (a passed rehearsal first)"
     )

@@ -222,9 +222,14 @@ class OnboardConfig:
     it is until the episode ends, then land) or `finish` (fly the mission to its end, then land)."""
     ground_lost_timeout_s: float = 5.0
     """How long without any answer from the ground station before it counts as gone."""
+    zenoh_mode: str = "peer"
+    """"peer": the mesh is peer to peer (`listen`, `connect`); "client": both sessions are Zenoh clients of
+    the router in `connect` (the ground station's, for a fleet beyond a peer mesh); `listen` is then empty."""
 
     def __post_init__(self) -> None:
         check_realtime_priority(self.realtime_priority)
+        if self.zenoh_mode not in ("peer", "client"):
+            raise ValueError(f"zenoh_mode: must be 'peer' or 'client', got {self.zenoh_mode!r}")
         if self.ground_lost_action not in GROUND_LOST_ACTIONS:
             raise ValueError(
                 f"ground_lost_action: must be one of {GROUND_LOST_ACTIONS}, got {self.ground_lost_action!r}"
@@ -312,6 +317,7 @@ class ControlLink:
         clock: Callable[[], float] = time.monotonic,
         credentials: str | None = None,
         sync: ClockSync | None = None,
+        mode: str = "peer",
     ) -> None:
         """endpoint: the ground station's control endpoint (`OnboardConfig.control`); clock: the drone's own
         clock, which the clock exchange measures into `sync` (a new ClockSync by default); credentials: as
@@ -338,7 +344,7 @@ class ControlLink:
         self._rounds: dict[int, tuple[float, list[tuple[float, TimeReply]]]] = {}
         self._rounds_lock = threading.Lock()
         self._nonces = itertools.count(secrets.randbits(62))
-        self._session = zenoh.open(zenoh_config((), (endpoint,), lease_ms=lease_ms, credentials=credentials))
+        self._session = zenoh.open(zenoh_config((), (endpoint,), mode=mode, lease_ms=lease_ms, credentials=credentials))
         self._declared = [
             self._session.declare_subscriber(launch_key(self.swarm), self._on_launch),
             self._session.declare_subscriber(go_key(self.swarm), self._on_go),
@@ -480,7 +486,13 @@ class Onboard:
         self.peers = PeerLink(
             config.swarm,
             self.drone_id,
-            zenoh_config(config.listen, config.connect, lease_ms=config.lease_ms, credentials=config.credentials),
+            zenoh_config(
+                config.listen,
+                config.connect,
+                mode=config.zenoh_mode,
+                lease_ms=config.lease_ms,
+                credentials=config.credentials,
+            ),
             clock=self.clock.now,
         )
         self.control: ControlLink | None = None
@@ -617,6 +629,7 @@ class Onboard:
                 clock=self.clock.now,
                 credentials=self.config.credentials,
                 sync=self.sync,
+                mode=self.config.zenoh_mode,
             )
             reporter = asyncio.create_task(self._report_progress())
             syncing = asyncio.create_task(self._synchronise())

@@ -260,6 +260,8 @@ def zenoh_config(
 
     mode "peer": listen on `listen` and connect to `connect` (e.g. "tcp/127.0.0.1:7447"), peer to peer.
     mode "client": connect to the router(s) in `connect`; a client does not listen.
+    mode "router": listen on `listen` and route between the clients (and peers) that connect to it: a fleet
+    beyond a peer mesh, whose drones each keep one link, to the ground station's router.
     lease_ms: how long a silent link (a crashed peer) lives on, and with it its liveliness token; Zenoh's
     default is 10 s, too long to notice a lost neighbour. Keep-alives go out four times per lease.
     Opening does not wait for scouted peers: with multicast off there are none to wait for.
@@ -269,20 +271,23 @@ def zenoh_config(
     TCP that anyone who reaches the endpoints may join: for loopback and tests. ValueError names a missing
     file, a private key that others can read, or access rules that are not JSON.
     """
-    if mode not in ("peer", "client"):
-        raise ValueError(f"mode must be 'peer' or 'client', got {mode!r}")
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"mode must be 'peer', 'client' or 'router', got {mode!r}")
     endpoints = [*listen, *connect]
     if not all(isinstance(e, str) and re.fullmatch(r"[a-z]+/\S+", e) for e in endpoints):
         raise ValueError(f"endpoints must look like 'tcp/127.0.0.1:7447', got {endpoints!r}")
     if mode == "client" and (listen or not connect):
         raise ValueError("a client listens on nothing and connects to at least one router")
+    if mode == "router" and not listen:
+        raise ValueError("a router listens on at least one endpoint")
     if isinstance(lease_ms, bool) or not isinstance(lease_ms, int) or lease_ms < 100:
         raise ValueError(f"lease_ms must be an integer >= 100, got {lease_ms!r}")
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if mode == "peer":
+    if mode in ("peer", "router"):
         config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if mode == "peer":
         config.insert_json5("open/return_conditions/connect_scouted", "false")
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("transport/link/tx/lease", str(lease_ms))

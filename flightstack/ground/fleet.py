@@ -120,10 +120,13 @@ class FleetVehicle:
 @dataclass(frozen=True)
 class GroundStationEndpoints:
     """Where the ground station's control session listens, and how the drones reach it; both empty: on
-    loopback, at a port chosen when the fleet flies (every onboard process then runs on this computer)."""
+    loopback, at a port chosen when the fleet flies (every onboard process then runs on this computer).
+    router: the session is a Zenoh router and every drone joins it as a client, for its mesh too (a fleet
+    beyond a peer mesh: one link per drone instead of one per pair; the ground station is then the mesh)."""
 
     listen: tuple[str, ...]
     address: str | None
+    router: bool = False
 
 
 @dataclass(frozen=True)
@@ -246,7 +249,9 @@ def parse_fleet(data: dict[str, Any], source: str | Path, sha256: str = "") -> F
     )
     lost.finish()
     station = top.section("ground_station", {})
-    ground_station = GroundStationEndpoints(_endpoints(station, "listen"), station.raw("address", None))
+    ground_station = GroundStationEndpoints(
+        _endpoints(station, "listen"), station.raw("address", None), station.boolean("router", False)
+    )
     if ground_station.address is not None:
         _endpoint(station, "address", ground_station.address)
     if bool(ground_station.listen) != (ground_station.address is not None):
@@ -308,7 +313,11 @@ def fleet_summary(fleet: Fleet) -> dict[str, Any]:
             "action": fleet.ground_station_lost.action,
             "timeout_s": fleet.ground_station_lost.timeout_s,
         },
-        "ground_station": {"listen": list(fleet.ground_station.listen), "address": fleet.ground_station.address},
+        "ground_station": {
+            "listen": list(fleet.ground_station.listen),
+            "address": fleet.ground_station.address,
+            "router": fleet.ground_station.router,
+        },
         "takeoff": {"stage_size": fleet.takeoff.stage_size, "stage_interval_s": fleet.takeoff.stage_interval_s},
     }
 
@@ -472,8 +481,14 @@ def _check_fleet(fleet: Fleet, top: Section) -> None:
             "ground_station", f"vehicles[{remote[0]}] runs its onboard process remotely: give the ground station's "
             "listen endpoints and the address the drones reach it at"
         )  # fmt: skip
+    if fleet.ground_station.router and fleet.ground_station_lost.action == "finish":
+        raise top.error("ground_station_lost.action", "with ground_station.router, losing the ground station loses "
+                        "the mesh: `finish` would fly every drone the route alone; land or hold")  # fmt: skip
     for k, v in enumerate(fleet.vehicles):
-        if v.enabled and remote and not (v.zenoh.listen or v.zenoh.connect):
+        if fleet.ground_station.router and (v.zenoh.listen or v.zenoh.connect):
+            raise top.error(f"vehicles[{k}].zenoh", "with ground_station.router the mesh goes through the router: "
+                            "leave the vehicles' endpoints out")  # fmt: skip
+        if v.enabled and remote and not fleet.ground_station.router and not (v.zenoh.listen or v.zenoh.connect):
             raise top.error(
                 f"vehicles[{k}].zenoh", "with remote onboard processes every vehicle names its mesh endpoints"
             )

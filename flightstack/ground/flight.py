@@ -96,8 +96,11 @@ def require_onboard_links(fleet: Fleet) -> None:
 
 def mesh_endpoints(fleet: Fleet) -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
     """Every enabled vehicle's mesh (listen, connect): the file's endpoints, or for a vehicle that names none
-    a loopback port chosen now, connecting to the loopback ports chosen before it (all on this computer)."""
+    a loopback port chosen now, connecting to the loopback ports chosen before it (all on this computer).
+    With a router, every drone connects to the ground station's address alone (`control` is that address)."""
     vehicles = fleet.enabled
+    if fleet.ground_station.router:
+        return [((), ()) for _ in vehicles]  # onboard_configs connects every drone to the router
     spare = iter(free_ports(sum(1 for v in vehicles if not (v.zenoh.listen or v.zenoh.connect)) or 1))
     protocol = "tls" if fleet.credentials else "tcp"
     chosen: list[str] = []
@@ -134,7 +137,7 @@ def onboard_configs(
         loop = replace(
             brief.loop_config(k), tick_phase_s=k * period_s / n, obs_spec=observation_spec(scenario, profile)
         )
-        listen, connect = mesh[k]
+        listen, connect = ((), (control,)) if fleet.ground_station.router else mesh[k]
         credentials = None if fleet.credentials is None else str(Path(fleet.credentials) / f"drone_{k}")
         configs.append(
             OnboardConfig(
@@ -158,6 +161,7 @@ def onboard_configs(
                 await_launch=True,
                 ground_lost_action=fleet.ground_station_lost.action,
                 ground_lost_timeout_s=fleet.ground_station_lost.timeout_s,
+                zenoh_mode="client" if fleet.ground_station.router else "peer",
             )
         )
     return configs
@@ -251,7 +255,9 @@ class FleetFlight:
             realtime_priority=self.options.realtime_priority,
         )  # fmt: skip
         try:
-            self.station = GroundStation(listen, fleet.swarm, credentials=self._ground_credentials())
+            self.station = GroundStation(
+                listen, fleet.swarm, credentials=self._ground_credentials(), router=fleet.ground_station.router
+            )
         except Exception as exc:
             raise FlightAborted(f"cannot open the ground station's Zenoh session on {listen}: {exc}") from exc
         self.line("setup", f"control on {listen}; {security_line(self._ground_credentials())}")

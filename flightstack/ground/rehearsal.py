@@ -22,7 +22,7 @@ from .fleet import Fleet
 RECORD_NAME = "rehearsals.json"
 
 
-def rehearsal_options(fleet: Fleet, out: Path, limit_s: float) -> DemoOptions:
+def rehearsal_options(fleet: Fleet, out: Path, limit_s: float, realtime_priority: int | None = None) -> DemoOptions:
     vehicles = fleet.enabled
     policies = {v.type.policy for v in vehicles}
     if len(policies) != 1:
@@ -42,6 +42,7 @@ def rehearsal_options(fleet: Fleet, out: Path, limit_s: float) -> DemoOptions:
         policy=policies.pop(),
         overrides=overrides,
         limit_s=limit_s,
+        realtime_priority=realtime_priority,
         spawn_m=tuple((v.start_m[0], v.start_m[1]) for v in vehicles),
         sitl_params=params,
     )
@@ -70,9 +71,11 @@ def passed_rehearsal(fleet: Fleet) -> dict[str, Any] | None:
     return record if isinstance(record, dict) and record.get("passed") is True else None
 
 
-def rehearse(fleet: Fleet, out: Path, *, limit_s: float = 170.0, say=print) -> int:
+def rehearse(
+    fleet: Fleet, out: Path, *, limit_s: float = 170.0, realtime_priority: int | None = None, say=print
+) -> int:
     """Fly the rehearsal; record it; the demo's exit code (0: the mission was flown)."""
-    options = rehearsal_options(fleet, out, limit_s)
+    options = rehearsal_options(fleet, out, limit_s, realtime_priority)
     started = time.time()
     code = run_demo(options, say=say)
     records = read_records(fleet)

@@ -49,10 +49,12 @@ class GroundStation:
         lease_ms: int = 500,
         credentials: str | None = None,
         clock: Callable[[], float] = time.monotonic,
+        router: bool = False,
     ) -> None:
         """credentials: the ground station's credentials folder (`flightstack keys init` makes ground/), for
         mutual TLS and access control (`flightstack.peer.zenoh_config`); None: plain TCP. clock: the swarm's
-        timebase, which the go's start is on and the time queryable answers with."""
+        timebase, which the go's start is on and the time queryable answers with. router: the session is a
+        Zenoh router, through which drones joined as clients reach each other (a fleet beyond a peer mesh)."""
         self.swarm = swarm
         self._clock = clock
         self.drops = DropCounts()
@@ -61,7 +63,8 @@ class GroundStation:
         self._ready: set[int] = set()
         self._progress: dict[int, Progress] = {}
         self._heard_s: dict[int, float] = {}
-        self._session = zenoh.open(zenoh_config((endpoint,), (), lease_ms=lease_ms, credentials=credentials))
+        mode = "router" if router else "peer"
+        self._session = zenoh.open(zenoh_config((endpoint,), (), mode=mode, lease_ms=lease_ms, credentials=credentials))
         self._declared: list = []
         try:
             self._declared.append(self._session.declare_subscriber(ready_selector(swarm), self._on_ready))

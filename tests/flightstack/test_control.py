@@ -417,3 +417,35 @@ def test_a_go_whose_start_has_passed_starts_now_and_one_too_far_ahead_is_refused
     assert link.start_s == passed_s  # already due: the loop starts at once, on the grid of the same timebase
     with pytest.raises(ValueError, match="ahead"):
         station.go(time.monotonic() + MAX_START_IN_S + 10.0, 34.0)
+
+
+def test_drones_joined_as_clients_of_the_ground_stations_router_mesh_through_it(endpoint):
+    """A fleet beyond a peer mesh: every drone keeps one link, to the ground station's router, and still hears
+    every other drone, its liveliness included, and measures its clock and hears the launch through it."""
+    from flightstack.peer import PeerLink, PeerState
+
+    ground = GroundStation(endpoint, SWARM, router=True)
+    links = [PeerLink(SWARM, k, zenoh_config((), (endpoint,), mode="client", lease_ms=500)) for k in range(3)]
+    control = ControlLink(SWARM, 2, endpoint, clock=drone_clock().now, mode="client")
+    try:
+        for link in links:
+            link.start()
+        wait_for(lambda: all(link.alive_peers() >= {0, 1, 2} - {k} for k, link in enumerate(links)))
+
+        def publish_all() -> None:
+            for k, link in enumerate(links):
+                link.publish(PeerState(k, 1.0 + k, 7, (float(k), 0.0, 1.0), (0.0, 0.0, 0.0)))
+
+        repeat_until(publish_all, lambda: all(set(link.peers()) == {0, 1, 2} - {k} for k, link in enumerate(links)))
+        assert links[0].peers()[2][0].position_m == (2.0, 0.0, 1.0)
+        measure(control)
+        launch = Launch((0, 1, 2), 0, ground.now() + 1.0, 2, 1.5)
+        repeat_until(lambda: ground.launch(launch), control.launch.is_set)
+        assert control.launch_order == launch and launch.takeoff_s(2) == launch.takeoff_at_s + 1.5
+        links[1].close()  # a drone gone: the others see its liveliness go, through the router
+        wait_for(lambda: 1 not in links[0].alive_peers() and 1 not in links[2].alive_peers())
+    finally:
+        control.close()
+        for link in links:
+            link.close()
+        ground.close()

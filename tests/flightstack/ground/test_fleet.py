@@ -127,6 +127,15 @@ MALFORMED = [
     (_drop("ground_station", "address"), "ground_station.address", "give both"),
     (_set("ground_station", "address", value="10.0.0.1"), "ground_station.address", "Zenoh endpoint"),
     (_set("takeoff", "stage_size", value=0), "takeoff.stage_size", ">= 1"),
+    (_set("ground_station", "router", value=True), "vehicles[0].zenoh", "through the router"),
+    (
+        lambda d: (
+            _set("ground_station", "router", value=True)(d),
+            _set("ground_station_lost", "action", value="finish")(d),
+        ),
+        "ground_station_lost.action",
+        "loses the mesh",
+    ),
     (_vehicle(0, link="bluetooth://cf"), "vehicles[0].link", "must be"),
     (_vehicle(0, start_m=[20.0, 0.0, 0.0]), "vehicles[0].start_m", "outside the geofence"),
     (_vehicle(1, start_m=[-4.2, -0.8, 0.0]), "vehicles[1].start_m", "spawn separation"),

@@ -71,3 +71,13 @@ def test_an_incomplete_mesh_excludes_the_drone_nobody_hears_not_everyone_who_mis
     assert flight._mesh_culprits(progress) == {3: "heard by 0 of the 3 other drones on the mesh"}
     complete = {k: _standby(k, {0, 1, 2, 3} - {k}) for k in range(4)}
     assert flight._mesh_culprits(complete) == {}
+
+
+def test_with_a_router_every_drone_is_a_client_of_the_ground_station_and_names_no_mesh_endpoint(tmp_path):
+    data = yaml.safe_load(EXAMPLE.read_text())
+    for vehicle in data["vehicles"]:
+        vehicle.pop("zenoh", None)
+    data["ground_station"]["router"] = True
+    fleet = parse_fleet(data, EXAMPLE)
+    configs = onboard_configs(fleet, control="tcp/10.0.0.1:7446", mesh=mesh_endpoints(fleet), log_dir=tmp_path)
+    assert {(c.zenoh_mode, c.listen, c.connect) for c in configs} == {("client", (), ("tcp/10.0.0.1:7446",))}
