@@ -455,9 +455,6 @@ def build_parser() -> argparse.ArgumentParser:
     rehearse.add_argument("file", type=a.existing_file, help="the fleet file (YAML)")
     rehearse.add_argument("--out", type=Path, default=Path("runs/rehearsal"), help="run directory (replaced)")
     rehearse.add_argument("--limit-s", type=a.number(1.0), default=170.0, help="wall-clock limit of the rehearsal")
-    rehearse.add_argument(
-        "--normal-priority", action="store_true", help="the onboard loops at normal priority (default: SCHED_FIFO 50)"
-    )
     fly = fleet_actions.add_parser(
         "fly", help="preflight, geofence upload, staged take-off, the mission, the landing (a passed rehearsal first)"
     )
@@ -467,9 +464,12 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--no-rehearsal", action="store_true", help="fly a file without a passed rehearsal (asks)")
     fly.add_argument("--yes", action="store_true", help="with --no-rehearsal: confirmed, do not ask")
     fly.add_argument("--limit-s", type=a.number(1.0), default=600.0, help="wall-clock limit of the whole flight")
-    fly.add_argument(
-        "--normal-priority", action="store_true", help="local onboard loops at normal priority (default: SCHED_FIFO 50)"
-    )
+    for each in (rehearse, fly):
+        each.add_argument(
+            "--normal-priority",
+            action="store_true",
+            help="the onboard loops here at normal priority (default: SCHED_FIFO 50)",
+        )
     configs = fleet_actions.add_parser(
         "configs", help="write every enabled vehicle's onboard config (for the companion computers of remote ones)"
     )

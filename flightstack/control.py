@@ -10,7 +10,7 @@ flight stands, twice a second). The clock exchange (`TimeRequest` as a query's p
 reply) measures each drone's clock against the ground station's (`flightstack.timesync`).
 
 Wire format: one JSON object in UTF-8, the schema version first, then the message's type and its fields,
-e.g. `{"v":3,"type":"go","start_at_s":5012.8,"duration_s":34.0}`. Why JSON here when the peer state is packed
+e.g. `{"v":4,"type":"go","start_at_s":5012.8,"duration_s":34.0}`. Why JSON here when the peer state is packed
 binary (`flightstack.peer`): these messages are few (a handful a second per drone), their fields grow with
 the mission, and an operator reads them with any Zenoh tool. What the binary codec gets from its fixed size,
 this one gets from strict decoding: a payload over `MAX_MESSAGE_BYTES`, text that is not JSON, NaN or
@@ -20,14 +20,16 @@ out of range, another schema version or another message type is refused with a `
 a Zenoh callback. One exception, on the safe side: a drone treats a refused message on the stop key as a
 stop all the same (`flightstack.onboard.ControlLink`). A new schema is a new `v`, never a silent
 reinterpretation of a field (version 3 turned the go's delay into a time on the timebase and added the
-clock exchange).
+clock exchange; version 4 added the fleet's launch, the standby and stood-down phases, and the clock bound
+and the peers seen to the progress).
 
 The swarm's emergency stop is not a message here: it lives on the peer mesh (`flightstack.peer.estop_key`,
 `PeerLink.send_estop`), where every drone hears it without the ground station, and any sample on its key
 latches, readable or not. `Stop.emergency` is how the ground station asks for it.
 
 Keys, under the swarm's prefix beside the peer state: `swarm/v1/<swarm>/ready/<id>`, `.../progress/<id>`,
-`.../launch`, `.../go`, `.../stop` and `.../time` (the ground station's queryable). A ready or progress
+`.../launch`, `.../go`, `.../stop`, `.../time` (the ground station's queryable) and `.../present/<id>` (each
+drone's liveliness token on its control session). A ready or progress
 message names its drone twice, in the key and in the body; the two must agree (`decode(..., key=...)`), so a
 drone cannot speak for another by mistake.
 """
@@ -48,7 +50,7 @@ from .leadership import NO_LEADER
 from .peer import KEY_PREFIX, MAX_DRONE_ID, _id_chunk, _swarm_chunk, drone_id_of_key
 from .safety import SafetyState
 
-CONTROL_VERSION = 3
+CONTROL_VERSION = 4
 """The schema version every message carries as "v"."""
 MAX_MESSAGE_BYTES = 1024
 """Larger payloads are refused before parsing; every valid message is well under it."""
@@ -425,6 +427,16 @@ def progress_selector(swarm: str) -> str:
     return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/progress/*"
 
 
+def presence_key(swarm: str, drone_id: int) -> str:
+    """A drone's liveliness token on its control session: the ground station sees an onboard process go
+    (its session closed, or silent for the lease) without waiting for its progress to stop."""
+    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/present/{_id_chunk(drone_id)}"
+
+
+def presence_selector(swarm: str) -> str:
+    return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/present/*"
+
+
 def launch_key(swarm: str) -> str:
     return f"{KEY_PREFIX}/{_swarm_chunk(swarm)}/launch"
 
@@ -466,6 +478,8 @@ __all__ = [
     "encode",
     "go_key",
     "launch_key",
+    "presence_key",
+    "presence_selector",
     "progress_key",
     "progress_selector",
     "ready_key",

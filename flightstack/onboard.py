@@ -73,6 +73,7 @@ from .control import (
     encode,
     go_key,
     launch_key,
+    presence_key,
     progress_key,
     ready_key,
     stop_key,
@@ -351,6 +352,7 @@ class ControlLink:
             self._session.declare_subscriber(stop_key(self.swarm), self._on_stop),
         ]
         self._progress = self._session.declare_publisher(progress_key(self.swarm, self.drone_id))
+        self._presence = self._session.liveliness().declare_token(presence_key(self.swarm, self.drone_id))
 
     def exchange(self) -> None:
         """Send one clock exchange (`flightstack.timesync`); its replies are fitted when the query ends."""
@@ -402,17 +404,22 @@ class ControlLink:
     def _on_launch(self, sample) -> None:
         try:
             launch = decode(sample.payload.to_bytes(), Launch)
-            if not self.sync.locked:
-                raise ControlMessageError(ControlDropReason.BAD_FIELD, "a launch before this drone's clock is measured")
-            ahead_s = launch.takeoff_s(launch.members[-1]) - self.sync.to_reference(self._clock())
-            if ahead_s > MAX_START_IN_S:
-                raise ControlMessageError(ControlDropReason.BAD_FIELD, f"a take-off {ahead_s:.1f} s ahead")
+            self._check_time("take-off", launch.takeoff_s(launch.members[-1]))
         except Exception as exc:  # a Zenoh callback never raises: the refusal is counted
             self.drops.count(exc)
             return
         if not self.launch.is_set():
             self.launch_order = launch
             self.launch.set()
+
+    def _check_time(self, what: str, at_s: float) -> None:
+        """A time on the timebase the ground station gave: refused before this drone's clock is measured, or
+        when it lies more than MAX_START_IN_S ahead."""
+        if not self.sync.locked:
+            raise ControlMessageError(ControlDropReason.BAD_FIELD, f"a {what} before this drone's clock is measured")
+        ahead_s = at_s - self.sync.to_reference(self._clock())
+        if ahead_s > MAX_START_IN_S:
+            raise ControlMessageError(ControlDropReason.BAD_FIELD, f"a {what} {ahead_s:.1f} s ahead")
 
     def ground_silent_s(self, now_s: float) -> float:
         """Seconds since the ground station last answered a clock exchange (inf: never)."""
@@ -421,11 +428,7 @@ class ControlLink:
     def _on_go(self, sample) -> None:
         try:
             go = decode(sample.payload.to_bytes(), Go)
-            if not self.sync.locked:
-                raise ControlMessageError(ControlDropReason.BAD_FIELD, "a go before this drone's clock is measured")
-            ahead_s = go.start_at_s - self.sync.to_reference(self._clock())
-            if ahead_s > MAX_START_IN_S:
-                raise ControlMessageError(ControlDropReason.BAD_FIELD, f"a start {ahead_s:.1f} s ahead")
+            self._check_time("go", go.start_at_s)
         except Exception as exc:  # a Zenoh callback never raises: the refusal is counted
             self.drops.count(exc)
             return
@@ -450,7 +453,8 @@ class ControlLink:
         self._session.put(ready_key(self.swarm, self.drone_id), encode(Ready(drone_id=self.drone_id)))
 
     def close(self) -> None:
-        for entity in reversed(self._declared + [self._progress]):
+        entities: list[Any] = [*self._declared, self._progress, self._presence]
+        for entity in reversed(entities):
             with contextlib.suppress(Exception):
                 entity.undeclare()
         with contextlib.suppress(Exception):

@@ -38,3 +38,21 @@ async def wait_until(read, accept, timeout_s: float, what: str):
             return value
         await asyncio.sleep(0.05)
     raise AssertionError(f"{what}: not reached within {timeout_s} s, last value {value}")
+
+
+def wait_for_sitl(journal: Path, sitl, timeout_s: float = 60.0) -> None:
+    """Until a SITL process (a `flightstack.ground.processes.Child` run with `--out`) serves: its ground-truth
+    journal has its first tick. A slow start (imports on a busy host) would otherwise fail a preflight."""
+    import pytest
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if not sitl.running:
+            pytest.fail(f"the SITL ended ({sitl.returncode}) before serving:\n{sitl.tail(20)}")
+        try:
+            if journal.read_text().count("\n") >= 2:
+                return
+        except OSError:
+            pass
+        time.sleep(0.1)
+    pytest.fail(f"the SITL did not serve within {timeout_s} s:\n{sitl.tail(20)}")

@@ -550,10 +550,7 @@ class Demo:
             child.end(signal.SIGTERM)
         if self.station is not None:
             station, self.station = self.station, None
-            try:
-                station.close()
-            except Exception:  # the run is over: a Zenoh shutdown error changes nothing
-                pass
+            station.close()  # never raises
 
     def _orphan_report(self) -> dict[str, Any]:
         """Each orphaned drone: its exit code and how long after its process ended its landing was asked for

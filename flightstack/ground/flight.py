@@ -203,6 +203,7 @@ class FleetFlight:
         self.launched = False
         self.outcome = ""
         self.standby: dict[str, Any] = {}  # each member's clock bound and mesh view when it was launched
+        self.landings: dict[int, dict[str, Any]] = {}  # drone -> the landing its ground link was asked for
 
     def elapsed(self) -> float:
         return time.monotonic() - self.started
@@ -233,7 +234,7 @@ class FleetFlight:
         fleet, out = self.fleet, self.options.out
         require_onboard_links(fleet)
         out.mkdir(parents=True, exist_ok=True)
-        for old in [*out.glob("drone_*"), *out.glob("fleet_report.*"), out / "preflight.json"]:
+        for old in [*out.glob("drone_*"), *out.glob("fleet_report.*"), out / "preflight.json", out / "standby.json"]:
             old.unlink(missing_ok=True)
         enabled = fleet.enabled
         self.say(f"flightstack fleet fly: {fleet.swarm} ({fleet.source}, sha256 {fleet.sha256[:16]}), "
@@ -301,6 +302,11 @@ class FleetFlight:
         assert self.station is not None
         return self.station.snapshot()[1]
 
+    def _phase_counts(self) -> str:
+        progress = self._phases()
+        phases = Counter(progress[k].phase if k in progress else "no word" for k in self.members)
+        return ", ".join(f"{phase} {n}" for phase, n in sorted(phases.items()))
+
     def _check_processes(self) -> list[Member]:
         """Members whose onboard process is gone before its flight ended: a local one exited, a remote one,
         heard before, fell silent. (One that said it landed, failed or stood down has ended, not died.)"""
@@ -312,8 +318,13 @@ class FleetFlight:
             if member.lost or (last is not None and last.phase in ENDED):
                 continue
             silent_s = self.station.silent_s(member.drone)
+            gone_s = self.station.gone_s(member.drone)
             if member.child is not None and not member.child.running:
                 member.lost = f"its onboard process exited ({member.child.returncode})"
+            elif member.child is None and gone_s is not None:
+                member.lost = (
+                    f"its remote onboard process is gone (its control session, {self.station.now() - gone_s:.2f} s ago)"
+                )
             elif member.child is None and REMOTE_SILENT_S < silent_s < math.inf:
                 member.lost = f"its remote onboard process is silent for {silent_s:.1f} s"
             if member.lost:
@@ -379,9 +390,7 @@ class FleetFlight:
                 self._record_standby(progress)
                 return
             if time.monotonic() >= next_line:
-                phases = Counter(progress[k].phase if k in progress else "no word" for k in self.members)
-                self.line("standby", f"{len(self.members) - len(waiting)}/{len(self.members)} "
-                                     f"({', '.join(f'{p} {n}' for p, n in sorted(phases.items()))})")  # fmt: skip
+                self.line("standby", f"{len(self.members) - len(waiting)}/{len(self.members)} ({self._phase_counts()})")
                 next_line += PROGRESS_EVERY_S
             self._check_deadline()
             time.sleep(0.05)
@@ -465,9 +474,8 @@ class FleetFlight:
                 raise FlightAborted(f"drones {waiting} not airborne within {READY_MARGIN_S:g} s of the last "
                                     "take-off: every drone lands")  # fmt: skip
             if time.monotonic() >= next_line:
-                phases = Counter(progress[k].phase if k in progress else "no word" for k in self.members)
-                self.line("takeoff", f"ready {len(ready & set(self.members))}/{len(self.members)} "
-                                     f"({', '.join(f'{p} {n}' for p, n in sorted(phases.items()))})")  # fmt: skip
+                ready_now = len(ready & set(self.members))
+                self.line("takeoff", f"ready {ready_now}/{len(self.members)} ({self._phase_counts()})")
                 next_line += PROGRESS_EVERY_S
             self._check_deadline()
             time.sleep(0.05)
@@ -561,14 +569,12 @@ class FleetFlight:
             child.end(signal.SIGTERM)
         for supervisor in self.supervisors.values():
             supervisor.stop()
-        self.supervisors_landings = {k: dict(s.landings) for k, s in self.supervisors.items()}
+        self.landings.update({k: dict(s.landings.get(self.members[k].vehicle.sysid, {}))
+                              for k, s in self.supervisors.items() if k in self.members})  # fmt: skip
         self.supervisors.clear()
         if self.station is not None:
             station, self.station = self.station, None
-            try:
-                station.close()
-            except Exception:  # the flight is over: a Zenoh shutdown error changes nothing
-                pass
+            station.close()  # never raises
 
     # -- the report --------------------------------------------------------------------------------------
     def _report(self, success: bool | None) -> bool:
@@ -587,6 +593,7 @@ class FleetFlight:
                 "exit_code": None if member.child is None else member.child.returncode,
                 "error": (summary or {}).get("error", ""),
                 "lost": member.lost,
+                "ground_landing": self._landing(k),
             }  # fmt: skip
         landed_by_ground = {k: d for k, d in drones.items() if d["lost"]}
         finished = self.outcome == "mission finished"
@@ -626,6 +633,21 @@ class FleetFlight:
         self.line("report", f"{out / 'fleet_report.md'}: {'SUCCESS' if success else 'FAILED'}"
                             + ("" if success else f" ({'; '.join(failures) or self.outcome})"))  # fmt: skip
         return success
+
+    def _landing(self, drone: int) -> dict[str, Any] | None:
+        """The landing the ground station asked of drone's vehicle over its own link: when, and the answer."""
+        supervisor = self.supervisors.get(drone)
+        member = self.members[drone]
+        landing = supervisor.landings.get(member.vehicle.sysid) if supervisor else self.landings.get(drone)
+        if not landing:
+            return None
+        asked, accepted = landing.get("asked_s"), landing.get("accepted_s")
+        lost = member.landing.get("lost_s")
+        return {
+            "result": landing.get("result"),
+            "asked_after_lost_s": None if asked is None or lost is None else round(asked - lost, 3),
+            "accepted_after_asked_s": None if asked is None or accepted is None else round(accepted - asked, 3),
+        }
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:

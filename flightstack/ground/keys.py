@@ -18,10 +18,10 @@ are public. Certificates are ECDSA P-256, valid `VALID_DAYS`; the common name sa
 
 The access rules (`access_rules`), deny by default: from any member, subscriptions and liveliness queries
 on the swarm's keys (reading); from drone k, puts only on its own state, progress and readiness keys and its
-own liveliness token, and queries on the time key (the clock exchange); from the ground station, puts on the
-launch, go, stop and emergency-stop keys, and the time queryable and its replies, so that no other node can answer a
-drone's clock exchange (`flightstack.timesync`). Every node may send anything on the swarm's keys (egress):
-what a receiver accepts is decided by its own ingress rules.
+own liveliness tokens (mesh and control session), and queries on the time key (the clock exchange); from the
+ground station, puts on the launch, go, stop and emergency-stop keys, and the time queryable and its
+replies, so that no other node can answer a drone's clock exchange (`flightstack.timesync`). Every node may
+send anything on the swarm's keys (egress): what a receiver accepts is decided by its own ingress rules.
 
 Revoking a drone (`revoke_drone`) removes its subject from the access rules and lists it as revoked; every
 node must get the new access.json (and restart its session, as Zenoh reads the rules once) for it to take
@@ -109,7 +109,8 @@ def access_rules(swarm: str, drones: list[int]) -> dict[str, Any]:
         rules.append({"id": f"drone-{k}", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
                       "key_exprs": own})  # fmt: skip
         rules.append({"id": f"drone-{k}-alive", "permission": "allow", "flows": ["ingress"],
-                      "messages": ["liveliness_token"], "key_exprs": [f"{prefix}/alive/{k}"]})  # fmt: skip
+                      "messages": ["liveliness_token"],
+                      "key_exprs": [f"{prefix}/alive/{k}", f"{prefix}/present/{k}"]})  # fmt: skip
         subjects.append({"id": f"drone-{k}", "cert_common_names": [drone_name(swarm, k)]})
         policies.append({"id": f"drone-{k}", "rules": ["send", "read", "ask-time", f"drone-{k}", f"drone-{k}-alive"],
                          "subjects": [f"drone-{k}"]})  # fmt: skip

@@ -31,12 +31,13 @@ from ..control import (
     encode,
     go_key,
     launch_key,
+    presence_selector,
     progress_selector,
     ready_selector,
     stop_key,
     time_key,
 )
-from ..peer import zenoh_config
+from ..peer import drone_id_of_key, zenoh_config
 
 
 class GroundStation:
@@ -63,6 +64,8 @@ class GroundStation:
         self._ready: set[int] = set()
         self._progress: dict[int, Progress] = {}
         self._heard_s: dict[int, float] = {}
+        self._present: set[int] = set()
+        self._gone_s: dict[int, float] = {}  # drone -> when its presence token went
         mode = "router" if router else "peer"
         self._session = zenoh.open(zenoh_config((endpoint,), (), mode=mode, lease_ms=lease_ms, credentials=credentials))
         self._declared: list = []
@@ -74,6 +77,9 @@ class GroundStation:
             self._stop = self._session.declare_publisher(stop_key(swarm))
             self._declared += [self._launch, self._go, self._stop]
             self._declared.append(self._session.declare_queryable(time_key(swarm), self._on_time))
+            self._declared.append(
+                self._session.liveliness().declare_subscriber(presence_selector(swarm), self._on_presence, history=True)
+            )
         except BaseException:
             self.close()
             raise
@@ -96,6 +102,32 @@ class GroundStation:
         with self._lock:
             self._progress[progress.drone_id] = progress
             self._heard_s[progress.drone_id] = self._clock()
+
+    def _on_presence(self, sample: zenoh.Sample) -> None:
+        try:
+            drone_id = drone_id_of_key(str(sample.key_expr))
+            if drone_id is None:
+                return
+            with self._lock:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self._present.add(drone_id)
+                    self._gone_s.pop(drone_id, None)
+                elif drone_id in self._present:
+                    self._present.discard(drone_id)
+                    self._gone_s[drone_id] = self._clock()
+        except Exception as exc:  # as in _on_ready
+            self.drops.count(exc)
+
+    def present(self) -> set[int]:
+        """The drones whose control session is there now (their presence tokens)."""
+        with self._lock:
+            return set(self._present)
+
+    def gone_s(self, drone_id: int) -> float | None:
+        """When drone_id's control session went (its process ended, or fell silent for the lease), on this
+        station's clock; None while it is there, or before it was ever seen."""
+        with self._lock:
+            return self._gone_s.get(drone_id)
 
     def _on_time(self, query: zenoh.Query) -> None:
         received_s = self._clock()

@@ -117,7 +117,7 @@ def wire(kind: str = "go", **fields: Any) -> bytes:
 def test_every_message_round_trips_exactly(message):
     payload = encode(message)
     assert len(payload) <= MAX_MESSAGE_BYTES
-    assert payload.startswith(b'{"v":3,"type":"' + type(message).TYPE.encode() + b'"')
+    assert payload.startswith(b'{"v":4,"type":"' + type(message).TYPE.encode() + b'"')
     back = decode(payload, type(message))
     assert back == message and type(back) is type(message)
     assert encode(back) == payload
@@ -135,7 +135,7 @@ def test_numbers_are_stored_as_python_types():
     assert type(message.drone_id) is int and type(message.leader) is int and type(message.t_s) is float
     assert decode(encode(message), Progress) == message
     go = Go(start_at_s=1, duration_s=3)
-    assert type(go.start_at_s) is float and encode(go) == b'{"v":3,"type":"go","start_at_s":1.0,"duration_s":3.0}'
+    assert type(go.start_at_s) is float and encode(go) == b'{"v":4,"type":"go","start_at_s":1.0,"duration_s":3.0}'
 
 
 @pytest.mark.parametrize(
@@ -196,9 +196,9 @@ MALFORMED = [
     (b"\xff\xfe garbage", ControlDropReason.NOT_JSON),
     (b"start now", ControlDropReason.NOT_JSON),
     (wire()[:-5], ControlDropReason.NOT_JSON),
-    (b'{"v":3,"type":"go","start_at_s":NaN,"duration_s":1.0}', ControlDropReason.NOT_JSON),
-    (b'{"v":3,"type":"go","start_at_s":1.0,"duration_s":Infinity}', ControlDropReason.NOT_JSON),
-    (b'{"v":3,"type":"go","start_at_s":1.0,"start_at_s":2.0,"duration_s":1.0}', ControlDropReason.NOT_JSON),
+    (b'{"v":4,"type":"go","start_at_s":NaN,"duration_s":1.0}', ControlDropReason.NOT_JSON),
+    (b'{"v":4,"type":"go","start_at_s":1.0,"duration_s":Infinity}', ControlDropReason.NOT_JSON),
+    (b'{"v":4,"type":"go","start_at_s":1.0,"start_at_s":2.0,"duration_s":1.0}', ControlDropReason.NOT_JSON),
     (b"[" * 1000, ControlDropReason.NOT_JSON),
     (b'["go", 1.0, 30.0]', ControlDropReason.NOT_AN_OBJECT),
     (b"12.5", ControlDropReason.NOT_AN_OBJECT),
@@ -234,12 +234,12 @@ def test_every_malformed_go_is_refused_with_its_reason(payload, reason):
 @pytest.mark.parametrize(
     ("payload", "kind"),
     [
-        (b'{"v":3,"type":"ready","drone_id":1.5}', Ready),
-        (b'{"v":3,"type":"ready","drone_id":"1"}', Ready),
-        (b'{"v":3,"type":"ready","drone_id":false}', Ready),
-        (b'{"v":3,"type":"ready","drone_id":2147483648}', Ready),
-        (b'{"v":3,"type":"stop","reason":7,"emergency":false}', Stop),
-        (b'{"v":3,"type":"stop","reason":"over","emergency":"yes"}', Stop),
+        (b'{"v":4,"type":"ready","drone_id":1.5}', Ready),
+        (b'{"v":4,"type":"ready","drone_id":"1"}', Ready),
+        (b'{"v":4,"type":"ready","drone_id":false}', Ready),
+        (b'{"v":4,"type":"ready","drone_id":2147483648}', Ready),
+        (b'{"v":4,"type":"stop","reason":7,"emergency":false}', Stop),
+        (b'{"v":4,"type":"stop","reason":"over","emergency":"yes"}', Stop),
         (encode(progress()).replace(b'"airborne":true', b'"airborne":1'), Progress),
         (encode(progress()).replace(b'"phase":"flying"', b'"phase":"Flying"'), Progress),
         (encode(progress()).replace(b'"leader":0', b'"leader":null'), Progress),
@@ -253,8 +253,8 @@ def test_wrong_typed_fields_are_refused(payload, kind):
 
 
 def test_another_schema_version_is_refused_naming_both():
-    future = encode(Ready(drone_id=1)).replace(b'"v":3', b'"v":4')
-    with pytest.raises(ControlMessageError, match=r"schema version 4, this receiver reads 3"):
+    future = encode(Ready(drone_id=1)).replace(b'"v":4', b'"v":5')
+    with pytest.raises(ControlMessageError, match=r"schema version 5, this receiver reads 4"):
         decode(future, Ready)
 
 
@@ -350,7 +350,7 @@ def test_garbage_from_a_drone_is_counted_and_dropped_by_the_ground_station(stati
         garbage = [
             (ready_key(SWARM, 5), b"\xff\xfe not json"),
             (ready_key(SWARM, 5), encode(Ready(drone_id=6))),  # speaks for another drone
-            (progress_key(SWARM, 5), encode(progress(drone_id=5)).replace(b'"v":3', b'"v":9')),
+            (progress_key(SWARM, 5), encode(progress(drone_id=5)).replace(b'"v":4', b'"v":9')),
             (progress_key(SWARM, 5), b"[" * 5000),
             (progress_key(SWARM, 5), encode(progress(drone_id=5)).replace(b"true", b"1")),
         ]
@@ -449,3 +449,31 @@ def test_drones_joined_as_clients_of_the_ground_stations_router_mesh_through_it(
         for link in links:
             link.close()
         ground.close()
+
+
+DRONE_PROCESS = """
+import sys, time
+from flightstack.onboard import ControlLink
+link = ControlLink("test", 3, sys.argv[1], lease_ms=500)
+print("up", flush=True)
+time.sleep(60)
+"""
+
+
+def test_the_ground_station_sees_a_killed_drones_control_session_go_within_its_lease(station, endpoint):
+    import signal
+    import subprocess
+    import sys
+
+    drone = subprocess.Popen([sys.executable, "-c", DRONE_PROCESS, endpoint], stdout=subprocess.PIPE, text=True)
+    try:
+        assert drone.stdout is not None and drone.stdout.readline().strip() == "up"
+        wait_for(lambda: 3 in station.present(), 10.0)
+        assert station.gone_s(3) is None
+        drone.send_signal(signal.SIGKILL)
+        killed_s = station.now()
+        wait_for(lambda: station.gone_s(3) is not None, 3.0)
+        assert station.gone_s(3) - killed_s < 1.0  # the socket's close, or at most the 0.5 s lease
+    finally:
+        drone.kill()
+        drone.wait()

@@ -25,10 +25,11 @@ from flightstack.cli import main
 from flightstack.ground.processes import Child
 from flightstack.ports import free_ports, free_udp_range
 from sim_bullet.sitl.server import read_journal
+from tests.support import wait_for_sitl
 
 STARTS = [(-3.0, -0.5), (-3.0, 0.5), (-3.8, 0.0)]
 REMOTE = 2
-WAYPOINTS = [[-1.6, 0.0, 1.0], [1.6, 0.0, 1.0], [3.4, 0.0, 1.0]]
+WAYPOINTS = [[-2.2, 0.0, 1.0], [-1.4, 0.0, 1.0], [1.6, 0.0, 1.0]]
 
 
 def _fleet(folder: Path, onboard_base: int, gcs_base: int) -> Path:
@@ -87,6 +88,7 @@ def test_a_fleet_that_loses_its_ground_station_flies_on_and_an_estop_lands_it(tm
     sitl = Child("sitl", command, tmp_path / "sitl.log")
     children = [sitl]
     try:
+        wait_for_sitl(tmp_path / "sitl" / "flight.jsonl", sitl)
         assert main(["fleet", "configs", str(path), "--out", str(tmp_path / "configs"),
                      "--log-dir", str(tmp_path / "remote")]) == 0  # fmt: skip
         (tmp_path / "remote").mkdir()

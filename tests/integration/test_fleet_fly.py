@@ -24,10 +24,11 @@ from flightstack.cli import main
 from flightstack.ground.processes import Child
 from flightstack.ports import free_ports, free_udp_range
 from sim_bullet.sitl.server import read_journal
+from tests.support import wait_for_sitl
 
 STARTS = [(-3.0, -0.5), (-3.0, 0.5), (-3.8, 0.0), (-3.8, 1.0), (-3.8, -1.0), (-2.2, 1.2)]
 LOW_BATTERY, REMOTE, NO_LINK = 3, 4, 5
-WAYPOINTS = [[-1.6, 0.0, 1.0], [1.6, 0.0, 1.0], [3.4, 0.0, 1.0]]
+WAYPOINTS = [[-2.0, 0.0, 1.0], [-1.0, 0.2, 1.0]]
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +63,7 @@ def fleet(tmp_path_factory):
                *[f"--spawn={e!r},{n!r}" for e, n in STARTS[:5]], "--out", str(folder / "sitl")]  # fmt: skip
     sitl = Child("sitl", command, folder / "sitl.log")
     try:
+        wait_for_sitl(folder / "sitl" / "flight.jsonl", sitl)
         yield folder, data, sitl
     finally:
         sitl.end(signal.SIGTERM, grace_s=30.0)

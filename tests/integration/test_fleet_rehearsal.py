@@ -28,7 +28,7 @@ FLEET = {
     "fleet": 1,
     "swarm": "rehearsal",
     "origin": {"latitude_deg": 47.397742, "longitude_deg": 8.545594, "altitude_m": 488.0},
-    "mission": {"scenario": "demo", "waypoints_m": [[-1.6, 0.0, 1.0], [1.6, 0.0, 1.0], [3.4, 0.0, 1.0]]},
+    "mission": {"scenario": "demo", "waypoints_m": [[-2.0, 0.0, 1.0], [-1.0, 0.0, 1.0]]},
     "types": {"all": {"policy": "baseline", "px4_params": {"COM_OF_LOSS_T": 0.8}}},
     "vehicles": [
         {"id": 10 + k, "link": f"udpin://0.0.0.0:{24540 + k}", "sysid": k + 1, "start_m": [*start, 0.0]}

@@ -174,7 +174,9 @@ def test_swarm_rows(result):
         assert (row["use_offset_ms"] > 0) is (key[1] == "aligned")
         if key[3] > 1 and row["ticks"]:  # spawned processes: every drone heard its neighbours from the others
             assert "frozen" in row["gc"], key
-            assert row["neighbour_state_uses"] > row["ticks"] * (key[0] - 1) // 2, key
+            # a quarter of every possible use: a busy host delays some states past their tick (16 drones on 2
+            # cores used 47 % of them beside another test), a mesh that does not work gives none
+            assert row["neighbour_state_uses"] > row["ticks"] * (key[0] - 1) // 4, key
 
 
 @pytest.mark.slow
