@@ -205,7 +205,17 @@ def _cmd_fleet(args: argparse.Namespace) -> int:
     if args.action == "rehearse":
         from .ground.rehearsal import rehearse
 
-        return rehearse(fleet, args.out, limit_s=args.limit_s, realtime_priority=None if args.normal_priority else 50)
+        say = _stderr if args.json else print
+        code = rehearse(fleet, args.out, limit_s=args.limit_s, realtime_priority=None if args.normal_priority else 50,
+                        say=say)  # fmt: skip
+        if args.json:
+            from .ground.rehearsal import read_records
+
+            record = read_records(fleet).get(fleet.sha256, {})
+            report = args.out / "report.json"
+            shown = json.loads(report.read_text()) if report.is_file() else None
+            print(json.dumps({"sha256": fleet.sha256, **record, "report": shown}, indent=2))
+        return code
     if args.action == "fly":
         return _fleet_fly(args, fleet)
     if args.action == "configs":
@@ -269,7 +279,15 @@ def _fleet_fly(args: argparse.Namespace, fleet) -> int:
         print(f"flightstack fleet fly: rehearsed and passed in {record['run']} ({record['duration_s']} s)")
     options = FlyOptions(out=args.out, set_params=args.set_params, limit_s=args.limit_s,
                          realtime_priority=None if args.normal_priority else 50)  # fmt: skip
-    return fly(fleet, options)
+    code = fly(fleet, options, say=_stderr if args.json else print)
+    report = args.out / "fleet_report.json"
+    if args.json:
+        print(report.read_text() if report.is_file() else json.dumps({"success": False, "exit_code": code}))
+    return code
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
 
 
 def _fleet_configs(args: argparse.Namespace, fleet) -> int:
@@ -465,6 +483,7 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--yes", action="store_true", help="with --no-rehearsal: confirmed, do not ask")
     fly.add_argument("--limit-s", type=a.number(1.0), default=600.0, help="wall-clock limit of the whole flight")
     for each in (rehearse, fly):
+        each.add_argument("--json", action="store_true", help="print the report as JSON (progress lines on stderr)")
         each.add_argument(
             "--normal-priority",
             action="store_true",

@@ -36,15 +36,17 @@ import functools
 import json
 import logging
 import math
+import threading
 from collections.abc import Awaitable, Callable
 from typing import Any
 
 import numpy as np
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
-from mavsdk.asyncio.plugins.action import ActionAsync, ActionError, ActionResult
+from mavsdk.asyncio.plugins.action import ActionError, ActionResult
 from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectError, MavlinkMessage
 from mavsdk.asyncio.plugins.offboard import OffboardError, OffboardResult, PositionNedYaw, VelocityNedYaw
 from mavsdk.asyncio.plugins.telemetry import FlightMode, Health, LandedState, TelemetryError
+from mavsdk.plugins.action import Action
 from mavsdk.plugins.mavlink_direct import MavlinkDirect
 from mavsdk.plugins.offboard import Offboard
 from mavsdk.plugins.telemetry import Telemetry as TelemetryPlugin
@@ -121,9 +123,33 @@ def rays_from_obstacle_distance(fields: dict[str, Any]) -> np.ndarray | None:
     return frames.rays_cw_to_ccw(np.roll(metres, round(steps)))
 
 
-def _in_thread(call: Callable[[], Any]) -> Awaitable[Any]:
-    """A blocking MAVSDK call (one that waits for the vehicle's answer) in the event loop's executor."""
-    return asyncio.get_running_loop().run_in_executor(None, call)
+def in_thread(call: Callable[[], Any]) -> Awaitable[Any]:
+    """A blocking MAVSDK call (one that waits for the vehicle's answer) in a daemon thread of its own.
+
+    Not in the event loop's executor: a call whose vehicle has gone silent can block past its caller's
+    timeout, and for good once its Mavsdk instance is released under it (MAVSDK 4 never answers it then),
+    and `asyncio.run` joins every executor thread on its way out, so one such call would hang the process
+    at its exit. A daemon thread is left behind instead; its answer, if it ever comes, is dropped."""
+    loop = asyncio.get_running_loop()
+    future: asyncio.Future[Any] = loop.create_future()
+
+    def settle(result: Any, error: BaseException | None) -> None:
+        if not future.done():
+            if error is None:
+                future.set_result(result)
+            else:
+                future.set_exception(error)
+
+    def run() -> None:
+        try:
+            result, error = call(), None
+        except BaseException as exc:  # handed to the awaiting coroutine
+            result, error = None, exc
+        with contextlib.suppress(RuntimeError):  # the loop is closed: nobody waits any more
+            loop.call_soon_threadsafe(settle, result, error)
+
+    threading.Thread(target=run, name="mavsdk call", daemon=True).start()
+    return future
 
 
 def _copy(array: np.ndarray | None) -> np.ndarray | None:
@@ -164,7 +190,7 @@ class MavsdkLink:
         self.system_id: int | None = None
         self._sdk: Mavsdk | None = None
         self._telemetry: TelemetryPlugin | None = None
-        self._action: ActionAsync | None = None
+        self._action: Action | None = None
         self._offboard: Offboard | None = None
         self._direct: MavlinkDirect | None = None
         self._connected = False
@@ -215,11 +241,11 @@ class MavsdkLink:
             if system is None:
                 raise VehicleTimeout(f"{self.name}: no autopilot heartbeat within {timeout_s:g} s")
             self.system_id = await system.get_system_id()
-            self._action = ActionAsync(system)
+            self._action = Action(system._system)  # its blocking calls run in `in_thread`
             # Offboard through MAVSDK's synchronous plugin: setting a setpoint only stores it and queues one
             # message (nothing is awaited), so `send` calls it directly, where the asynchronous wrapper would
             # hand every setpoint to a thread pool and back, two thread switches inside each tick; start and
-            # stop, which wait for the vehicle's answer, run in the event loop's executor (`_in_thread`).
+            # stop, which wait for the vehicle's answer, run in a thread of their own (`in_thread`).
             # One plugin instance for both: MAVSDK refuses to start offboard on an instance that has no
             # setpoint of its own. `_system` is the binding's synchronous system (its version is pinned).
             self._offboard = Offboard(system._system)
@@ -286,7 +312,7 @@ class MavsdkLink:
         ):
             try:
                 timeout_s = max(min(self.command_timeout_s, self._left(deadline)), POLL_S)
-                await asyncio.wait_for(_in_thread(functools.partial(setter, self.telemetry_rate_hz)), timeout_s)
+                await asyncio.wait_for(in_thread(functools.partial(setter, self.telemetry_rate_hz)), timeout_s)
             except (TelemetryError, TimeoutError) as exc:
                 _log.warning("%s: %s rate not set (%s), the default rate applies", self.name, name, exc)
         # The range sensors have no telemetry setter: at a vehicle's default rates (PX4: 10 Hz) the rays a
@@ -306,7 +332,7 @@ class MavsdkLink:
         command = MavlinkMessage("COMMAND_LONG", 0, 0, self.system_id, 1, json.dumps(fields))
         direct = self._direct
         assert direct is not None  # set by connect before it asks for the rates
-        await _in_thread(functools.partial(direct.send_command, command))
+        await in_thread(functools.partial(direct.send_command, command))
 
     # -- telemetry handlers (called on the event loop, never block) ----------------------------------------
     def _touch(self) -> float:
@@ -405,7 +431,7 @@ class MavsdkLink:
     # -- commands ----------------------------------------------------------------------------------
     async def arm(self) -> None:
         action = self._require("arm")
-        await self._command("arm", action.arm)
+        await self._command("arm", lambda: in_thread(action.arm))
         await self._wait(lambda: self._armed, self.clock.now() + self.command_timeout_s, lambda: "not armed")
 
     async def takeoff(self, altitude_m: float, timeout_s: float = 20.0) -> None:
@@ -421,8 +447,8 @@ class MavsdkLink:
         height = altitude_m - float(self._position[2])
         if height < MIN_TAKEOFF_HEIGHT_M:
             raise ValueError(f"takeoff altitude {altitude_m} m is not {MIN_TAKEOFF_HEIGHT_M} m above the vehicle")
-        await self._command("set takeoff altitude", lambda: action.set_takeoff_altitude(height))
-        await self._command("takeoff", action.takeoff)
+        await self._command("set takeoff altitude", lambda: in_thread(lambda: action.set_takeoff_altitude(height)))
+        await self._command("takeoff", lambda: in_thread(action.takeoff))
         self._landing = False
         self._offboard_started_s = None
         self._yaw_target_enu = None
@@ -478,7 +504,7 @@ class MavsdkLink:
                 raise VehicleTimeout(f"{what} not sent: {exc.result.name}") from exc
             raise CommandDenied(f"{what} refused: {exc.result.name}") from exc
         if entering:
-            await self._offboard_call("offboard start", _in_thread(setpoints.start))
+            await self._offboard_call("offboard start", in_thread(setpoints.start))
             self._offboard_started_s = self.clock.now()
 
     async def land(self, timeout_s: float = 30.0) -> None:
@@ -496,20 +522,21 @@ class MavsdkLink:
         )
         if self._armed:
             with contextlib.suppress(CommandDenied):  # landing just detected: PX4's auto-disarm follows anyway
-                await self._command("disarm", action.disarm)
+                await self._command("disarm", lambda: in_thread(action.disarm))
         await self._wait(lambda: not self._armed, deadline, lambda: "on the ground but still armed")
 
     async def kill(self) -> None:
         """Cut the motors now, in the air too (MAVSDK action.kill: a forced disarm); the vehicle falls. For a
         scripted motor failure or a last-resort emergency; returns once the vehicle reports itself disarmed."""
         action = self._require("kill")
-        await self._command("kill", action.kill)
+        await self._command("kill", lambda: in_thread(action.kill))
         await self._wait(lambda: not self._armed, self.clock.now() + self.command_timeout_s, lambda: "still armed")
         self._offboard_started_s = None  # nothing left to stop on close
 
     async def _start_landing(self) -> None:
-        assert self._action is not None
-        await self._command("land", self._action.land)
+        action = self._action
+        assert action is not None
+        await self._command("land", lambda: in_thread(action.land))
         self._landing = True
         self._offboard_started_s = None  # MAVSDK stops its setpoint stream when it sees the mode change
 
@@ -522,19 +549,18 @@ class MavsdkLink:
         self._closed = True
         if self._offboard is not None and self._offboard_started_s is not None and not self._landing:
             try:
-                await asyncio.wait_for(_in_thread(self._offboard.stop), self.command_timeout_s)
+                await asyncio.wait_for(in_thread(self._offboard.stop), self.command_timeout_s)
             except (OffboardError, TimeoutError) as exc:
                 _log.warning("%s: offboard stop failed on close: %s", self.name, exc)
             self._offboard_started_s = None
         await self._release()
 
     async def _release(self) -> None:
-        loop = asyncio.get_running_loop()
         for plugin in (self._telemetry, self._direct):  # unsubscribes; waits for a callback that is running
             if plugin is None:
                 continue
             try:
-                await asyncio.wait_for(loop.run_in_executor(None, plugin.destroy), SHUTDOWN_TIMEOUT_S)
+                await asyncio.wait_for(in_thread(plugin.destroy), SHUTDOWN_TIMEOUT_S)
             except TimeoutError:
                 _log.warning("%s: telemetry not unsubscribed within %s s", self.name, SHUTDOWN_TIMEOUT_S)
         self._telemetry = self._action = self._offboard = self._direct = None
@@ -542,12 +568,12 @@ class MavsdkLink:
         sdk, self._sdk = self._sdk, None
         if sdk is not None:
             try:
-                await asyncio.wait_for(loop.run_in_executor(None, sdk.destroy), SHUTDOWN_TIMEOUT_S)
+                await asyncio.wait_for(in_thread(sdk.destroy), SHUTDOWN_TIMEOUT_S)
             except TimeoutError:
                 _log.warning("%s: Mavsdk instance not destroyed within %s s", self.name, SHUTDOWN_TIMEOUT_S)
 
     # -- helpers -----------------------------------------------------------------------------------
-    def _require(self, what: str) -> ActionAsync:
+    def _require(self, what: str) -> Action:
         """The action plugin of a connected link; VehicleError otherwise."""
         if self._closed or not self._connected or self._action is None:
             raise VehicleError(f"{self.name}: {what} on a link that is not connected")

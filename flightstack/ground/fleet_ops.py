@@ -101,19 +101,21 @@ async def _one(fleet: Fleet, vehicle: FleetVehicle, action: str, timeout_s: floa
 
 
 async def _act(system, action: str, status: VehicleStatus, deadline: float) -> None:
-    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.plugins.action import Action
 
-    commands = ActionAsync(system)
+    from ..mavsdk_link import in_thread
+
+    commands = Action(system._system)  # blocking calls in threads of their own: none can hang the exit
     started = time.monotonic()
     while action != "status":
         try:
             if action == "kill":
-                await commands.kill()
+                await asyncio.wait_for(in_thread(commands.kill), ESTOP_REPEAT_S * 5)
                 status.confirmed = True
             elif await _landing_or_down(system):
                 status.confirmed = True
             else:
-                await asyncio.wait_for(commands.land(), ESTOP_REPEAT_S * 5)
+                await asyncio.wait_for(in_thread(commands.land), ESTOP_REPEAT_S * 5)
         except Exception as exc:  # denied, or the answer lost: repeat until the deadline
             status.error = str(exc)
         if status.confirmed:

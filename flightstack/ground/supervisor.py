@@ -86,7 +86,9 @@ class VehicleSupervisor:
                 self._systems[sysid] = system
 
     async def _land(self, sysid: int) -> None:
-        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.plugins.action import Action
+
+        from ..mavsdk_link import in_thread
 
         record = self.landings[sysid]
         deadline = record["asked_s"] + LAND_GIVE_UP_S
@@ -94,7 +96,7 @@ class VehicleSupervisor:
             system = self._systems.get(sysid)
             if system is not None:
                 try:
-                    await asyncio.wait_for(ActionAsync(system).land(), 1.0)
+                    await asyncio.wait_for(in_thread(Action(system._system).land), 1.0)
                     record.update(accepted_s=time.monotonic(), result="accepted")
                     return
                 except Exception as exc:  # denied or unanswered: again until the deadline

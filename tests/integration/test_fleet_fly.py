@@ -93,9 +93,10 @@ def test_under_abort_all_nobody_takes_off_and_the_remote_drone_stands_down(fleet
     try:
         out = folder / "strict-run"
         code = main(["fleet", "fly", str(path), "--out", str(out), "--no-rehearsal", "--yes", "--set-params",
-                     "--normal-priority"])  # fmt: skip
-        printed = capsys.readouterr().out
-        assert code == 1 and "nobody takes off" in printed
+                     "--normal-priority", "--json"])  # fmt: skip
+        printed = capsys.readouterr()
+        assert code == 1 and "nobody takes off" in printed.err  # the progress on stderr, the report on stdout
+        assert json.loads(printed.out) == json.loads((out / "fleet_report.json").read_text())
         assert remote.wait(15.0) and remote.returncode == 0
     finally:
         remote.end()

@@ -56,7 +56,7 @@ def kill_drone_in_the_mission(out, drone: int, killed: dict) -> None:
         time.sleep(0.2)
 
 
-def test_a_rehearsal_from_the_declared_starts_lands_an_orphaned_vehicle_and_records_the_failure(tmp_path):
+def test_a_rehearsal_from_the_declared_starts_lands_an_orphaned_vehicle_and_records_the_failure(tmp_path, capsys):
     path = tmp_path / "fleet.yaml"
     path.write_text(yaml.safe_dump(FLEET))
     fleet = load_fleet(path)
@@ -65,7 +65,9 @@ def test_a_rehearsal_from_the_declared_starts_lands_an_orphaned_vehicle_and_reco
     killed: dict = {}
     killer = threading.Thread(target=kill_drone_in_the_mission, args=(out, 1, killed), daemon=True)
     killer.start()
-    assert main(["fleet", "rehearse", str(path), "--out", str(out)]) == 1  # a follower lost: not a pass
+    assert main(["fleet", "rehearse", str(path), "--out", str(out), "--json"]) == 1  # a follower lost: no pass
+    shown = json.loads(capsys.readouterr().out)
+    assert shown["sha256"] == fleet.sha256 and shown["passed"] is False and shown["report"]["success"] is False
     killer.join(timeout=5.0)
     assert "tick" in killed, "drone 1 was never seen flying the mission"
     record = read_records(fleet)[fleet.sha256]
