@@ -2,11 +2,11 @@
 lanes: every test under tests/integration/ (processes, SITL vehicles, MAVSDK, Zenoh meshes, training runs,
 fresh venvs) is `slow`, as is any other test marked so; `pytest -m "not slow"` is the quick lane.
 
-In parallel (`pytest -n 2 --dist loadgroup`, what CI runs): the modules that fly on the wall clock (SITL
-vehicles in real time, onboard processes, timing benchmarks) form one group, run one after another on one
-worker, so that no two flights share the CPUs; every other module is a group of its own (its fixtures set up
-once). The other worker runs its tests at a lower CPU priority (nice 10), so the flights keep the CPU they
-need while it computes beside them.
+In parallel (`pytest -n 2 --dist loadgroup`, what CI runs): the modules that fly swarms on the wall clock
+(several onboard processes, timing benchmarks) form one group, run one after another on one worker, so that
+no two swarms share the CPUs; the modules that fly one SITL vehicle form a second group, light enough to fly
+beside a swarm; every other module is a group of its own (its fixtures set up once) and runs at a lower CPU
+priority (nice 10), so the flights keep the CPU they need while the rest computes beside them.
 """
 
 from __future__ import annotations
@@ -70,29 +70,31 @@ def scenario_data(base: dict[str, Any] | None = None, remove: tuple[str, ...] = 
 
 TESTS = Path(__file__).parent
 INTEGRATION = TESTS / "integration"
-WALL_CLOCK_MODULES = {
+WALL_CLOCK_MODULES = {  # swarms: several onboard processes, or timing measured
     "integration/test_closed_loop.py",
     "integration/test_demo.py",
-    "integration/test_drone_side_install.py",
     "integration/test_fleet_failsafes.py",
     "integration/test_fleet_fly.py",
     "integration/test_fleet_rehearsal.py",
-    "integration/test_mavproxy.py",
-    "integration/test_mavsdk_link.py",
-    "integration/test_sitl_mavsdk.py",
-    "integration/test_sitl_missions.py",
     "integration/test_sitl_swarm.py",
     "flightstack/bench/test_flightstack_bench.py",
     "flightstack/bench/test_hostprobe.py",
     "flightstack/ground/test_fleet_ops.py",
     "flightstack/ground/test_preflight.py",
-    "flightstack/test_flightlog.py",
     "flightstack/test_timesync.py",
-    "sim_bullet/sitl/test_sitl_hygiene.py",
-    "sim_bullet/sitl/test_sitl_robustness.py",
     "sim_bullet/test_bench.py",
 }
-WALL_CLOCK_GROUP = "wall-clock"
+ONE_VEHICLE_MODULES = {  # one SITL vehicle, on the wall clock: light enough to fly beside a swarm
+    "integration/test_drone_side_install.py",
+    "integration/test_mavproxy.py",
+    "integration/test_mavsdk_link.py",
+    "integration/test_sitl_mavsdk.py",
+    "integration/test_sitl_missions.py",
+    "flightstack/test_flightlog.py",
+    "sim_bullet/sitl/test_sitl_hygiene.py",
+    "sim_bullet/sitl/test_sitl_robustness.py",
+}
+WALL_CLOCK_GROUP, ONE_VEHICLE_GROUP = "wall-clock", "one-vehicle"
 BACKGROUND_NICE = 10
 
 
@@ -105,15 +107,20 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         if INTEGRATION in item.path.parents:
             item.add_marker(pytest.mark.slow)
         module = _module(item)
-        item.add_marker(pytest.mark.xdist_group(WALL_CLOCK_GROUP if module in WALL_CLOCK_MODULES else module))
+        group = {
+            **dict.fromkeys(WALL_CLOCK_MODULES, WALL_CLOCK_GROUP),
+            **dict.fromkeys(ONE_VEHICLE_MODULES, ONE_VEHICLE_GROUP),
+        }
+        item.add_marker(pytest.mark.xdist_group(group.get(module, module)))
 
 
 def pytest_runtest_setup(item: pytest.Item) -> None:
-    """Under xdist: the wall-clock group at normal priority, everything else at BACKGROUND_NICE (lowering a
-    raised niceness needs privileges; without them the flights run at the same priority, only slower)."""
+    """Under xdist: what flies on the wall clock at normal priority, everything else at BACKGROUND_NICE
+    (lowering a raised niceness needs privileges; without them the flights run at the same priority, only
+    slower)."""
     if not os.environ.get("PYTEST_XDIST_WORKER"):
         return
-    wanted = 0 if _module(item) in WALL_CLOCK_MODULES else BACKGROUND_NICE
+    wanted = 0 if _module(item) in WALL_CLOCK_MODULES | ONE_VEHICLE_MODULES else BACKGROUND_NICE
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, 0, wanted)
 

@@ -90,6 +90,7 @@ def test_under_abort_all_nobody_takes_off_and_the_remote_drone_stands_down(fleet
     folder, data, sitl = fleet
     path = _write(folder, {**data, "on_vehicle_failure": "abort_all"}, "strict.yaml")
     remote = _start_remote(folder, path, "strict")
+    capsys.readouterr()  # what `fleet configs` printed
     try:
         out = folder / "strict-run"
         code = main(["fleet", "fly", str(path), "--out", str(out), "--no-rehearsal", "--yes", "--set-params",
