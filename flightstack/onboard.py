@@ -319,6 +319,7 @@ class ControlLink:
         credentials: str | None = None,
         sync: ClockSync | None = None,
         mode: str = "peer",
+        swarm_size: int | None = None,
     ) -> None:
         """endpoint: the ground station's control endpoint (`OnboardConfig.control`); clock: the drone's own
         clock, which the clock exchange measures into `sync` (a new ClockSync by default); credentials: as
@@ -326,6 +327,8 @@ class ControlLink:
         import zenoh
 
         self.swarm, self.drone_id = swarm, drone_id
+        self.swarm_size = swarm_size
+        """A launch naming a drone outside 0 .. swarm_size - 1 is refused (None: not checked)."""
         self._clock = clock
         self.go = threading.Event()
         self.stop = threading.Event()
@@ -404,6 +407,11 @@ class ControlLink:
     def _on_launch(self, sample) -> None:
         try:
             launch = decode(sample.payload.to_bytes(), Launch)
+            if self.swarm_size is not None and launch.members[-1] >= self.swarm_size:
+                raise ControlMessageError(
+                    ControlDropReason.BAD_FIELD,
+                    f"a launch of drone {launch.members[-1]} in a swarm of {self.swarm_size}",
+                )
             self._check_time("take-off", launch.takeoff_s(launch.members[-1]))
         except Exception as exc:  # a Zenoh callback never raises: the refusal is counted
             self.drops.count(exc)
@@ -634,6 +642,7 @@ class Onboard:
                 credentials=self.config.credentials,
                 sync=self.sync,
                 mode=self.config.zenoh_mode,
+                swarm_size=self.config.loop.swarm_size,
             )
             reporter = asyncio.create_task(self._report_progress())
             syncing = asyncio.create_task(self._synchronise())

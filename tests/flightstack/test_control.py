@@ -38,6 +38,7 @@ from flightstack.control import (
     decode,
     encode,
     go_key,
+    launch_key,
     progress_key,
     progress_selector,
     ready_key,
@@ -477,3 +478,27 @@ def test_the_ground_station_sees_a_killed_drones_control_session_go_within_its_l
     finally:
         drone.kill()
         drone.wait()
+
+
+def test_a_launch_naming_drones_outside_the_swarm_or_too_far_ahead_is_refused_and_a_good_one_kept(station, endpoint):
+    drone = ControlLink(SWARM, 1, endpoint, clock=drone_clock().now, swarm_size=3)
+    faulty_ground = raw_session((), (endpoint,))  # sends what the station refuses to
+    try:
+        measure(drone)
+        now = station.now()
+        outside = Launch((0, 1, 5), 0, now + 1.0, 1, 1.0)
+        far = encode(Launch((0, 1), 0, now + 1.0, 1, MAX_START_IN_S))  # drone 1's take-off over a minute away
+        repeat_until(lambda: (station.launch(outside), faulty_ground.put(launch_key(SWARM), far)),
+                     lambda: drone.drops.counts().get("bad_field", 0) >= 2)  # fmt: skip
+        assert not drone.launch.is_set()
+        assert "swarm of 3" in json.dumps(drone.drops.last())
+        good = Launch((1, 2), 2, now + 2.0, 2, 0.0)
+        repeat_until(lambda: station.launch(good), drone.launch.is_set)
+        assert drone.launch_order == good
+        later = Launch((0, 1, 2), 0, now + 3.0, 1, 1.0)
+        station.launch(later)
+        time.sleep(0.2)
+        assert drone.launch_order == good  # the first accepted launch stands
+    finally:
+        faulty_ground.close()
+        drone.close()
