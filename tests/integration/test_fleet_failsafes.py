@@ -1,12 +1,15 @@
-"""A fleet in flight loses its ground station, then an operator e-stops it: SITL vehicles over real MAVLink and
-Zenoh, the launcher and the e-stop as the separate processes they are on a real ground station.
+"""A fleet in flight loses a companion computer, then its ground station, then an operator e-stops it: SITL
+vehicles over real MAVLink and Zenoh, the launcher and the e-stop as the separate processes they are on a
+real ground station.
 
-Three vehicles (two `local`, one `remote`, started apart as a companion computer would) fly a fleet file whose
-`ground_station_lost` says `finish`. `flightstack fleet fly` is killed with SIGKILL once the mission is under
-way: the local drones see their parent gone, the remote one its clock exchanges unanswered, and all three fly
-on. Past the route's second waypoint, `flightstack fleet estop`, run from another process over the vehicles'
-own links, lands them: every vehicle confirms within half a second, and every onboard process ends its
-flight with the landing PX4 flies (exit 0), without taking the vehicle back into offboard.
+Four vehicles (two `local`, two `remote`, started apart as companion computers would) fly a fleet file whose
+`ground_station_lost` says `finish`. Once the mission is under way, one remote onboard process is killed
+(SIGKILL): the ground station sees its control session go and lands its vehicle through its own link. Then
+`flightstack fleet fly` itself is killed: the local drones see their parent gone, the remote one its clock
+exchanges unanswered, and the three fly on. Past the route's second waypoint, `flightstack fleet estop`, run
+from another process over the vehicles' own links, lands them: every vehicle confirms within half a second,
+and every onboard process ends its flight with the landing PX4 flies (exit 0), without taking the vehicle
+back into offboard.
 """
 
 from __future__ import annotations
@@ -27,18 +30,18 @@ from flightstack.ports import free_ports, free_udp_range
 from sim_bullet.sitl.server import read_journal
 from tests.support import wait_for_sitl
 
-STARTS = [(-3.0, -0.5), (-3.0, 0.5), (-3.8, 0.0)]
-REMOTE = 2
+STARTS = [(-3.0, -0.5), (-3.0, 0.5), (-3.8, 0.0), (-3.8, 1.0)]
+REMOTE, CRASHED = 2, 3  # both remote; the second one's companion computer dies in flight
 WAYPOINTS = [[-2.2, 0.0, 1.0], [-1.4, 0.0, 1.0], [1.6, 0.0, 1.0]]
 
 
 def _fleet(folder: Path, onboard_base: int, gcs_base: int) -> Path:
-    *mesh, control = free_ports(4)
+    *mesh, control = free_ports(len(STARTS) + 1)
     vehicles = [
         {
             "id": k, "sysid": k + 1, "start_m": [*start, 0.0],
             "link": f"udpin://127.0.0.1:{gcs_base + k}", "onboard_link": f"udpin://127.0.0.1:{onboard_base + k}",
-            "onboard": "remote" if k == REMOTE else "local",
+            "onboard": "remote" if k in (REMOTE, CRASHED) else "local",
             "zenoh": {"listen": [f"tcp/127.0.0.1:{mesh[k]}"], "connect": [f"tcp/127.0.0.1:{p}" for p in mesh[:k]]},
         }
         for k, start in enumerate(STARTS)
@@ -79,10 +82,10 @@ def _wait_for(folder: Path, what: str, check, timeout_s: float, *children: Child
 
 
 def test_a_fleet_that_loses_its_ground_station_flies_on_and_an_estop_lands_it(tmp_path):
-    onboard_base = free_udp_range(6)
-    gcs_base = onboard_base + 3
+    onboard_base = free_udp_range(8)
+    gcs_base = onboard_base + 4
     path = _fleet(tmp_path, onboard_base, gcs_base)
-    command = [sys.executable, "-m", "sim_bullet.cli", "sitl", "--vehicles", "3", "--scenario", "demo",
+    command = [sys.executable, "-m", "sim_bullet.cli", "sitl", "--vehicles", "4", "--scenario", "demo",
                "--offboard-port", str(onboard_base), "--gcs-port-base", str(gcs_base),
                *[f"--spawn={e!r},{n!r}" for e, n in STARTS], "--out", str(tmp_path / "sitl")]  # fmt: skip
     sitl = Child("sitl", command, tmp_path / "sitl.log")
@@ -92,27 +95,36 @@ def test_a_fleet_that_loses_its_ground_station_flies_on_and_an_estop_lands_it(tm
         assert main(["fleet", "configs", str(path), "--out", str(tmp_path / "configs"),
                      "--log-dir", str(tmp_path / "remote")]) == 0  # fmt: skip
         (tmp_path / "remote").mkdir()
-        remote = Child("remote onboard", [sys.executable, "-m", "flightstack.onboard", "--config",
-                                          str(tmp_path / "configs" / f"drone_{REMOTE}.json")],
-                       tmp_path / "remote.log")  # fmt: skip
-        children.append(remote)
+        remote, crashing = (
+            Child(f"remote onboard {k}", [sys.executable, "-m", "flightstack.onboard", "--config",
+                                          str(tmp_path / "configs" / f"drone_{k}.json")], tmp_path / f"remote_{k}.log")
+            for k in (REMOTE, CRASHED)
+        )  # fmt: skip
+        children += [remote, crashing]
         run = tmp_path / "run"
         fly = Child("fleet fly", [sys.executable, "-m", "flightstack.cli", "fleet", "fly", str(path), "--out", str(run),
                                   "--no-rehearsal", "--yes", "--set-params", "--normal-priority"],
                     tmp_path / "fly.log")  # fmt: skip
         children.append(fly)
 
-        # the mission under way: everyone up, the leader half a metre east of its start; then the ground
-        # station dies without a word
-        _wait_for(tmp_path, "the mission under way",
-                  lambda p: p[:, 2].min() > 0.8 and p[0, 0] > STARTS[0][0] + 0.5, 90.0, sitl, remote, fly)  # fmt: skip
+        # the mission under way: everyone up, the leader half a metre east of its start; then one companion
+        # computer dies, and the ground station lands its vehicle through its own link
+        under_way = lambda p: p[:, 2].min() > 0.8 and p[0, 0] > STARTS[0][0] + 0.5  # noqa: E731
+        journal = _wait_for(tmp_path, "the mission under way", under_way, 90.0, sitl, remote, crashing, fly)
+        crashing.process.kill()
+        crashed_at, crashed_z = time.monotonic(), journal["pos_m"][-1, CRASHED, 2]
+        _wait_for(tmp_path, "the orphan's landing", lambda p: p[CRASHED, 2] < crashed_z - 0.05, 10.0, sitl, remote, fly)
+        orphan_descending_s = time.monotonic() - crashed_at
+        _wait_for(tmp_path, "the orphan on the ground", lambda p: p[CRASHED, 2] < 0.1, 15.0, sitl, remote, fly)
+        assert f"drone {CRASHED} (vehicle {CRASHED}): its remote onboard process is gone" in fly.tail(40)
+        # then the ground station dies without a word
         fly.process.kill()
         fly.wait(5.0)
         killed_at = time.monotonic()
         # they fly on without it, past the route's second waypoint
         journal = _wait_for(tmp_path, "the second waypoint without the ground station",
                             lambda p: p[:, 0].max() > WAYPOINTS[1][0], 60.0, sitl, remote)  # fmt: skip
-        assert journal["pos_m"][-1, :, 2].min() > 0.5, "a drone came down without the ground station"
+        assert journal["pos_m"][-1, :CRASHED, 2].min() > 0.5, "a drone came down without the ground station"
         flew_on_s = time.monotonic() - killed_at
 
         # the operator's e-stop, from another process over the vehicles' own links
@@ -120,7 +132,7 @@ def test_a_fleet_that_loses_its_ground_station_flies_on_and_an_estop_lands_it(tm
                                capture_output=True, text=True, timeout=60)  # fmt: skip
         assert estop.returncode == 0, estop.stderr
         statuses = json.loads(estop.stdout)
-        assert all(s["confirmed"] for s in statuses) and len(statuses) == 3
+        assert all(s["confirmed"] for s in statuses) and len(statuses) == 4
         assert max(s["confirmed_after_s"] for s in statuses) < 0.5
         assert remote.wait(30.0), "the remote onboard process did not end after the e-stop"
         summaries = [run / "drone_0.summary.json", run / "drone_1.summary.json",
@@ -144,7 +156,9 @@ def test_a_fleet_that_loses_its_ground_station_flies_on_and_an_estop_lands_it(tm
         # a local drone sees its parent gone at once; the remote one its clock exchanges unanswered
         assert ("answer from the ground station" if k == REMOTE else "started this one is gone") in events[0]["why"]
     final = read_journal(tmp_path / "sitl" / "flight.jsonl")["pos_m"][-1]
-    assert final[:, 2].max() < 0.1  # all three on the ground
+    assert final[:, 2].max() < 0.1  # all four on the ground
     assert np.isfinite(final).all()
-    print(f"\nfleet without its ground station: flew on {flew_on_s:.1f} s to the second waypoint; e-stop confirmed "
-          f"after {max(s['confirmed_after_s'] for s in statuses):.3f} s")  # fmt: skip
+    assert orphan_descending_s < 2.5  # detected, the landing accepted and begun
+    print(f"\nfleet failsafes: the orphan descending {orphan_descending_s:.2f} s after its process died; flew on "
+          f"{flew_on_s:.1f} s without the ground station to the second waypoint; e-stop confirmed after "
+          f"{max(s['confirmed_after_s'] for s in statuses):.3f} s")  # fmt: skip
