@@ -320,6 +320,20 @@ def test_a_follower_left_alone_takes_the_lead_and_finishes_the_mission_instead_o
     assert setpoint.kind is SetpointKind.VELOCITY and setpoint.velocity_m_s[0] > 0.2  # on towards (2, 0)
 
 
+def test_hold_hovers_where_the_drone_is_until_the_loop_ends_and_the_monitor_still_overrides_it():
+    loop, clock, vehicle, peers = make_loop()
+    asyncio.run(fly_ticks(loop, clock, 3, NEIGHBOURS))
+    assert vehicle.sent[-1].kind is SetpointKind.VELOCITY
+    loop.hold("ground station lost")
+    here = loop.estimator.position.copy()
+    asyncio.run(fly_ticks(loop, clock, 5, NEIGHBOURS))
+    held = vehicle.sent[-1]
+    assert held.kind is SetpointKind.POSITION and np.allclose(held.position_m, here, atol=0.05)
+    peers.estop_requested = True  # the safety monitor outranks the hold: an e-stop lands
+    asyncio.run(fly_ticks(loop, clock, 1, NEIGHBOURS))
+    assert vehicle.sent[-1].kind is SetpointKind.LAND
+
+
 def test_a_roster_leaves_out_the_drones_that_never_fly():
     loop, clock, _, _ = make_loop(make_config(drone_id=1, swarm_size=4, mission=MISSION))
     loop.set_roster([1, 3], leader=3)
