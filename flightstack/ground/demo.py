@@ -239,7 +239,9 @@ def make_plan(options: DemoOptions) -> DemoPlan:
     )
 
 
-def _status_line(elapsed_s: float, phase: str, progress: dict[int, Progress], drones: int, waypoints: int) -> str:
+def status_line(elapsed_s: float, phase: str, progress: dict[int, Progress], drones: int, waypoints: int) -> str:
+    """The periodic progress line of a swarm's flight (the demo's, a fleet's): who is airborne, who leads,
+    the waypoints, the safety states."""
     airborne = sum(1 for p in progress.values() if p.airborne)
     if phase == "landing":
         phases = Counter(p.phase for p in progress.values())
@@ -269,7 +271,8 @@ def _refusal_bursts(progress: dict[int, Progress], before: dict[int, int], burst
     return warnings
 
 
-def _acting_leader_finished(progress: dict[int, Progress]) -> bool:
+def acting_leader_finished(progress: dict[int, Progress]) -> bool:
+    """The drone that leads, by its own word, has flown the mission to its end."""
     return any(p.phase == "flying" and p.leader == p.drone_id and p.mission_finished for p in progress.values())
 
 
@@ -470,7 +473,7 @@ class Demo:
                 if go_sends < 5 or any(p.phase == "ready" for p in progress.values()):
                     self.station.go(start_s, plan.episode_s)  # repeated: a late subscriber still hears it
                     go_sends += 1
-                if finished_at is None and _acting_leader_finished(progress):
+                if finished_at is None and acting_leader_finished(progress):
                     finished_at = now
                     self.events["mission_finished_s"] = now
                     self.say(f"[{self.elapsed():6.1f} s] mission  finished by the acting leader; settling")
@@ -484,7 +487,7 @@ class Demo:
                     break
                 self._land_orphans()
                 if now >= next_line:
-                    self.say(_status_line(self.elapsed(), "mission", progress, plan.drones, plan.waypoints_total))
+                    self.say(status_line(self.elapsed(), "mission", progress, plan.drones, plan.waypoints_total))
                     for warning in _refusal_bursts(progress, refused, DROP_BURST):
                         self.say(f"[{self.elapsed():6.1f} s] warning  {warning}")
                     next_line += PROGRESS_EVERY_S
@@ -520,7 +523,7 @@ class Demo:
             self.station.stop("mission over")
             if time.monotonic() >= next_line:
                 _, progress = self.station.snapshot()
-                self.say(_status_line(self.elapsed(), "landing", progress, plan.drones, plan.waypoints_total))
+                self.say(status_line(self.elapsed(), "landing", progress, plan.drones, plan.waypoints_total))
                 next_line += PROGRESS_EVERY_S
             time.sleep(0.2)
         for child in self.drones:

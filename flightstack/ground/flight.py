@@ -47,6 +47,7 @@ from ..policy_runtime import resolve_policy
 from ..ports import free_ports
 from ..profile import load_profile
 from ..scenario import load_scenario
+from .demo import acting_leader_finished, status_line
 from .fleet import Fleet, FleetVehicle
 from .preflight import PreflightReport, format_report, preflight
 from .processes import Child
@@ -61,6 +62,7 @@ SETTLE_S = 3.0
 LAND_GRACE_S = 25.0
 STAND_DOWN_S = 6.0
 REMOTE_SILENT_S = 2.0  # a remote drone's progress (2 Hz) silent this long: its onboard process is lost
+STANDBY_WAIT_S = 3600.0  # how long an onboard process in standby waits for a launch (a companion booted early)
 PROGRESS_EVERY_S = 2.0
 ENDED = ("landed", "failed", "error", "stood_down")
 
@@ -159,6 +161,7 @@ def onboard_configs(
                 realtime_priority=realtime_priority,
                 credentials=credentials,
                 await_launch=True,
+                launch_timeout_s=STANDBY_WAIT_S,
                 ground_lost_action=fleet.ground_station_lost.action,
                 ground_lost_timeout_s=fleet.ground_station_lost.timeout_s,
                 zenoh_mode="client" if fleet.ground_station.router else "peer",
@@ -481,8 +484,6 @@ class FleetFlight:
             time.sleep(0.05)
 
     def _fly(self) -> None:
-        from .demo import _acting_leader_finished, _status_line
-
         assert self.station is not None
         episode_s = self._episode_s()
         start_s = self.station.now() + GO_DELAY_S
@@ -499,7 +500,7 @@ class FleetFlight:
             if go_sends < 5 or any(p.phase == "ready" for p in progress.values()):
                 self.station.go(start_s, episode_s)
                 go_sends += 1
-            if finished_at is None and _acting_leader_finished(progress):
+            if finished_at is None and acting_leader_finished(progress):
                 finished_at = now
                 self.events["mission_finished_s"] = now
                 self.line("mission", "finished by the acting leader; settling")
@@ -513,7 +514,7 @@ class FleetFlight:
                 self.outcome = "every drone ended its flight before the mission's end (landed by PX4 or lost)"
                 break
             if time.monotonic() >= next_line:
-                self.say(_status_line(self.elapsed(), "mission", progress, len(self.members), waypoints))
+                self.say(status_line(self.elapsed(), "mission", progress, len(self.members), waypoints))
                 next_line += PROGRESS_EVERY_S
             if time.monotonic() > self.deadline:
                 self.outcome = f"wall-clock limit of {self.options.limit_s:g} s reached"
@@ -532,8 +533,6 @@ class FleetFlight:
                                  "through the ground station's link")  # fmt: skip
 
     def _land(self) -> None:
-        from .demo import _status_line
-
         assert self.station is not None
         deadline = min(time.monotonic() + LAND_GRACE_S, self.deadline)
         next_line = time.monotonic()
@@ -544,7 +543,7 @@ class FleetFlight:
             if len(down) == len(self.members) and not any(m.child and m.child.running for m in self.members.values()):
                 break
             if time.monotonic() >= next_line:
-                self.say(_status_line(self.elapsed(), "landing", progress, len(self.members), 0))
+                self.say(status_line(self.elapsed(), "landing", progress, len(self.members), 0))
                 next_line += PROGRESS_EVERY_S
             time.sleep(0.2)
 

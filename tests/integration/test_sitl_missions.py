@@ -67,11 +67,12 @@ async def _mission_flight(port: int, server: SitlServer) -> dict:
         await wait_until(mission.mission_progress, lambda p: p.current >= 2, 20.0, "second waypoint")
         await mission.pause_mission()
         await wait_until(telemetry.flight_mode, lambda m: m == FlightMode.HOLD, 3.0, "paused: hold")
-        await wait_until(  # the vehicle stops where it is ...
-            lambda: asyncio.sleep(0, float(np.linalg.norm(vehicle.view.velocity_m_s))), lambda v: v < 0.02, 5.0, "stop"
-        )
+        # it brakes (overshooting the point where it was paused, then back to it) and settles: two seconds of
+        # simulated time, then it stays where it is for one more (a busy host steps the world slower than the
+        # wall, so both are measured on the simulation's clock)
+        held_s = server.sim_time_s
+        await wait_until(lambda: asyncio.sleep(0, server.sim_time_s), lambda t: t >= held_s + 2.0, 20.0, "settled")
         paused_at, paused_s = vehicle.view.position_m.copy(), server.sim_time_s
-        # ... and stays there for a second of simulated time (a busy host steps the world slower than the wall)
         await wait_until(lambda: asyncio.sleep(0, server.sim_time_s), lambda t: t >= paused_s + 1.0, 10.0, "1 s held")
         out["paused_drift_m"] = float(np.linalg.norm(vehicle.view.position_m - paused_at))
         out["paused_progress"] = await mission.mission_progress()
@@ -207,7 +208,8 @@ def test_mavsdk_flies_pauses_resumes_and_downloads_a_mission_then_a_geofence_bre
     assert flight["breach_at"][0] - start[0] > 1.5
     assert not flight["fence_healthy_in_breach"]
     assert np.hypot(*(flight["returned_to"][:2] - landed[:2])) < 0.15  # home: where it armed the second time
-    print(f"\nMAVSDK mission, pause/resume, download, reposition and geofence return: {time.monotonic() - t0:.1f} s")
+    print(f"\nMAVSDK mission, pause/resume, download, reposition and geofence return: {time.monotonic() - t0:.1f} s "
+          f"(paused: {flight['paused_drift_m'] * 1000:.1f} mm in 1 s)")  # fmt: skip
 
 
 def test_mavsdk_lists_and_reads_the_component_metadata_over_ftp(tmp_path):
