@@ -562,9 +562,13 @@ class FleetFlight:
                     continue  # down already, or never up
                 if member.drone in self.supervisors and not member.landing:
                     self.supervisors[member.drone].land(member.vehicle.sysid)
+        landed_by = time.monotonic() + (LAND_GRACE_S if self.launched else 0.0)  # one grace for all of them
         for child in self.children:
             if child.running:
-                child.wait(LAND_GRACE_S if self.launched else 0.0)
+                child.wait(landed_by - time.monotonic())
+        for child in self.children:  # all at once, then each in turn: their kill graces run side by side
+            child.send_signal(signal.SIGTERM)
+        for child in self.children:
             child.end(signal.SIGTERM)
         for supervisor in self.supervisors.values():
             supervisor.stop()
