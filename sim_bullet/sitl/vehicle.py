@@ -360,10 +360,15 @@ class SitlVehicle:
                 command, result, target_system=m.get_srcSystem(), target_component=m.get_srcComponent()
             )
         )
-        if result != ACCEPTED and reason:
-            self.commander.messages.append((mavlink2.MAV_SEVERITY_WARNING, reason))
+        self._answered(result, reason, before)
         for message in after:
             link.send(message)
+
+    def _answered(self, result: int, reason: str, before: tuple) -> None:
+        """After a command or a mode change: a refusal's reason as STATUSTEXT (what PX4 says), and a changed
+        mode or arming state announced at once."""
+        if result != ACCEPTED and reason:
+            self.commander.messages.append((mavlink2.MAV_SEVERITY_WARNING, reason))
         if (self.commander.mode, self.commander.armed) != before:
             self.announce_state()
 
@@ -553,10 +558,7 @@ class SitlVehicle:
             return
         before = (self.commander.mode, self.commander.armed)
         result, reason = self.commander.set_mode(mode_from_custom(m.custom_mode))
-        if result != ACCEPTED and reason:
-            self.commander.messages.append((mavlink2.MAV_SEVERITY_WARNING, reason))
-        if (self.commander.mode, self.commander.armed) != before:
-            self.announce_state()
+        self._answered(result, reason, before)
 
     def _on_ftp(self, link: Link, m) -> None:
         """MAVLink FTP (`ftp.FtpServer`): every request answered, if only with a NAK, so no client waits for
