@@ -47,23 +47,20 @@ from ..policy_runtime import resolve_policy
 from ..ports import free_ports
 from ..profile import load_profile
 from ..scenario import load_scenario
-from .demo import acting_leader_finished, status_line
+from .demo import GO_DELAY_S, LAND_GRACE_S, PROGRESS_EVERY_S, SETTLE_S, acting_leader_finished, status_line
 from .fleet import Fleet, FleetVehicle
 from .preflight import PreflightReport, format_report, preflight
 from .processes import Child
+from .report import read_json
 from .station import GroundStation
 from .supervisor import VehicleSupervisor
 
 STANDBY_TIMEOUT_S = 60.0  # from the start of the onboard processes: import, connect, clock
 LAUNCH_DELAY_S = 1.0  # the first take-off lies this far after the launch is first sent
 READY_MARGIN_S = 40.0  # after the last stage's take-off: climb, mesh
-GO_DELAY_S = 1.0
-SETTLE_S = 3.0
-LAND_GRACE_S = 25.0
 STAND_DOWN_S = 6.0
 REMOTE_SILENT_S = 2.0  # a remote drone's progress (2 Hz) silent this long: its onboard process is lost
 STANDBY_WAIT_S = 3600.0  # how long an onboard process in standby waits for a launch (a companion booted early)
-PROGRESS_EVERY_S = 2.0
 ENDED = ("landed", "failed", "error", "stood_down")
 
 
@@ -202,7 +199,7 @@ class FleetFlight:
         self.excluded: dict[int, str] = {}  # vehicle id -> why
         self.supervisors: dict[int, VehicleSupervisor] = {}  # drone -> its vehicle's ground link
         self.preflight: PreflightReport | None = None
-        self.events: dict[str, float] = {}
+        self.events: dict[str, float] = {}  # launch_s, go_s, mission_finished_s, ended_s: on the station's clock
         self.launched = False
         self.outcome = ""
         self.standby: dict[str, Any] = {}  # each member's clock bound and mesh view when it was launched
@@ -550,8 +547,8 @@ class FleetFlight:
     def _end_all(self) -> None:
         """On every path: a flight in the air is landed (the stop to every drone, and through the ground
         station's own link where the launch has gone out), then every started process is ended."""
-        if self.station is not None and self.launched and not self.events.get("ended"):
-            self.events["ended"] = time.monotonic()
+        if self.station is not None and self.launched and "ended_s" not in self.events:
+            self.events["ended_s"] = time.monotonic()
             for _ in range(5):
                 self.station.stop("the ground station ends the flight")
                 time.sleep(0.05)
@@ -585,7 +582,7 @@ class FleetFlight:
         drones: dict[str, Any] = {}
         progress = self._phases() if self.station is not None else {}
         for k, member in sorted(self.members.items()):
-            summary = _read_json(out / f"drone_{k}.summary.json") if member.child is not None else None
+            summary = read_json(out / f"drone_{k}.summary.json") if member.child is not None else None
             last = progress.get(k)
             drones[str(k)] = {
                 "vehicle_id": member.vehicle.id,
@@ -628,6 +625,7 @@ class FleetFlight:
                 "stage_interval_s": self.launch.stage_interval_s,
             },
             "standby": self.standby,
+            "timeline_s": self._timeline(),
             "preflight_s": None if self.preflight is None else round(self.preflight.elapsed_s, 2),
             "wall_s": round(self.elapsed(), 1),
         }
@@ -636,6 +634,13 @@ class FleetFlight:
         self.line("report", f"{out / 'fleet_report.md'}: {'SUCCESS' if success else 'FAILED'}"
                             + ("" if success else f" ({'; '.join(failures) or self.outcome})"))  # fmt: skip
         return success
+
+    def _timeline(self) -> dict[str, float]:
+        """When the go, the mission's end and the flight's end came, in seconds after the first take-off."""
+        first = self.events.get("launch_s")
+        if first is None:
+            return {}
+        return {k.removesuffix("_s"): round(v - first, 2) for k, v in self.events.items() if k != "launch_s"}
 
     def _landing(self, drone: int) -> dict[str, Any] | None:
         """The landing the ground station asked of drone's vehicle over its own link: when, and the answer."""
@@ -651,14 +656,6 @@ class FleetFlight:
             "asked_after_lost_s": None if asked is None or lost is None else round(asked - lost, 3),
             "accepted_after_asked_s": None if asked is None or accepted is None else round(accepted - asked, 3),
         }
-
-
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return data if isinstance(data, dict) else None
 
 
 def _markdown(report: dict[str, Any]) -> str:

@@ -27,11 +27,14 @@ SUCCESS_RULE = (
 )
 
 
-def _read_json(path: Path) -> dict | None:
+def read_json(path: Path) -> dict[str, Any] | None:
+    """A JSON object from a file a process wrote (a summary, a record); None if it is missing, cut off or
+    not an object."""
     try:
-        return json.loads(path.read_text())
+        data = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
+    return data if isinstance(data, dict) else None
 
 
 def _drone_log(path: Path) -> dict[str, Any]:
@@ -212,9 +215,9 @@ def build_report(
     """report.md and the report's data (returned; the caller writes report.json). `usage`: CPU share and
     threads over the mission of the processes the ground station runs besides the drones (by name)."""
     n = plan.drones
-    summaries: dict[int, Any] = {i: _read_json(out / f"drone_{i}.summary.json") for i in range(n)}
+    summaries: dict[int, Any] = {i: read_json(out / f"drone_{i}.summary.json") for i in range(n)}
     logs = {i: _drone_log(out / f"drone_{i}.jsonl") for i in range(n)}
-    sitl = _read_json(out / "sitl" / "metrics.json")
+    sitl = read_json(out / "sitl" / "metrics.json")
     truth = _ground_truth(out, n, plan.alley_exit_x_m)
     failed = [i for i, s in summaries.items() if s and s.get("killed_at_s") is not None]
     kill_s = summaries[failed[0]].get("killed_at_swarm_s", summaries[failed[0]]["killed_at_s"]) if failed else None

@@ -132,6 +132,8 @@ def test_four_vehicles_fly_the_mission_with_a_staged_takeoff_and_land(fleet, cap
     assert set(report["excluded"]) == {"23", "25"}
     assert "battery" in report["excluded"]["23"] and "link" in report["excluded"]["25"]
     assert report["landed_by_ground_station"] == {}
+    timeline = report["timeline_s"]  # after the first take-off: the second stage, climb and mesh, then the go
+    assert 2.0 < timeline["go"] < timeline["mission_finished"]
     assert report["launch"] == {"members": [0, 1, 2, 4], "leader": 0, "stage_size": 2, "stage_interval_s": 2.0}
     assert all(d["phase"] == "landed" for d in report["drones"].values())
     assert report["drones"]["4"]["onboard"] == "remote"
